@@ -1,0 +1,72 @@
+/* solve.h - per-frame bone solver ("local" mode of the method).
+ *
+ * Each frame, for every bone in parents-first order:
+ *   - three or more visible, non-collinear own markers: weighted least-squares
+ *     rigid fit (Soderkvist-Wedin, SVD via LAPACKE, reflection-safe);
+ *   - fewer: the parent's joint centre is added as an anchor point and the
+ *     bone is fitted to anchor + markers (3 points: rigid fit; 2 points:
+ *     direction from the two points, axial roll from the bone's roll_ref
+ *     marker against its rest vector, else the parent's rest-relative roll);
+ *   - no information: predicted from the last two solved poses for at most
+ *     subject->predict_max_s, flagged SOLVER_PREDICTED, then SOLVER_LOST;
+ *   - bones with no markers at all in the subject follow their parent rigidly.
+ *
+ * Pure library: no I/O, no threads, no globals. All memory is allocated by
+ * solver_new(); solver_solve() allocates nothing (LAPACKE _work calls with
+ * preallocated work arrays).
+ */
+#ifndef BONECAP_SOLVER_SOLVE_H
+#define BONECAP_SOLVER_SOLVE_H
+
+#include "subject.h"
+
+typedef enum solver_state {
+    SOLVER_TRACKED = 0,
+    SOLVER_PREDICTED = 1,
+    SOLVER_LOST = 2
+} solver_state;
+
+const char *solver_state_name(solver_state s);   /* "tracked", ... */
+
+typedef struct solver_pose {
+    double p[3];        /* origin (proximal joint centre), world mm */
+    double q[4];        /* local -> world, (x, y, z, w) */
+    double q_rel[4];    /* relative to the parent bone (q for the root) */
+    solver_state state;
+    double err_mm;      /* RMS residual of the bone's own markers used, mm
+                           (0 when none used) */
+    int markers;        /* own markers used this frame */
+} solver_pose;
+
+typedef struct solver solver;
+
+/* subject is borrowed and must outlive the solver. On success *out is new
+ * (free with solver_free). */
+int solver_new(const solver_subject *subject, solver **out);
+void solver_free(solver *s);   /* accepts NULL */
+
+/* Forgets history (prediction), e.g. when a stream restarts. */
+void solver_reset(solver *s);
+
+/* Solves one frame.
+ *   xyz:   [subject->nmarkers][3] world mm, in subject marker order; any NaN
+ *          coordinate marks the marker missing (borrowed)
+ *   t_s:   capture time in seconds (monotonic within a stream)
+ *   poses: [subject->nbones] out
+ *   gaps:  [subject->nbones] out, may be NULL: distance (mm) between where the
+ *          parent's fit places this bone's proximal joint and this bone's
+ *          origin; NaN for the root or when either bone is lost
+ * Returns 0, or SOLVER_EINVAL on bad arguments. Never allocates. */
+int solver_solve(solver *s, const double *xyz, double t_s,
+                 solver_pose *poses, double *gaps);
+
+/* Weighted rigid fit (exposed for calibration and tests): finds R, t
+ * minimising sum w_i |R a_i + t - b_i|^2 over n >= 3 points (a: local,
+ * b: world, each [n][3]). work must hold solver_rigid_work_size() doubles.
+ * Returns 0, SOLVER_ESINGULAR when the points are collinear/coincident,
+ * SOLVER_EINVAL on LAPACK misuse. R is row-major. */
+size_t solver_rigid_work_size(void);
+int solver_rigid_fit(const double *a, const double *b, const double *w, size_t n,
+                     double R[9], double t[3], double *work);
+
+#endif
