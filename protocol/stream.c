@@ -136,6 +136,6 @@ void proto_timecode(long frame, long first, double rate, char out[16])
     long ff = (long)floor((t - (double)secs) * (double)fps + 1e-6);
     if (ff >= fps)
         ff = fps - 1;
-    int h = (int)((secs / 3600) % 100), m = (int)((secs / 60) % 60), s = (int)(secs % 60);
-    snprintf(out, 16, "%02d:%02d:%02d:%02d", h, m, s, (int)(ff % 1000));
+    unsigned h = (unsigned)((secs / 3600) % 100), m = (unsigned)((secs / 60) % 60), s = (unsigned)(secs % 60);
+    snprintf(out, 16, "%02u:%02u:%02u:%02u", h % 100, m % 60, s % 60, (unsigned)(ff % 1000));
 }
