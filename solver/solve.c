@@ -1,0 +1,584 @@
+/* solve.c - per-frame bone solver ("local" mode).
+ *
+ * DESIGN. solver_new() turns the subject into flat per-bone tables (own
+ * marker lists, children, rest rotations as matrices, the roll marker's rest
+ * vector in bone-local coordinates) and allocates every buffer a frame can
+ * need: point arrays sized to the largest marker set of a bone plus one joint
+ * anchor, the LAPACK work array and the prediction history. solver_solve()
+ * then only reads the subject and writes those buffers and the caller's
+ * outputs, so it never allocates.
+ *
+ * Each bone is solved from the best information it has, parents first:
+ *   1. three or more visible own markers that are not collinear: weighted
+ *      rigid fit (solver_rigid_fit);
+ *   2. else, with the parent tracked or predicted, its joint centre joins
+ *      the points as an anchor: three or more usable points give a rigid fit;
+ *   3. two points (or a collinear set reduced to two) fix the bone direction
+ *      only; the rotation is the minimal one from a reference orientation
+ *      (parent times the rest relative rotation, else this bone's previous
+ *      rotation), then rolled about the direction so the roll_ref marker
+ *      lines up with its rest vector when that is well conditioned;
+ *   4. else extrapolation of the last two tracked poses (constant linear and
+ *      angular velocity) for at most predict_max_s, then lost.
+ * The current pose of every bone is kept between frames (R, p), which is
+ * both the "previous rotation" of step 3 and the frozen pose of a lost bone.
+ */
+#include "solve.h"
+#include "vecmath.h"
+
+#include <stdbool.h>
+#include <stdlib.h>
+
+/* Two points closer than this (mm) give no direction. */
+#define SOLVE_MIN_SPAN 1e-6
+/* The roll marker's projection perpendicular to the bone direction must keep
+ * this fraction of the vector's length, else the roll is left alone. */
+#define SOLVE_ROLL_MIN_FRAC 0.15
+/* Largest rotation (rad) a prediction may extrapolate. */
+#define SOLVE_PREDICT_MAX_ANGLE (0.5 * M_PI)
+
+typedef struct solver_hist {
+    int n;              /* tracked poses stored, 0..2; [1] is the newest */
+    double t[2];
+    double p[2][3];
+    double q[2][4];
+} solver_hist;
+
+struct solver {
+    const solver_subject *subj;   /* borrowed */
+    size_t nb, nm;
+
+    int *mstart, *mcount, *midx;  /* own markers of bone i: midx[mstart[i]..+mcount[i]) */
+    int *cstart, *ccount, *cidx;  /* children of bone i, the same way */
+    double *roll_rest;            /* [nb][3] roll_ref marker at rest, bone-local */
+    double *rest_R;               /* [nb][9] rest rotation */
+    double *rel_R;                /* [nb][9] rest rotation relative to the parent */
+
+    /* Current (after a frame: last) pose of every bone. */
+    double *R;                    /* [nb][9] */
+    double *p;                    /* [nb][3] */
+    double *q;                    /* [nb][4] canonical */
+    solver_state *st;
+    double *err;
+    int *used;
+    solver_hist *hist;
+    double last_t;
+    bool have_t;
+
+    /* Per-bone scratch, maxpts points. */
+    size_t maxpts;
+    double *pa, *pb, *pw;
+    int *pidx;                    /* marker index, -1 for the anchor */
+    double *work;                 /* solver_rigid_work_size() doubles */
+};
+
+const char *solver_state_name(solver_state s)
+{
+    switch (s) {
+    case SOLVER_TRACKED: return "tracked";
+    case SOLVER_PREDICTED: return "predicted";
+    case SOLVER_LOST: return "lost";
+    default: return "?";
+    }
+}
+
+static void set_rest(solver *s, size_t i)
+{
+    const solver_bone *b = &s->subj->bones[i];
+    memcpy(s->R + 9 * i, s->rest_R + 9 * i, 9 * sizeof(double));
+    vm_copy(s->p + 3 * i, b->rest_p);
+    memcpy(s->q + 4 * i, b->rest_q, 4 * sizeof(double));
+    vm_quat_canon(s->q + 4 * i);
+}
+
+void solver_reset(solver *s)
+{
+    if (!s)
+        return;
+    for (size_t i = 0; i < s->nb; i++) {
+        s->hist[i].n = 0;
+        set_rest(s, i);
+        s->st[i] = SOLVER_LOST;
+        s->err[i] = 0;
+        s->used[i] = 0;
+    }
+    s->have_t = false;
+    s->last_t = 0;
+}
+
+void solver_free(solver *s)
+{
+    if (!s)
+        return;
+    free(s->mstart);
+    free(s->mcount);
+    free(s->midx);
+    free(s->cstart);
+    free(s->ccount);
+    free(s->cidx);
+    free(s->roll_rest);
+    free(s->rest_R);
+    free(s->rel_R);
+    free(s->R);
+    free(s->p);
+    free(s->q);
+    free(s->st);
+    free(s->err);
+    free(s->used);
+    free(s->hist);
+    free(s->pa);
+    free(s->pb);
+    free(s->pw);
+    free(s->pidx);
+    free(s->work);
+    free(s);
+}
+
+int solver_new(const solver_subject *subject, solver **out)
+{
+    if (!subject || !out || !subject->bones || subject->nbones == 0 ||
+        (subject->nmarkers && !subject->markers))
+        return SOLVER_EINVAL;
+    size_t nb = subject->nbones, nm = subject->nmarkers;
+    /* The per-frame loop relies on these; subject_finish checks them too. */
+    for (size_t i = 0; i < nb; i++) {
+        const solver_bone *b = &subject->bones[i];
+        if (b->parent < -1 || b->parent >= (int)i || b->roll_ref < -1 || b->roll_ref >= (int)nm)
+            return SOLVER_EINVAL;
+    }
+    for (size_t k = 0; k < nm; k++)
+        if (subject->markers[k].bone < 0 || subject->markers[k].bone >= (int)nb)
+            return SOLVER_EINVAL;
+
+    solver *s = calloc(1, sizeof *s);
+    if (!s)
+        return SOLVER_ENOMEM;
+    s->subj = subject;
+    s->nb = nb;
+    s->nm = nm;
+    s->mstart = calloc(nb, sizeof *s->mstart);
+    s->mcount = calloc(nb, sizeof *s->mcount);
+    s->midx = calloc(nm ? nm : 1, sizeof *s->midx);
+    s->cstart = calloc(nb, sizeof *s->cstart);
+    s->ccount = calloc(nb, sizeof *s->ccount);
+    s->cidx = calloc(nb, sizeof *s->cidx);
+    s->roll_rest = calloc(3 * nb, sizeof *s->roll_rest);
+    s->rest_R = calloc(9 * nb, sizeof *s->rest_R);
+    s->rel_R = calloc(9 * nb, sizeof *s->rel_R);
+    s->R = calloc(9 * nb, sizeof *s->R);
+    s->p = calloc(3 * nb, sizeof *s->p);
+    s->q = calloc(4 * nb, sizeof *s->q);
+    s->st = calloc(nb, sizeof *s->st);
+    s->err = calloc(nb, sizeof *s->err);
+    s->used = calloc(nb, sizeof *s->used);
+    s->hist = calloc(nb, sizeof *s->hist);
+    s->work = calloc(solver_rigid_work_size(), sizeof *s->work);
+    if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
+        !s->roll_rest || !s->rest_R || !s->rel_R || !s->R || !s->p || !s->q || !s->st ||
+        !s->err || !s->used || !s->hist || !s->work)
+        goto fail;
+
+    /* Own markers, grouped by bone in marker order (counting sort). */
+    for (size_t k = 0; k < nm; k++)
+        s->mcount[subject->markers[k].bone]++;
+    size_t maxm = 0;
+    for (size_t i = 0, acc = 0; i < nb; i++) {
+        s->mstart[i] = (int)acc;
+        acc += (size_t)s->mcount[i];
+        if ((size_t)s->mcount[i] > maxm)
+            maxm = (size_t)s->mcount[i];
+        s->mcount[i] = 0;
+    }
+    for (size_t k = 0; k < nm; k++) {
+        int b = subject->markers[k].bone;
+        s->midx[s->mstart[b] + s->mcount[b]++] = (int)k;
+    }
+
+    /* Children, the same way. */
+    for (size_t i = 0; i < nb; i++)
+        if (subject->bones[i].parent >= 0)
+            s->ccount[subject->bones[i].parent]++;
+    for (size_t i = 0, acc = 0; i < nb; i++) {
+        s->cstart[i] = (int)acc;
+        acc += (size_t)s->ccount[i];
+        s->ccount[i] = 0;
+    }
+    for (size_t i = 0; i < nb; i++) {
+        int par = subject->bones[i].parent;
+        if (par >= 0)
+            s->cidx[s->cstart[par] + s->ccount[par]++] = (int)i;
+    }
+
+    for (size_t i = 0; i < nb; i++) {
+        const solver_bone *b = &subject->bones[i];
+        double q[4];
+        memcpy(q, b->rest_q, sizeof q);
+        vm_quat_canon(q);
+        vm_quat_to_mat(s->rest_R + 9 * i, q);
+        memcpy(q, b->rest_q_rel, sizeof q);
+        vm_quat_canon(q);
+        vm_quat_to_mat(s->rel_R + 9 * i, q);
+    }
+    /* Roll marker at rest, in this bone's frame: R_rest^T (m_rest - rest_p),
+     * with m_rest from the rest pose of the marker's own bone. */
+    for (size_t i = 0; i < nb; i++) {
+        const solver_bone *b = &subject->bones[i];
+        if (b->roll_ref < 0)
+            continue;
+        const solver_marker *m = &subject->markers[b->roll_ref];
+        const solver_bone *mb = &subject->bones[m->bone];
+        double w[3], d[3];
+        vm_mat_mulv(w, s->rest_R + 9 * (size_t)m->bone, m->pos);
+        vm_add(w, w, mb->rest_p);
+        vm_sub(d, w, b->rest_p);
+        vm_mat_tmulv(s->roll_rest + 3 * i, s->rest_R + 9 * i, d);
+    }
+
+    s->maxpts = maxm + 1;
+    s->pa = calloc(3 * s->maxpts, sizeof *s->pa);
+    s->pb = calloc(3 * s->maxpts, sizeof *s->pb);
+    s->pw = calloc(s->maxpts, sizeof *s->pw);
+    s->pidx = calloc(s->maxpts, sizeof *s->pidx);
+    if (!s->pa || !s->pb || !s->pw || !s->pidx)
+        goto fail;
+
+    solver_reset(s);
+    *out = s;
+    return SOLVER_OK;
+fail:
+    solver_free(s);
+    return SOLVER_ENOMEM;
+}
+
+/* The rotation matrix and quaternion of bone i become consistent with R. */
+static void store_R(solver *s, size_t i, const double R[9])
+{
+    memcpy(s->R + 9 * i, R, 9 * sizeof(double));
+    vm_mat_to_quat(s->q + 4 * i, R);
+}
+
+static void store_q(solver *s, size_t i, const double q[4])
+{
+    double *qi = s->q + 4 * i;
+    memcpy(qi, q, 4 * sizeof(double));
+    vm_quat_canon(qi);
+    vm_quat_to_mat(s->R + 9 * i, qi);
+}
+
+/* Where the parent's current pose puts bone i's joint centre. */
+static void joint_world(const solver *s, size_t i, double out[3])
+{
+    int par = s->subj->bones[i].parent;
+    vm_mat_mulv(out, s->R + 9 * (size_t)par, s->subj->bones[i].joint_in_parent);
+    vm_add(out, out, s->p + 3 * (size_t)par);
+}
+
+/* RMS distance of the own markers among the n points under (R, t). */
+static double own_rms(const solver *s, size_t n, const double R[9], const double t[3], int *count)
+{
+    double sum = 0;
+    int c = 0;
+    for (size_t k = 0; k < n; k++) {
+        if (s->pidx[k] < 0)
+            continue;
+        double f[3];
+        vm_mat_mulv(f, R, s->pa + 3 * k);
+        vm_add(f, f, t);
+        vm_sub(f, f, s->pb + 3 * k);
+        sum += vm_dot(f, f);
+        c++;
+    }
+    *count = c;
+    return c ? sqrt(sum / c) : 0.0;
+}
+
+/* Two-point solve of bone i from points k0, k1 of the scratch arrays (k0 is
+ * the anchor when anchored). Rref is the reference orientation. Returns
+ * false when the points coincide. */
+static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
+                      const double Rref[9], const double *xyz, double R[9], double t[3])
+{
+    const double *a0 = s->pa + 3 * k0, *a1 = s->pa + 3 * k1;
+    const double *b0 = s->pb + 3 * k0, *b1 = s->pb + 3 * k1;
+    double ul[3], uw[3], dref[3], M[9];
+    vm_sub(ul, a1, a0);
+    vm_sub(uw, b1, b0);
+    if (vm_normalize(ul) < SOLVE_MIN_SPAN || vm_normalize(uw) < SOLVE_MIN_SPAN)
+        return false;
+    vm_mat_mulv(dref, Rref, ul);
+    vm_normalize(dref);
+    vm_mat_align(M, dref, uw);
+    vm_mat_mul(R, M, Rref);
+
+    /* Axial roll from the roll marker against its rest vector, both taken
+     * from point k0 (on the axis) and projected off the axis. */
+    int rr = s->subj->bones[i].roll_ref;
+    if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr)) {
+        double vl[3], vr[3], vw[3], pr[3], pw[3];
+        vm_sub(vl, s->roll_rest + 3 * i, a0);
+        vm_mat_mulv(vr, R, vl);
+        vm_sub(vw, xyz + 3 * (size_t)rr, b0);
+        vm_axpy(pr, vr, -vm_dot(vr, uw), uw);
+        vm_axpy(pw, vw, -vm_dot(vw, uw), uw);
+        double nr = vm_norm(pr), nw = vm_norm(pw);
+        if (nr >= SOLVE_ROLL_MIN_FRAC * vm_norm(vr) && nw >= SOLVE_ROLL_MIN_FRAC * vm_norm(vw) &&
+            nr > 0 && nw > 0) {
+            double c[3], q[4], Q[9], Rn[9];
+            vm_cross(c, pr, pw);
+            double ang = atan2(vm_dot(c, uw), vm_dot(pr, pw));
+            vm_quat_axis_angle(q, uw, ang);
+            vm_quat_to_mat(Q, q);
+            vm_mat_mul(Rn, Q, R);
+            memcpy(R, Rn, sizeof Rn);
+        }
+    }
+
+    double ra[3];
+    if (anchored) {
+        vm_mat_mulv(ra, R, a0);
+        vm_sub(t, b0, ra);
+    } else {
+        double w0 = s->pw[k0], w1 = s->pw[k1], ca[3], cb[3];
+        double ws = w0 + w1;
+        for (int c = 0; c < 3; c++) {
+            ca[c] = (w0 * a0[c] + w1 * a1[c]) / ws;
+            cb[c] = (w0 * b0[c] + w1 * b1[c]) / ws;
+        }
+        vm_mat_mulv(ra, R, ca);
+        vm_sub(t, cb, ra);
+    }
+    return true;
+}
+
+static void hist_push(solver_hist *h, double t, const double p[3], const double q[4])
+{
+    if (h->n == 2 || h->n == 1) {
+        h->t[0] = h->t[1];
+        vm_copy(h->p[0], h->p[1]);
+        memcpy(h->q[0], h->q[1], sizeof h->q[0]);
+    }
+    h->t[1] = t;
+    vm_copy(h->p[1], p);
+    memcpy(h->q[1], q, sizeof h->q[1]);
+    if (h->n < 2)
+        h->n++;
+}
+
+/* Bone i has no usable points: extrapolate, or declare it lost. */
+static void predict(solver *s, size_t i, double t, bool par_ok)
+{
+    const solver_hist *h = &s->hist[i];
+    s->err[i] = 0;
+    s->used[i] = 0;
+    if (h->n == 0) {
+        set_rest(s, i);
+        s->st[i] = SOLVER_LOST;
+        return;
+    }
+    double dt = t - h->t[1];
+    if (!(dt <= s->subj->predict_max_s)) {
+        /* Keep the pose of the last frame (the last prediction). */
+        s->st[i] = SOLVER_LOST;
+        return;
+    }
+    double q[4], pos[3];
+    memcpy(q, h->q[1], sizeof q);
+    vm_copy(pos, h->p[1]);
+    if (h->n == 2) {
+        double span = h->t[1] - h->t[0];
+        double qc[4], dq[4];
+        vm_quat_conj(qc, h->q[0]);
+        vm_quat_mul(dq, h->q[1], qc);   /* world-frame step from [0] to [1] */
+        vm_quat_canon(dq);
+        double sn = sqrt(dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
+        double ang = 2 * atan2(sn, dq[3]);
+        if (sn > 0 && span > 0) {
+            double axis[3] = {dq[0] / sn, dq[1] / sn, dq[2] / sn}, e[4];
+            double a = ang * dt / span;
+            if (a > SOLVE_PREDICT_MAX_ANGLE)
+                a = SOLVE_PREDICT_MAX_ANGLE;
+            vm_quat_axis_angle(e, axis, a);
+            vm_quat_mul(q, e, q);
+        }
+        if (span > 0) {
+            double v[3];
+            vm_sub(v, h->p[1], h->p[0]);
+            vm_axpy(pos, pos, dt / span, v);
+        }
+    }
+    store_q(s, i, q);
+    if (par_ok) {
+        double anc[3], ra[3];
+        joint_world(s, i, anc);
+        vm_mat_mulv(ra, s->R + 9 * i, s->subj->bones[i].proximal);
+        vm_sub(pos, anc, ra);
+    }
+    vm_copy(s->p + 3 * i, pos);
+    s->st[i] = SOLVER_PREDICTED;
+}
+
+static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
+{
+    const solver_subject *subj = s->subj;
+    const solver_bone *b = &subj->bones[i];
+    int par = b->parent;
+    bool par_ok = par >= 0 && s->st[par] != SOLVER_LOST;
+
+    if (s->mcount[i] == 0) {
+        /* No markers in the subject: follow the parent rigidly. */
+        s->err[i] = 0;
+        s->used[i] = 0;
+        if (par < 0) {
+            set_rest(s, i);
+            s->st[i] = SOLVER_LOST;
+            return;
+        }
+        double R[9], pos[3];
+        vm_mat_mul(R, s->R + 9 * (size_t)par, s->rel_R + 9 * i);
+        joint_world(s, i, pos);
+        store_R(s, i, R);
+        vm_copy(s->p + 3 * i, pos);
+        s->st[i] = s->st[par];
+        return;
+    }
+
+    size_t n = 0;
+    for (int j = 0; j < s->mcount[i]; j++) {
+        int k = s->midx[s->mstart[i] + j];
+        const double *x = xyz + 3 * (size_t)k;
+        if (!vm_isfinite3(x))
+            continue;
+        vm_copy(s->pa + 3 * n, subj->markers[k].pos);
+        vm_copy(s->pb + 3 * n, x);
+        s->pw[n] = subj->markers[k].weight;
+        s->pidx[n] = k;
+        n++;
+    }
+    size_t nown = n;
+
+    double R[9], t[3];
+    bool ok = false;
+    if (nown >= 3)
+        ok = solver_rigid_fit(s->pa, s->pb, s->pw, n, R, t, s->work) == SOLVER_OK;
+    if (!ok && par_ok) {
+        vm_copy(s->pa + 3 * n, b->proximal);
+        joint_world(s, i, s->pb + 3 * n);
+        s->pw[n] = b->joint_weight;
+        s->pidx[n] = -1;
+        n++;
+        if (n >= 3)
+            ok = solver_rigid_fit(s->pa, s->pb, s->pw, n, R, t, s->work) == SOLVER_OK;
+    }
+    if (!ok && n >= 2) {
+        /* Two points: the anchor (last) with the own marker farthest from
+         * it, or the farthest pair of own markers. */
+        size_t k0 = 0, k1 = 1;
+        if (par_ok) {
+            k0 = n - 1;
+            double best = -1;
+            for (size_t k = 0; k + 1 < n; k++) {
+                double d = vm_dist(s->pb + 3 * k, s->pb + 3 * k0);
+                if (d > best) {
+                    best = d;
+                    k1 = k;
+                }
+            }
+        } else if (n > 2) {
+            double best = -1;
+            for (size_t a = 0; a < n; a++)
+                for (size_t c = a + 1; c < n; c++) {
+                    double d = vm_dist(s->pb + 3 * a, s->pb + 3 * c);
+                    if (d > best) {
+                        best = d;
+                        k0 = a;
+                        k1 = c;
+                    }
+                }
+        }
+        double Rref[9];
+        if (par_ok)
+            vm_mat_mul(Rref, s->R + 9 * (size_t)par, s->rel_R + 9 * i);
+        else
+            memcpy(Rref, s->R + 9 * i, sizeof Rref);
+        if (solve_two(s, i, k0, k1, par_ok, Rref, xyz, R, t)) {
+            ok = true;
+            /* Only the pair counts as used. */
+            int keep0 = s->pidx[k0], keep1 = s->pidx[k1];
+            double sum = 0;
+            int c = 0;
+            const int keep[2] = {keep0, keep1};
+            const size_t kk[2] = {k0, k1};
+            for (int j = 0; j < 2; j++) {
+                if (keep[j] < 0)
+                    continue;
+                double f[3];
+                vm_mat_mulv(f, R, s->pa + 3 * kk[j]);
+                vm_add(f, f, t);
+                vm_sub(f, f, s->pb + 3 * kk[j]);
+                sum += vm_dot(f, f);
+                c++;
+            }
+            s->used[i] = c;
+            s->err[i] = c ? sqrt(sum / c) : 0.0;
+            store_R(s, i, R);
+            vm_copy(s->p + 3 * i, t);
+            s->st[i] = SOLVER_TRACKED;
+            hist_push(&s->hist[i], t_s, s->p + 3 * i, s->q + 4 * i);
+            return;
+        }
+    }
+    if (!ok) {
+        predict(s, i, t_s, par_ok);
+        return;
+    }
+    int c;
+    s->err[i] = own_rms(s, n, R, t, &c);
+    s->used[i] = c;
+    store_R(s, i, R);
+    vm_copy(s->p + 3 * i, t);
+    s->st[i] = SOLVER_TRACKED;
+    hist_push(&s->hist[i], t_s, s->p + 3 * i, s->q + 4 * i);
+}
+
+int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, double *gaps)
+{
+    if (!s || !xyz || !poses)
+        return SOLVER_EINVAL;
+    /* Time going backwards (or not moving) starts a new stream. */
+    if (s->have_t && !(t_s > s->last_t))
+        solver_reset(s);
+    s->have_t = true;
+    s->last_t = t_s;
+
+    const solver_subject *subj = s->subj;
+    for (size_t i = 0; i < s->nb; i++)
+        solve_bone(s, i, xyz, t_s);
+
+    for (size_t i = 0; i < s->nb; i++) {
+        solver_pose *o = &poses[i];
+        int par = subj->bones[i].parent;
+        vm_copy(o->p, s->p + 3 * i);
+        memcpy(o->q, s->q + 4 * i, sizeof o->q);
+        if (par < 0) {
+            memcpy(o->q_rel, o->q, sizeof o->q_rel);
+        } else {
+            double qc[4];
+            vm_quat_conj(qc, s->q + 4 * (size_t)par);
+            vm_quat_mul(o->q_rel, qc, o->q);
+            vm_quat_canon(o->q_rel);
+        }
+        o->state = s->st[i];
+        o->err_mm = s->err[i];
+        o->markers = s->used[i];
+        if (gaps) {
+            if (par >= 0 && s->st[i] != SOLVER_LOST && s->st[par] != SOLVER_LOST) {
+                double j[3];
+                joint_world(s, i, j);
+                gaps[i] = vm_dist(j, s->p + 3 * i);
+            } else {
+                gaps[i] = NAN;
+            }
+        }
+    }
+    return SOLVER_OK;
+}
