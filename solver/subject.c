@@ -11,6 +11,9 @@
 #include "solver/subject.h"
 #include "solver/vecmath.h"
 
+#include <jansson.h>
+
+#include <assert.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -136,9 +139,14 @@ static bool quat_fix(double q[4])
         if (!isfinite(q[k]))
             return false;
     double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    if (fabs(n - 1.0) > SUBJECT_QUAT_TOL)
+    if (!(fabs(n - 1.0) <= SUBJECT_QUAT_TOL))
         return false;
-    vm_quat_canon(q);
+    /* Below 1e-9 the deviation is rounding from the 10 significant digits
+     * the writer uses; dividing it out would make dump -> parse -> dump
+     * drift in the last digit, so only the sign is made canonical. */
+    double k = (q[3] < 0 ? -1.0 : 1.0) / (fabs(n - 1.0) > 1e-9 ? n : 1.0);
+    for (int i = 0; i < 4; i++)
+        q[i] *= k;
     return true;
 }
 
@@ -262,19 +270,1218 @@ int solver_subject_finish(solver_subject *s, solver_error *err)
     return subject_check(s, err);
 }
 
-/* Placeholders until the JSON reader and writer land (next commit). */
+
+/* ------------------------------------------------------------------------
+ * JSON reader.
+ *
+ * Jansson builds the tree and reports syntax errors with line:column; it does
+ * not remember where values were. For schema errors we keep the JSON path of
+ * the value being checked as a small stack of steps and, only when an error
+ * is reported, walk the raw text along that path with a tiny tokenizer to
+ * find the offending key or value. Jansson has accepted the text by then,
+ * but the tokenizer still checks every bound and gives up (line 0) rather
+ * than guess.
+ */
+
+#define SUBJECT_MAX_BONES 512
+#define SUBJECT_MAX_MARKERS 4096
+#define SUBJECT_MAX_DEPTH 8
+
+typedef struct pstep {
+    const char *key;   /* object member (borrowed from the tree), or NULL for an array element */
+    size_t index;
+} pstep;
+
+typedef struct pctx {
+    const char *buf;
+    size_t len;
+    solver_error *err;
+    pstep st[SUBJECT_MAX_DEPTH];
+    int depth;
+    double scale;      /* file units -> mm */
+} pctx;
+
+enum { AT_VALUE, AT_KEY };
+
+static void push_key(pctx *c, const char *key)
+{
+    if (c->depth < SUBJECT_MAX_DEPTH) {
+        c->st[c->depth].key = key;
+        c->st[c->depth].index = 0;
+    }
+    c->depth++;
+}
+
+static void push_index(pctx *c, size_t index)
+{
+    if (c->depth < SUBJECT_MAX_DEPTH) {
+        c->st[c->depth].key = NULL;
+        c->st[c->depth].index = index;
+    }
+    c->depth++;
+}
+
+static void pop(pctx *c)
+{
+    c->depth--;
+}
+
+static int depth_used(const pctx *c)
+{
+    return c->depth < SUBJECT_MAX_DEPTH ? c->depth : SUBJECT_MAX_DEPTH;
+}
+
+static void path_format(const pctx *c, char *out, size_t size)
+{
+    size_t n = (size_t)snprintf(out, size, "$");
+    for (int i = 0; i < depth_used(c) && n < size; i++) {
+        if (c->st[i].key)
+            n += (size_t)snprintf(out + n, size - n, ".%.40s", c->st[i].key);
+        else
+            n += (size_t)snprintf(out + n, size - n, "[%zu]", c->st[i].index);
+    }
+}
+
+/* --- tiny tokenizer over the raw text --- */
+
+static size_t tk_ws(const char *b, size_t n, size_t i)
+{
+    while (i < n && (b[i] == ' ' || b[i] == '\t' || b[i] == '\n' || b[i] == '\r'))
+        i++;
+    return i;
+}
+
+/* i at the opening quote; returns the index after the closing quote, or n. */
+static size_t tk_string(const char *b, size_t n, size_t i)
+{
+    for (i++; i < n; i++) {
+        if (b[i] == '\\')
+            i++;
+        else if (b[i] == '"')
+            return i + 1;
+    }
+    return n;
+}
+
+/* i at the start of any value; returns the index just after it, or n. */
+static size_t tk_value(const char *b, size_t n, size_t i)
+{
+    if (i >= n)
+        return n;
+    if (b[i] == '"')
+        return tk_string(b, n, i);
+    if (b[i] == '{' || b[i] == '[') {
+        size_t depth = 0;
+        while (i < n) {
+            char ch = b[i];
+            if (ch == '"') {
+                i = tk_string(b, n, i);
+                continue;
+            }
+            if (ch == '{' || ch == '[')
+                depth++;
+            else if ((ch == '}' || ch == ']') && --depth == 0)
+                return i + 1;
+            i++;
+        }
+        return n;
+    }
+    /* number or literal */
+    while (i < n && b[i] != ',' && b[i] != '}' && b[i] != ']' && b[i] != ' ' && b[i] != '\t' &&
+           b[i] != '\n' && b[i] != '\r')
+        i++;
+    return i;
+}
+
+static int hexval(char ch)
+{
+    if (ch >= '0' && ch <= '9') return ch - '0';
+    if (ch >= 'a' && ch <= 'f') return ch - 'a' + 10;
+    if (ch >= 'A' && ch <= 'F') return ch - 'A' + 10;
+    return -1;
+}
+
+/* Does the string token b[i..end) (quotes included) decode to key? Escapes
+ * are decoded for ASCII; anything fancier simply fails to match. */
+static bool tk_key_equals(const char *b, size_t i, size_t end, const char *key)
+{
+    size_t k = 0;
+    if (end < i + 2)
+        return false;
+    for (i++, end--; i < end; i++) {
+        char ch = b[i];
+        if (ch == '\\') {
+            if (++i >= end)
+                return false;
+            switch (b[i]) {
+            case 'n': ch = '\n'; break;
+            case 't': ch = '\t'; break;
+            case 'r': ch = '\r'; break;
+            case 'b': ch = '\b'; break;
+            case 'f': ch = '\f'; break;
+            case 'u': {
+                int v = 0;
+                if (i + 4 >= end + 1)
+                    return false;
+                for (int h = 1; h <= 4; h++) {
+                    int x = hexval(b[i + h]);
+                    if (x < 0)
+                        return false;
+                    v = v * 16 + x;
+                }
+                if (v == 0 || v > 0x7f)
+                    return false;
+                ch = (char)v;
+                i += 4;
+                break;
+            }
+            default: ch = b[i]; break; /* \" \\ \/ */
+            }
+        }
+        if (key[k] != ch)
+            return false;
+        k++;
+    }
+    return key[k] == '\0';
+}
+
+/* Walks the text along the path; *off is the key or value when found, else
+ * the deepest container reached. Returns false if the text is not what the
+ * path expects at all. */
+static bool tk_locate(const pctx *c, int want, size_t *off)
+{
+    const char *b = c->buf;
+    size_t n = c->len, i = tk_ws(b, n, 0);
+    int d = depth_used(c);
+    for (int s = 0; s < d; s++) {
+        const pstep *st = &c->st[s];
+        size_t start = i, count = 0;
+        bool found = false;
+        if (i >= n || b[i] != (st->key ? '{' : '['))
+            return false;
+        i = tk_ws(b, n, i + 1);
+        while (i < n && b[i] != (st->key ? '}' : ']')) {
+            if (st->key) {
+                size_t ks = i, ke;
+                if (b[i] != '"')
+                    return false;
+                ke = tk_string(b, n, i);
+                i = tk_ws(b, n, ke);
+                if (i >= n || b[i] != ':')
+                    return false;
+                i = tk_ws(b, n, i + 1);
+                if (tk_key_equals(b, ks, ke, st->key)) {
+                    if (s == d - 1 && want == AT_KEY)
+                        i = ks;
+                    found = true;
+                    break;
+                }
+            } else if (count++ == st->index) {
+                found = true;
+                break;
+            }
+            i = tk_ws(b, n, tk_value(b, n, i));
+            if (i < n && b[i] == ',')
+                i = tk_ws(b, n, i + 1);
+        }
+        if (!found) {
+            *off = start;
+            return true;
+        }
+    }
+    *off = i < n ? i : n;
+    return true;
+}
+
+static void offset_to_linecol(const char *b, size_t n, size_t off, int *line, int *col)
+{
+    int l = 1, cc = 1;
+    for (size_t i = 0; i < off && i < n; i++) {
+        unsigned char ch = (unsigned char)b[i];
+        if (ch == '\n') {
+            l++;
+            cc = 1;
+        } else if ((ch & 0xC0) != 0x80) {
+            cc++;   /* count characters, as Jansson does, not UTF-8 bytes */
+        }
+    }
+    *line = l;
+    *col = cc;
+}
+
+/* Records a schema error at the current path; returns SOLVER_ESCHEMA. */
+static int perr(pctx *c, int want, const char *fmt, ...)
+{
+    solver_error *e = c->err;
+    if (!e || e->msg[0])
+        return SOLVER_ESCHEMA;
+    size_t off;
+    e->line = e->column = 0;
+    if (tk_locate(c, want, &off))
+        offset_to_linecol(c->buf, c->len, off, &e->line, &e->column);
+    path_format(c, e->path, sizeof e->path);
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(e->msg, sizeof e->msg, fmt, ap);
+    va_end(ap);
+    if (!e->msg[0])
+        snprintf(e->msg, sizeof e->msg, "invalid value");
+    return SOLVER_ESCHEMA;
+}
+
+static const char *type_name(const json_t *v)
+{
+    switch (json_typeof(v)) {
+    case JSON_OBJECT: return "an object";
+    case JSON_ARRAY: return "an array";
+    case JSON_STRING: return "a string";
+    case JSON_INTEGER: return "an integer";
+    case JSON_REAL: return "a number";
+    case JSON_TRUE: return "true";
+    case JSON_FALSE: return "false";
+    case JSON_NULL: return "null";
+    }
+    return "?";
+}
+
+/* --- typed readers: each checks the value at the top of the path --- */
+
+#define TRY(x)                 \
+    do {                       \
+        int rc_ = (x);         \
+        if (rc_ < 0)           \
+            return rc_;        \
+    } while (0)
+
+static size_t edit_distance(const char *a, const char *b)
+{
+    size_t la = strlen(a), lb = strlen(b), row[64];
+    if (la >= 63 || lb >= 63)
+        return 99;
+    for (size_t j = 0; j <= lb; j++)
+        row[j] = j;
+    for (size_t i = 1; i <= la; i++) {
+        size_t diag = row[0];
+        row[0] = i;
+        for (size_t j = 1; j <= lb; j++) {
+            size_t up = row[j];
+            size_t best = diag + (a[i - 1] != b[j - 1]);
+            if (up + 1 < best) best = up + 1;
+            if (row[j - 1] + 1 < best) best = row[j - 1] + 1;
+            row[j] = best;
+            diag = up;
+        }
+    }
+    return row[lb];
+}
+
+/* Every key of obj must be in allowed (NULL-terminated). */
+static int check_keys(pctx *c, json_t *obj, const char *const *allowed)
+{
+    const char *key;
+    json_t *v;
+    json_object_foreach(obj, key, v) {
+        const char *close = NULL;
+        bool ok = false;
+        for (const char *const *a = allowed; *a; a++) {
+            if (strcmp(key, *a) == 0) {
+                ok = true;
+                break;
+            }
+            if (!close && edit_distance(key, *a) <= 2)
+                close = *a;
+        }
+        if (!ok) {
+            push_key(c, key);
+            if (close)
+                return perr(c, AT_KEY, "unknown key '%.40s' (did you mean '%s'?)", key, close);
+            return perr(c, AT_KEY, "unknown key '%.40s'", key);
+        }
+    }
+    return 0;
+}
+
+static int want_type(pctx *c, json_t *v, json_type t, const char *what)
+{
+    if (json_typeof(v) != t)
+        return perr(c, AT_VALUE, "expected %s, got %s", what, type_name(v));
+    return 0;
+}
+
+static int rd_number(pctx *c, json_t *v, double *out)
+{
+    if (!json_is_number(v))
+        return perr(c, AT_VALUE, "expected a number, got %s", type_name(v));
+    double x = json_number_value(v);
+    if (!isfinite(x))
+        return perr(c, AT_VALUE, "number is not finite");
+    *out = x;
+    return 0;
+}
+
+static int rd_string(pctx *c, json_t *v, char *dst, size_t cap)
+{
+    TRY(want_type(c, v, JSON_STRING, "a string"));
+    size_t n = json_string_length(v);
+    if (n == 0)
+        return perr(c, AT_VALUE, "must not be empty");
+    if (n >= cap)
+        return perr(c, AT_VALUE, "longer than %zu bytes", cap - 1);
+    if (memchr(json_string_value(v), 0, n))
+        return perr(c, AT_VALUE, "contains a NUL character");
+    memcpy(dst, json_string_value(v), n + 1);
+    return 0;
+}
+
+/* An array of exactly n finite numbers. */
+static int rd_numbers(pctx *c, json_t *v, double *out, size_t n)
+{
+    TRY(want_type(c, v, JSON_ARRAY, "an array"));
+    if (json_array_size(v) != n)
+        return perr(c, AT_VALUE, "expected %zu numbers, got %zu", n, json_array_size(v));
+    for (size_t i = 0; i < n; i++) {
+        push_index(c, i);
+        TRY(rd_number(c, json_array_get(v, i), &out[i]));
+        pop(c);
+    }
+    return 0;
+}
+
+/* A position in file units, stored in mm. */
+static int rd_pos(pctx *c, json_t *v, double out[3])
+{
+    double p[3];
+    TRY(rd_numbers(c, v, p, 3));
+    vm_scale(p, p, c->scale);
+    for (size_t i = 0; i < 3; i++)
+        if (!(fabs(p[i]) < SUBJECT_POS_MAX)) {
+            push_index(c, i);
+            return perr(c, AT_VALUE, "coordinate %g mm out of range (|x| < 1e5 mm)", p[i]);
+        }
+    vm_copy(out, p);
+    return 0;
+}
+
+static int rd_quat(pctx *c, json_t *v, double out[4])
+{
+    double q[4];
+    TRY(rd_numbers(c, v, q, 4));
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    if (!(fabs(n - 1.0) <= SUBJECT_QUAT_TOL))
+        return perr(c, AT_VALUE, "not a unit quaternion (|q| = %.6g, tolerance 1e-3)", n);
+    memcpy(out, q, sizeof q);
+    return 0;
+}
+
+/* A number in [lo, hi] (lo_open: (lo, hi]). */
+static int rd_range(pctx *c, json_t *v, double *out, double lo, bool lo_open, double hi,
+                    const char *unit)
+{
+    double x;
+    TRY(rd_number(c, v, &x));
+    if (!(lo_open ? x > lo : x >= lo) || !(x <= hi))
+        return perr(c, AT_VALUE, "%g%s out of range %c%g, %g]", x, unit, lo_open ? '(' : '[',
+                    lo, hi);
+    *out = x;
+    return 0;
+}
+
+static int rd_positive(pctx *c, json_t *v, double *out)
+{
+    double x;
+    TRY(rd_number(c, v, &x));
+    if (!(x > 0) || !(x < 1e9))
+        return perr(c, AT_VALUE, "must be > 0 (got %g)", x);
+    *out = x;
+    return 0;
+}
+
+/* Compact JSON text of v in a buffer we own (free()), whatever allocator
+ * Jansson was given. */
+static char *dump_compact(const json_t *v)
+{
+    size_t flags = JSON_COMPACT | JSON_PRESERVE_ORDER | JSON_REAL_PRECISION(17) | JSON_ENCODE_ANY;
+    size_t n = json_dumpb(v, NULL, 0, flags);
+    if (n == 0)
+        return NULL;
+    char *s = malloc(n + 1);
+    if (!s)
+        return NULL;
+    if (json_dumpb(v, s, n, flags) != n) {
+        free(s);
+        return NULL;
+    }
+    s[n] = '\0';
+    return s;
+}
+
+static int rd_verbatim(pctx *c, json_t *v, char **out)
+{
+    TRY(want_type(c, v, JSON_OBJECT, "an object"));
+    *out = dump_compact(v);
+    return *out ? 0 : SOLVER_ENOMEM;
+}
+
+/* Unity's HumanBodyBones names (LastBone is a count, not a bone). */
+static const char *const unity_bones[] = {
+    "Hips", "LeftUpperLeg", "RightUpperLeg", "LeftLowerLeg", "RightLowerLeg", "LeftFoot",
+    "RightFoot", "Spine", "Chest", "UpperChest", "Neck", "Head", "LeftShoulder", "RightShoulder",
+    "LeftUpperArm", "RightUpperArm", "LeftLowerArm", "RightLowerArm", "LeftHand", "RightHand",
+    "LeftToes", "RightToes", "LeftEye", "RightEye", "Jaw",
+    "LeftThumbProximal", "LeftThumbIntermediate", "LeftThumbDistal",
+    "LeftIndexProximal", "LeftIndexIntermediate", "LeftIndexDistal",
+    "LeftMiddleProximal", "LeftMiddleIntermediate", "LeftMiddleDistal",
+    "LeftRingProximal", "LeftRingIntermediate", "LeftRingDistal",
+    "LeftLittleProximal", "LeftLittleIntermediate", "LeftLittleDistal",
+    "RightThumbProximal", "RightThumbIntermediate", "RightThumbDistal",
+    "RightIndexProximal", "RightIndexIntermediate", "RightIndexDistal",
+    "RightMiddleProximal", "RightMiddleIntermediate", "RightMiddleDistal",
+    "RightRingProximal", "RightRingIntermediate", "RightRingDistal",
+    "RightLittleProximal", "RightLittleIntermediate", "RightLittleDistal",
+    NULL,
+};
+
+static const char *const axes_convention[3] = {"anterior", "proximal", "right"};
+
+/* Per-bone facts that only the parser needs (names resolved later). */
+typedef struct pbone {
+    const char *parent;    /* borrowed from the tree, NULL for a root */
+    const char *roll_ref;  /* borrowed, NULL if none */
+    int resolved;          /* parent file index, -1 for a root */
+} pbone;
+
+static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
+{
+    static const char *const keys[] = {"name", "parent", "rest", "proximal", "distal", "length",
+                                       "axes", "unity", "mesh", "roll_ref", "joint_weight",
+                                       "models", NULL};
+    static const char *const rest_keys[] = {"p", "q", NULL};
+    json_t *v;
+
+    TRY(want_type(c, jb, JSON_OBJECT, "a bone object"));
+    TRY(check_keys(c, jb, keys));
+
+    push_key(c, "name");
+    if (!(v = json_object_get(jb, "name")))
+        return perr(c, AT_VALUE, "missing required key 'name'");
+    TRY(rd_string(c, v, b->name, sizeof b->name));
+    pop(c);
+
+    push_key(c, "parent");
+    if (!(v = json_object_get(jb, "parent")))
+        return perr(c, AT_VALUE, "missing required key 'parent' (null for the root)");
+    if (json_is_null(v)) {
+        pb->parent = NULL;
+    } else {
+        char tmp[SOLVER_NAME_MAX];
+        TRY(rd_string(c, v, tmp, sizeof tmp));
+        pb->parent = json_string_value(v);
+    }
+    pop(c);
+
+    push_key(c, "rest");
+    if (!(v = json_object_get(jb, "rest")))
+        return perr(c, AT_VALUE, "missing required key 'rest'");
+    TRY(want_type(c, v, JSON_OBJECT, "an object {\"p\": [x,y,z], \"q\": [x,y,z,w]}"));
+    TRY(check_keys(c, v, rest_keys));
+    {
+        json_t *r = v;
+        push_key(c, "p");
+        if (!(v = json_object_get(r, "p")))
+            return perr(c, AT_VALUE, "missing required key 'p'");
+        TRY(rd_pos(c, v, b->rest_p));
+        pop(c);
+        push_key(c, "q");
+        if (!(v = json_object_get(r, "q")))
+            return perr(c, AT_VALUE, "missing required key 'q'");
+        TRY(rd_quat(c, v, b->rest_q));
+        pop(c);
+    }
+    pop(c);
+
+    push_key(c, "proximal");
+    if ((v = json_object_get(jb, "proximal")))
+        TRY(rd_pos(c, v, b->proximal));
+    pop(c);
+
+    push_key(c, "distal");
+    if (!(v = json_object_get(jb, "distal")))
+        return perr(c, AT_VALUE, "missing required key 'distal'");
+    TRY(rd_pos(c, v, b->distal));
+    pop(c);
+    b->length = vm_dist(b->distal, b->proximal);
+
+    push_key(c, "length");
+    if ((v = json_object_get(jb, "length"))) {
+        double len;
+        TRY(rd_number(c, v, &len));
+        len *= c->scale;
+        if (!(fabs(len - b->length) <= 1.0))
+            return perr(c, AT_VALUE,
+                        "length %.6g mm does not match |distal - proximal| = %.6g mm (tolerance 1 mm)",
+                        len, b->length);
+    }
+    pop(c);
+
+    push_key(c, "axes");
+    if ((v = json_object_get(jb, "axes"))) {
+        bool ok = json_is_array(v) && json_array_size(v) == 3;
+        for (size_t i = 0; ok && i < 3; i++) {
+            const char *a = json_string_value(json_array_get(v, i));
+            ok = a && strcmp(a, axes_convention[i]) == 0;
+        }
+        if (!ok)
+            return perr(c, AT_VALUE,
+                        "unsupported axes (allowed: [\"anterior\", \"proximal\", \"right\"])");
+    }
+    pop(c);
+
+    push_key(c, "unity");
+    if ((v = json_object_get(jb, "unity"))) {
+        const char *const *u;
+        TRY(rd_string(c, v, b->unity, sizeof b->unity));
+        for (u = unity_bones; *u; u++)
+            if (strcmp(*u, b->unity) == 0)
+                break;
+        if (!*u)
+            return perr(c, AT_VALUE, "'%s' is not a Unity HumanBodyBones name", b->unity);
+    }
+    pop(c);
+
+    push_key(c, "mesh");
+    if ((v = json_object_get(jb, "mesh")))
+        TRY(rd_string(c, v, b->mesh, sizeof b->mesh));
+    pop(c);
+
+    push_key(c, "roll_ref");
+    if ((v = json_object_get(jb, "roll_ref"))) {
+        char tmp[SOLVER_NAME_MAX];
+        TRY(rd_string(c, v, tmp, sizeof tmp));
+        pb->roll_ref = json_string_value(v);
+    }
+    pop(c);
+
+    push_key(c, "joint_weight");
+    if ((v = json_object_get(jb, "joint_weight")))
+        TRY(rd_positive(c, v, &b->joint_weight));
+    pop(c);
+
+    push_key(c, "models");
+    if ((v = json_object_get(jb, "models")))
+        TRY(rd_verbatim(c, v, &b->models_json));
+    pop(c);
+    return 0;
+}
+
+static int parse_marker(pctx *c, json_t *jm, solver_marker *m, const char **bone)
+{
+    static const char *const keys[] = {"name", "bone", "pos", "weight", NULL};
+    json_t *v;
+    char tmp[SOLVER_NAME_MAX];
+
+    TRY(want_type(c, jm, JSON_OBJECT, "a marker object"));
+    TRY(check_keys(c, jm, keys));
+
+    push_key(c, "name");
+    if (!(v = json_object_get(jm, "name")))
+        return perr(c, AT_VALUE, "missing required key 'name'");
+    TRY(rd_string(c, v, m->name, sizeof m->name));
+    pop(c);
+
+    push_key(c, "bone");
+    if (!(v = json_object_get(jm, "bone")))
+        return perr(c, AT_VALUE, "missing required key 'bone'");
+    TRY(rd_string(c, v, tmp, sizeof tmp));
+    *bone = json_string_value(v);
+    pop(c);
+
+    push_key(c, "pos");
+    if (!(v = json_object_get(jm, "pos")))
+        return perr(c, AT_VALUE, "missing required key 'pos'");
+    TRY(rd_pos(c, v, m->pos));
+    pop(c);
+
+    push_key(c, "weight");
+    if ((v = json_object_get(jm, "weight")))
+        TRY(rd_positive(c, v, &m->weight));
+    pop(c);
+    return 0;
+}
+
+/* Index of the bone named name among fb[0..n), or -1. */
+static int find_bone(const solver_bone *fb, size_t n, const char *name)
+{
+    for (size_t i = 0; i < n; i++)
+        if (strcmp(fb[i].name, name) == 0)
+            return (int)i;
+    return -1;
+}
+
+/* Resolves parents, rejects cycles, and writes order[] (file indices,
+ * parents first: each bone keeps its file position unless an ancestor that
+ * comes later in the file must be placed before it). */
+static int order_bones(pctx *c, json_t *jbones, const solver_bone *fb, pbone *pb, size_t n,
+                       size_t *order, int *stack)
+{
+    for (size_t i = 0; i < n; i++) {
+        pb[i].resolved = -1;
+        if (!pb[i].parent)
+            continue;
+        int p = find_bone(fb, n, pb[i].parent);
+        if (p < 0) {
+            push_index(c, i);
+            push_key(c, "parent");
+            return perr(c, AT_VALUE, "unknown bone '%.47s'", pb[i].parent);
+        }
+        pb[i].resolved = p;
+    }
+    for (size_t i = 0; i < n; i++) {
+        /* After n steps up, a bone that has not reached a root is in (or
+         * leads into) a cycle, and the walk is standing on the cycle. */
+        int k = (int)i;
+        for (size_t step = 0; step < n && k >= 0; step++)
+            k = pb[k].resolved;
+        if (k < 0)
+            continue;
+        int first = k;
+        for (int j = pb[k].resolved; j != k; j = pb[j].resolved)
+            if (j < first)
+                first = j;
+        char chain[160];
+        size_t len = (size_t)snprintf(chain, sizeof chain, "%s", fb[first].name);
+        int j = first;
+        do {
+            j = pb[j].resolved;
+            if (len < sizeof chain)
+                len += (size_t)snprintf(chain + len, sizeof chain - len, " -> %s", fb[j].name);
+        } while (j != first);
+        push_index(c, (size_t)first);
+        push_key(c, "parent");
+        return perr(c, AT_VALUE, "parent cycle: %s", chain);
+    }
+    (void)jbones;
+
+    bool *placed = calloc(n, sizeof *placed);
+    if (!placed)
+        return SOLVER_ENOMEM;
+    size_t m = 0;
+    for (size_t i = 0; i < n; i++) {
+        int sp = 0;
+        for (int k = (int)i; k >= 0 && !placed[k]; k = pb[k].resolved)
+            stack[sp++] = k;
+        while (sp > 0) {
+            int k = stack[--sp];
+            placed[k] = true;
+            order[m++] = (size_t)k;
+        }
+    }
+    free(placed);
+    assert(m == n);
+    return 0;
+}
+
+static int parse_root(pctx *c, json_t *root, solver_subject **out)
+{
+    static const char *const keys[] = {"bonecap_subject", "name", "model", "units", "mode",
+                                       "marker_diameter", "predict_max_s", "bones", "markers",
+                                       "assign", "calibration", NULL};
+    solver_subject *s = NULL;
+    solver_bone *fb = NULL;
+    pbone *pb = NULL;
+    const char **mbone = NULL;
+    size_t *order = NULL;
+    int *newidx = NULL;
+    json_t *v, *jbones, *jmarkers;
+    size_t nb, nm;
+    int rc;
+
+#define CHECK(x)           \
+    do {                   \
+        if ((rc = (x)) < 0) \
+            goto fail;     \
+    } while (0)
+
+    if (!json_is_object(root))
+        return perr(c, AT_VALUE, "expected the subject object, got %s", type_name(root));
+    TRY(check_keys(c, root, keys));
+
+    push_key(c, "bonecap_subject");
+    if (!(v = json_object_get(root, "bonecap_subject")))
+        return perr(c, AT_VALUE, "missing required key 'bonecap_subject' (format version, 1)");
+    if (!json_is_integer(v) || json_integer_value(v) != 1)
+        return perr(c, AT_VALUE, "unsupported format version (this build reads 1)");
+    pop(c);
+
+    push_key(c, "units");
+    if (!(v = json_object_get(root, "units")))
+        return perr(c, AT_VALUE, "missing required key 'units' (\"mm\" or \"m\")");
+    if (json_is_string(v) && strcmp(json_string_value(v), "mm") == 0)
+        c->scale = 1.0;
+    else if (json_is_string(v) && strcmp(json_string_value(v), "m") == 0)
+        c->scale = 1000.0;
+    else
+        return perr(c, AT_VALUE, "unsupported units (allowed: \"mm\", \"m\")");
+    pop(c);
+
+    push_key(c, "bones");
+    if (!(jbones = json_object_get(root, "bones")))
+        return perr(c, AT_VALUE, "missing required key 'bones'");
+    TRY(want_type(c, jbones, JSON_ARRAY, "an array of bones"));
+    nb = json_array_size(jbones);
+    if (nb == 0 || nb > SUBJECT_MAX_BONES)
+        return perr(c, AT_VALUE, "needs 1 to %d bones, got %zu", SUBJECT_MAX_BONES, nb);
+    pop(c);
+
+    push_key(c, "markers");
+    if (!(jmarkers = json_object_get(root, "markers")))
+        return perr(c, AT_VALUE, "missing required key 'markers'");
+    TRY(want_type(c, jmarkers, JSON_ARRAY, "an array of markers"));
+    nm = json_array_size(jmarkers);
+    if (nm > SUBJECT_MAX_MARKERS)
+        return perr(c, AT_VALUE, "at most %d markers, got %zu", SUBJECT_MAX_MARKERS, nm);
+    pop(c);
+
+    rc = SOLVER_ENOMEM;
+    s = solver_subject_new(nb, nm);
+    fb = calloc(nb, sizeof *fb);
+    pb = calloc(nb, sizeof *pb);
+    mbone = calloc(nm ? nm : 1, sizeof *mbone);
+    order = calloc(nb, sizeof *order);
+    newidx = calloc(nb, sizeof *newidx);
+    if (!s || !fb || !pb || !mbone || !order || !newidx)
+        goto fail;
+
+    push_key(c, "name");
+    if (!(v = json_object_get(root, "name"))) {
+        rc = perr(c, AT_VALUE, "missing required key 'name'");
+        goto fail;
+    }
+    CHECK(rd_string(c, v, s->name, sizeof s->name));
+    pop(c);
+
+    push_key(c, "model");
+    if ((v = json_object_get(root, "model")))
+        CHECK(rd_string(c, v, s->model, sizeof s->model));
+    pop(c);
+
+    push_key(c, "mode");
+    if ((v = json_object_get(root, "mode"))) {
+        if (!json_is_string(v) || strcmp(json_string_value(v), "local") != 0) {
+            rc = perr(c, AT_VALUE, "unsupported mode (allowed: \"local\")");
+            goto fail;
+        }
+    }
+    pop(c);
+
+    push_key(c, "marker_diameter");
+    if ((v = json_object_get(root, "marker_diameter"))) {
+        double d;
+        CHECK(rd_number(c, v, &d));
+        d *= c->scale;
+        if (!(d > 0 && d <= 50)) {
+            rc = perr(c, AT_VALUE, "%g mm out of range (0, 50]", d);
+            goto fail;
+        }
+        s->marker_diameter = d;
+    }
+    pop(c);
+
+    push_key(c, "predict_max_s");
+    if ((v = json_object_get(root, "predict_max_s")))
+        CHECK(rd_range(c, v, &s->predict_max_s, 0, false, 10, " s"));
+    pop(c);
+
+    /* Bones in file order; unique names and Unity bones. */
+    push_key(c, "bones");
+    for (size_t i = 0; i < nb; i++) {
+        bone_defaults(&fb[i]);
+        push_index(c, i);
+        CHECK(parse_bone(c, json_array_get(jbones, i), &fb[i], &pb[i]));
+        for (size_t j = 0; j < i; j++) {
+            if (strcmp(fb[j].name, fb[i].name) == 0) {
+                push_key(c, "name");
+                rc = perr(c, AT_VALUE, "duplicate bone name '%s' (also $.bones[%zu])", fb[i].name,
+                          j);
+                goto fail;
+            }
+            if (fb[i].unity[0] && strcmp(fb[j].unity, fb[i].unity) == 0) {
+                push_key(c, "unity");
+                rc = perr(c, AT_VALUE, "Unity bone '%s' already used by bone '%s'", fb[i].unity,
+                          fb[j].name);
+                goto fail;
+            }
+        }
+        pop(c);
+    }
+    pop(c);
+
+    push_key(c, "markers");
+    for (size_t i = 0; i < nm; i++) {
+        solver_marker *m = &s->markers[i];
+        push_index(c, i);
+        CHECK(parse_marker(c, json_array_get(jmarkers, i), m, &mbone[i]));
+        for (size_t j = 0; j < i; j++)
+            if (strcmp(s->markers[j].name, m->name) == 0) {
+                push_key(c, "name");
+                rc = perr(c, AT_VALUE, "duplicate marker name '%s' (also $.markers[%zu])", m->name,
+                          j);
+                goto fail;
+            }
+        m->bone = find_bone(fb, nb, mbone[i]);
+        if (m->bone < 0) {
+            push_key(c, "bone");
+            rc = perr(c, AT_VALUE, "unknown bone '%.47s'", mbone[i]);
+            goto fail;
+        }
+        pop(c);
+    }
+    s->nmarkers = nm;
+    pop(c);
+
+    push_key(c, "bones");
+    for (size_t i = 0; i < nb; i++) {
+        fb[i].roll_ref = -1;
+        if (!pb[i].roll_ref)
+            continue;
+        fb[i].roll_ref = solver_subject_marker_find(s, pb[i].roll_ref);
+        if (fb[i].roll_ref < 0) {
+            push_index(c, i);
+            push_key(c, "roll_ref");
+            rc = perr(c, AT_VALUE, "unknown marker '%.47s'", pb[i].roll_ref);
+            goto fail;
+        }
+    }
+    pop(c);
+
+    /* Stored parents first; fb's owned strings move into s. */
+    push_key(c, "bones");
+    /* newidx doubles as order_bones' ancestor stack before it is filled. */
+    CHECK(order_bones(c, jbones, fb, pb, nb, order, newidx));
+    pop(c);
+    for (size_t k = 0; k < nb; k++)
+        newidx[order[k]] = (int)k;
+    for (size_t k = 0; k < nb; k++) {
+        s->bones[k] = fb[order[k]];
+        s->bones[k].parent = pb[order[k]].resolved < 0 ? -1 : newidx[pb[order[k]].resolved];
+        fb[order[k]].models_json = NULL;
+    }
+    s->nbones = nb;
+    for (size_t i = 0; i < nm; i++)
+        s->markers[i].bone = newidx[s->markers[i].bone];
+
+    push_key(c, "assign");
+    if ((v = json_object_get(root, "assign"))) {
+        const char *key;
+        json_t *jv;
+        CHECK(want_type(c, v, JSON_OBJECT, "an object {\"marker\": \"bone\"}"));
+        size_t na = json_object_size(v);
+        if (na > SUBJECT_MAX_MARKERS) {
+            rc = perr(c, AT_VALUE, "at most %d assignments", SUBJECT_MAX_MARKERS);
+            goto fail;
+        }
+        rc = SOLVER_ENOMEM;
+        if (na && !(s->assign = calloc(na, sizeof *s->assign)))
+            goto fail;
+        json_object_foreach(v, key, jv) {
+            solver_assign *a = &s->assign[s->nassign];
+            char tmp[SOLVER_NAME_MAX];
+            push_key(c, key);
+            if (strlen(key) == 0 || strlen(key) >= sizeof a->marker) {
+                rc = perr(c, AT_KEY, "marker name empty or longer than %zu bytes",
+                          sizeof a->marker - 1);
+                goto fail;
+            }
+            if (solver_subject_marker_find(s, key) >= 0) {
+                rc = perr(c, AT_KEY, "marker '%s' is already defined in $.markers", key);
+                goto fail;
+            }
+            CHECK(rd_string(c, jv, tmp, sizeof tmp));
+            a->bone = solver_subject_bone_find(s, tmp);
+            if (a->bone < 0) {
+                rc = perr(c, AT_VALUE, "unknown bone '%s'", tmp);
+                goto fail;
+            }
+            memcpy(a->marker, key, strlen(key) + 1);
+            s->nassign++;
+            pop(c);
+        }
+    }
+    pop(c);
+
+    push_key(c, "calibration");
+    if ((v = json_object_get(root, "calibration")))
+        CHECK(rd_verbatim(c, v, &s->calibration_json));
+    pop(c);
+
+    /* Everything checkable by path has been checked; this computes the
+     * derived fields (and would only fail on a bug of ours). */
+    CHECK(subject_check(s, c->err));
+
+    free(fb);
+    free(pb);
+    free(mbone);
+    free(order);
+    free(newidx);
+    *out = s;
+    return 0;
+fail:
+    if (fb)
+        for (size_t i = 0; i < nb; i++)
+            free(fb[i].models_json);
+    free(newidx);
+    free(order);
+    free(mbone);
+    free(pb);
+    free(fb);
+    solver_subject_free(s);
+    return rc;
+#undef CHECK
+}
+
 int solver_subject_parse(const char *buf, size_t len, const char *source,
                          solver_subject **out, solver_error *err)
 {
-    if (err) {
-        memset(err, 0, sizeof *err);
-        snprintf(err->source, sizeof err->source, "%s", source ? source : "");
+    solver_error dummy;
+    json_error_t je;
+    pctx c;
+    int rc;
+
+    if (!err)
+        err = &dummy;
+    memset(err, 0, sizeof *err);
+    snprintf(err->source, sizeof err->source, "%s", source ? source : "");
+    if (!buf || !out) {
+        err_set(err, 0, 0, "$", "no input");
+        return SOLVER_EINVAL;
     }
-    err_set(err, 0, 0, "$", "subject parsing not implemented yet");
-    return SOLVER_EINVAL;
+    json_t *root = json_loadb(buf, len, JSON_REJECT_DUPLICATES, &je);
+    if (!root) {
+        /* Jansson's line/column are 1-based, -1 when unknown. */
+        err_set(err, je.line > 0 ? je.line : 0, je.column > 0 ? je.column : 0, "$", "%s",
+                je.text[0] ? je.text : "invalid JSON");
+        return SOLVER_EPARSE;
+    }
+    memset(&c, 0, sizeof c);
+    c.buf = buf;
+    c.len = len;
+    c.err = err;
+    c.scale = 1.0;
+    rc = parse_root(&c, root, out);
+    json_decref(root);
+    if (rc < 0 && !err->msg[0])
+        err_set(err, 0, 0, "$", "%s", solver_strerror(rc));
+    return rc;
+}
+
+/* ------------------------------------------------------------------------
+ * JSON writer. Builds a tree in the reader's key order and lets Jansson
+ * format it; any failed allocation (or a non-finite number, which Jansson
+ * refuses) makes the whole dump fail.
+ */
+
+typedef struct dctx {
+    bool failed;
+} dctx;
+
+/* Takes v (may be NULL); sets key in obj. */
+static void dset(dctx *d, json_t *obj, const char *key, json_t *v)
+{
+    if (!v || !obj || json_object_set_new(obj, key, v) != 0)
+        d->failed = true;
+}
+
+static void dpush(dctx *d, json_t *arr, json_t *v)
+{
+    if (!v || !arr || json_array_append_new(arr, v) != 0)
+        d->failed = true;
+}
+
+static json_t *dnums(dctx *d, const double *x, size_t n)
+{
+    json_t *a = json_array();
+    for (size_t i = 0; i < n; i++)
+        dpush(d, a, json_real(x[i]));
+    return a;
+}
+
+/* Parses verbatim text kept by the reader (or set by code). */
+static json_t *dverbatim(dctx *d, const char *text)
+{
+    json_t *v = json_loads(text, JSON_DECODE_ANY, NULL);
+    if (!v)
+        d->failed = true;
+    return v;
+}
+
+/* Jansson's indented output puts every number on its own line; rewrite
+ * arrays that hold only scalars onto one line ("[0.0, 0.0, 950.0]") so a
+ * subject file stays readable. In place: it only removes whitespace, and
+ * the one space it adds after a comma replaces at least a newline. */
+static void collapse_scalar_arrays(char *t)
+{
+    size_t r = 0, w = 0;
+    while (t[r]) {
+        if (t[r] == '"') {
+            size_t end = r + 1;
+            while (t[end] && t[end] != '"')
+                end += t[end] == '\\' && t[end + 1] ? 2 : 1;
+            if (t[end])
+                end++;
+            memmove(t + w, t + r, end - r);
+            w += end - r;
+            r = end;
+            continue;
+        }
+        if (t[r] != '[') {
+            t[w++] = t[r++];
+            continue;
+        }
+        /* Scalars only up to the matching ']'? */
+        size_t k = r + 1;
+        bool flat = false;
+        while (t[k]) {
+            if (t[k] == '"') {
+                k++;
+                while (t[k] && t[k] != '"')
+                    k += t[k] == '\\' && t[k + 1] ? 2 : 1;
+                if (t[k])
+                    k++;
+                continue;
+            }
+            if (t[k] == '[' || t[k] == '{')
+                break;
+            if (t[k] == ']') {
+                flat = true;
+                break;
+            }
+            k++;
+        }
+        if (!flat) {
+            t[w++] = t[r++];
+            continue;
+        }
+        /* Copy [r, k] dropping whitespace outside strings. */
+        while (r <= k) {
+            char ch = t[r];
+            if (ch == '"') {
+                size_t end = r + 1;
+                while (t[end] && t[end] != '"')
+                    end += t[end] == '\\' && t[end + 1] ? 2 : 1;
+                if (t[end])
+                    end++;
+                memmove(t + w, t + r, end - r);
+                w += end - r;
+                r = end;
+                continue;
+            }
+            r++;
+            if (ch == ' ' || ch == '\n' || ch == '\t' || ch == '\r')
+                continue;
+            t[w++] = ch;
+            if (ch == ',')
+                t[w++] = ' ';
+        }
+    }
+    t[w] = '\0';
 }
 
 char *solver_subject_dump(const solver_subject *s)
 {
-    return NULL;
+    dctx d = {false};
+    char *text = NULL;
+    json_t *root, *bones, *markers;
+
+    if (!s || (s->nbones && !s->bones) || (s->nmarkers && !s->markers) ||
+        (s->nassign && !s->assign))
+        return NULL;
+    root = json_object();
+    dset(&d, root, "bonecap_subject", json_integer(1));
+    dset(&d, root, "name", json_string(s->name));
+    if (s->model[0])
+        dset(&d, root, "model", json_string(s->model));
+    dset(&d, root, "units", json_string("mm"));
+    dset(&d, root, "mode", json_string(s->mode));
+    dset(&d, root, "marker_diameter", json_real(s->marker_diameter));
+    dset(&d, root, "predict_max_s", json_real(s->predict_max_s));
+
+    bones = json_array();
+    for (size_t i = 0; i < s->nbones && !d.failed; i++) {
+        const solver_bone *b = &s->bones[i];
+        json_t *jb = json_object(), *rest = json_object(), *axes = json_array();
+        dset(&d, jb, "name", json_string(b->name));
+        if (b->parent >= 0 && (size_t)b->parent < s->nbones)
+            dset(&d, jb, "parent", json_string(s->bones[b->parent].name));
+        else if (b->parent == -1)
+            dset(&d, jb, "parent", json_null());
+        else
+            d.failed = true;
+        dset(&d, rest, "p", dnums(&d, b->rest_p, 3));
+        dset(&d, rest, "q", dnums(&d, b->rest_q, 4));
+        dset(&d, jb, "rest", rest);
+        dset(&d, jb, "proximal", dnums(&d, b->proximal, 3));
+        dset(&d, jb, "distal", dnums(&d, b->distal, 3));
+        dset(&d, jb, "length", json_real(vm_dist(b->distal, b->proximal)));
+        for (int k = 0; k < 3; k++)
+            dpush(&d, axes, json_string(axes_convention[k]));
+        dset(&d, jb, "axes", axes);
+        if (b->unity[0])
+            dset(&d, jb, "unity", json_string(b->unity));
+        if (b->mesh[0])
+            dset(&d, jb, "mesh", json_string(b->mesh));
+        if (b->roll_ref >= 0 && (size_t)b->roll_ref < s->nmarkers)
+            dset(&d, jb, "roll_ref", json_string(s->markers[b->roll_ref].name));
+        else if (b->roll_ref != -1)
+            d.failed = true;
+        dset(&d, jb, "joint_weight", json_real(b->joint_weight));
+        if (b->models_json)
+            dset(&d, jb, "models", dverbatim(&d, b->models_json));
+        dpush(&d, bones, jb);
+    }
+    dset(&d, root, "bones", bones);
+
+    markers = json_array();
+    for (size_t i = 0; i < s->nmarkers && !d.failed; i++) {
+        const solver_marker *m = &s->markers[i];
+        json_t *jm = json_object();
+        dset(&d, jm, "name", json_string(m->name));
+        if (m->bone >= 0 && (size_t)m->bone < s->nbones)
+            dset(&d, jm, "bone", json_string(s->bones[m->bone].name));
+        else
+            d.failed = true;
+        dset(&d, jm, "pos", dnums(&d, m->pos, 3));
+        dset(&d, jm, "weight", json_real(m->weight));
+        dpush(&d, markers, jm);
+    }
+    dset(&d, root, "markers", markers);
+
+    if (s->nassign) {
+        json_t *ja = json_object();
+        for (size_t i = 0; i < s->nassign && !d.failed; i++) {
+            const solver_assign *a = &s->assign[i];
+            if (a->bone >= 0 && (size_t)a->bone < s->nbones)
+                dset(&d, ja, a->marker, json_string(s->bones[a->bone].name));
+            else
+                d.failed = true;
+        }
+        dset(&d, root, "assign", ja);
+    }
+    if (s->calibration_json)
+        dset(&d, root, "calibration", dverbatim(&d, s->calibration_json));
+
+    if (!d.failed) {
+        size_t flags = JSON_INDENT(2) | JSON_PRESERVE_ORDER | JSON_REAL_PRECISION(10);
+        size_t n = json_dumpb(root, NULL, 0, flags);
+        if (n > 0 && (text = malloc(n + 2))) {
+            if (json_dumpb(root, text, n, flags) == n) {
+                text[n] = '\0';
+                collapse_scalar_arrays(text);
+                strcat(text, "\n");
+            } else {
+                free(text);
+                text = NULL;
+            }
+        }
+    }
+    json_decref(root);
+    return text;
 }
