@@ -503,7 +503,7 @@ static void kinematics(const solver_synth *sy, double t, solver_pose *poses, dou
         if (bn->parent < 0) {
             root_path(sy, bn, t, P->p);
             vm_quat_mul(P->q, bn->rest_q, j);
-            vm_copy(P->q_rel, P->q);
+            memcpy(P->q_rel, P->q, sizeof P->q_rel);
         } else {
             const solver_pose *pp = &poses[bn->parent];
             double off[3];
@@ -764,8 +764,10 @@ void solver_synth_reset(solver_synth *sy)
     sy->frame = 0;
     rng_seed(&sy->rng, sy->cfg.seed);
     /* start each occlusion chain in its stationary distribution */
-    for (size_t m = 0; m < sy->subject->nmarkers; m++)
-        sy->missing[m] = sy->cfg.occlude > 0 && rng_uniform(&sy->rng) < sy->cfg.occlude;
+    for (size_t m = 0; m < sy->subject->nmarkers; m++) {
+        double u = rng_uniform(&sy->rng); /* drawn even when unused: see next() */
+        sy->missing[m] = sy->cfg.occlude > 0 && u < sy->cfg.occlude;
+    }
 }
 
 int solver_synth_new(const solver_subject *subject, const solver_synth_config *cfg,
