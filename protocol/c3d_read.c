@@ -510,6 +510,30 @@ static int mark_kind(const c3d_rd *r, proto_trial *t, const char *pname, proto_p
     return 0;
 }
 
+
+/* Kind named by a POINT:TYPE_GROUPS type ("ANGLE", "MODELED_MARKER" ...). */
+static bool kind_from_type(const char *type, proto_point_kind *kind)
+{
+    static const struct {
+        const char *type;
+        proto_point_kind kind;
+    } map[] = {
+        {"ANGLE", PROTO_POINT_ANGLE},   {"FORCE", PROTO_POINT_FORCE},
+        {"MOMENT", PROTO_POINT_MOMENT}, {"POWER", PROTO_POINT_POWER},
+        {"MODELED_MARKER", PROTO_POINT_MODELED}, {"SCALAR", PROTO_POINT_OTHER},
+        {"REACTION", PROTO_POINT_FORCE},
+    };
+    for (size_t i = 0; i < sizeof map / sizeof map[0]; i++)
+        if (!strcasecmp(type, map[i].type)) {
+            *kind = map[i].kind;
+            return true;
+        }
+    return false;
+}
+
+/* Kinds come from the lists POINT:TYPE_GROUPS names (pairs of list
+ * parameter and type), then from the usual Vicon list names in case
+ * TYPE_GROUPS is absent, then from label conventions. */
 static void classify_points(const c3d_rd *r, proto_trial *t)
 {
     static const struct {
@@ -520,6 +544,16 @@ static void classify_points(const c3d_rd *r, proto_trial *t)
         {"MOMENTS", PROTO_POINT_MOMENT},     {"POWERS", PROTO_POINT_POWER},
         {"MODELED_MARKERS", PROTO_POINT_MODELED},
     };
+    const proto_param *tg = proto_trial_param(t, "POINT", "TYPE_GROUPS");
+    size_t ntg = param_nstrings(tg);
+    for (size_t j = 0; j + 1 < ntg; j += 2) {
+        char list[64], type[64];
+        proto_point_kind kind;
+        proto_param_string(tg, j, list, sizeof list);
+        proto_param_string(tg, j + 1, type, sizeof type);
+        if (list[0] && kind_from_type(type, &kind))
+            mark_kind(r, t, list, kind);
+    }
     for (size_t k = 0; k < sizeof lists / sizeof lists[0]; k++)
         mark_kind(r, t, lists[k].param, lists[k].kind);
     for (size_t i = 0; i < t->npoints; i++) {
