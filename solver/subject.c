@@ -141,12 +141,7 @@ static bool quat_fix(double q[4])
     double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
     if (!(fabs(n - 1.0) <= SUBJECT_QUAT_TOL))
         return false;
-    /* Below 1e-9 the deviation is rounding from the 10 significant digits
-     * the writer uses; dividing it out would make dump -> parse -> dump
-     * drift in the last digit, so only the sign is made canonical. */
-    double k = (q[3] < 0 ? -1.0 : 1.0) / (fabs(n - 1.0) > 1e-9 ? n : 1.0);
-    for (int i = 0; i < 4; i++)
-        q[i] *= k;
+    vm_quat_canon(q);
     return true;
 }
 
@@ -1056,7 +1051,12 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
         rc = perr(c, AT_VALUE, "missing required key 'name'");
         goto fail;
     }
-    CHECK(rd_string(c, v, s->name, sizeof s->name));
+    /* May be empty: a subject built in code without a name still dumps to
+     * a file that parses back. */
+    if (json_is_string(v) && json_string_length(v) == 0)
+        s->name[0] = '\0';
+    else
+        CHECK(rd_string(c, v, s->name, sizeof s->name));
     pop(c);
 
     push_key(c, "model");
