@@ -945,6 +945,9 @@ static void read_software(proto_trial *t)
                 snprintf(parts[2], sizeof parts[2], "%g.%g", a, b);
         }
     }
+    /* "Vicon" + "Vicon Nexus" reads better as "Vicon Nexus". */
+    if (parts[0][0] && !strncmp(parts[1], parts[0], strlen(parts[0])))
+        parts[0][0] = '\0';
     size_t n = 0;
     t->software[0] = '\0';
     for (int i = 0; i < 3; i++) {
