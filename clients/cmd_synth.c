@@ -1,0 +1,400 @@
+/* cmd_synth.c - `bonecap synth`: a synthetic session with ground truth.
+ *
+ * Drives a subject or model through a scripted motion (solver/synth.h) and
+ * writes DIR/<motion>.c3d (the markers, labelled with the subject's marker
+ * names, first frame 1) and DIR/<motion>_truth.ndjson (the exact bone poses,
+ * one frame object per line in the stream schema of docs/stream.md, mm). */
+#include <errno.h>
+#include <math.h>
+#include <stdbool.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/stat.h>
+#include <time.h>
+
+#include "clients/cmd.h"
+#include "protocol/stream.h"
+#include "solver/solve.h"
+#include "solver/synth.h"
+
+/* Largest session held in memory: frames x markers samples (12 bytes each). */
+#define SYNTH_MAX_SAMPLES 50000000.0
+
+static void usage(FILE *f)
+{
+    fprintf(f,
+            "usage: bonecap synth --model FILE --motion walk|twist|rom|run --seconds S --rate HZ\n"
+            "                     [options] -o DIR\n"
+            "  --model FILE       subject or generic model JSON (e.g. configs/models/pig_fullbody.json)\n"
+            "  --motion NAME      walk (1.3 m/s gait), twist (forearm pronation/supination),\n"
+            "                     rom (range of motion), run (3.5 m/s)\n"
+            "  --seconds S        duration, (0, 3600]\n"
+            "  --rate HZ          frame rate, (0, 2000]\n"
+            "  --noise-mm X       Gaussian noise sigma per coordinate (default 0)\n"
+            "  --skid-mm Y        largest soft-tissue marker displacement (default 0)\n"
+            "  --occlude P        probability that a marker sample is missing, [0, 1) (default 0)\n"
+            "  --occlude-run N    mean length of a missing run in frames (default 0: independent)\n"
+            "  --seed N           PRNG seed, 0..2^64-1 (default 1)\n"
+            "  -o DIR             output folder, created when missing: writes DIR/<motion>.c3d\n"
+            "                     and DIR/<motion>_truth.ndjson\n"
+            "  --quiet            no progress or summary on stderr\n");
+}
+
+typedef struct synth_opts {
+    const char *model, *dir;
+    double seconds;
+    bool have_motion, have_seconds, have_rate, quiet;
+    solver_synth_config cfg;
+} synth_opts;
+
+/* Parses a finite number; prints "--opt: expected a number, got 'v'". */
+static int parse_num(const char *opt, const char *v, double *out)
+{
+    char *end;
+    errno = 0;
+    double x = strtod(v, &end);
+    if (end == v || *end || errno == ERANGE || !isfinite(x)) {
+        fprintf(stderr, "bonecap synth: %s: expected a number, got '%s'\n", opt, v);
+        return -1;
+    }
+    *out = x;
+    return 0;
+}
+
+/* Returns 0 to run, 1 after --help, -1 on misuse (message printed). */
+static int parse_args(int argc, char **argv, synth_opts *o)
+{
+    memset(o, 0, sizeof *o);
+    solver_synth_config_init(&o->cfg);
+    for (int i = 1; i < argc; i++) {
+        const char *a = argv[i];
+        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
+        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+            usage(stdout);
+            return 1;
+        }
+        if (!strcmp(a, "--quiet")) {
+            o->quiet = true;
+            continue;
+        }
+        if (a[0] != '-') {
+            fprintf(stderr, "bonecap synth: unexpected argument '%s'\n", a);
+            return -1;
+        }
+        if (!v) {
+            fprintf(stderr, "bonecap synth: %s needs a value\n", a);
+            return -1;
+        }
+        i++;
+        double x;
+        if (!strcmp(a, "--model")) {
+            o->model = v;
+        } else if (!strcmp(a, "-o")) {
+            o->dir = v;
+        } else if (!strcmp(a, "--motion")) {
+            if (solver_synth_motion_parse(v, &o->cfg.motion) != 0) {
+                fprintf(stderr, "bonecap synth: --motion: expected walk, twist, rom or run, got '%s'\n",
+                        v);
+                return -1;
+            }
+            o->have_motion = true;
+        } else if (!strcmp(a, "--seconds")) {
+            if (parse_num(a, v, &x) != 0)
+                return -1;
+            if (!(x > 0 && x <= 3600)) {
+                fprintf(stderr, "bonecap synth: --seconds: must be in (0, 3600] s, got %s\n", v);
+                return -1;
+            }
+            o->seconds = x;
+            o->have_seconds = true;
+        } else if (!strcmp(a, "--rate")) {
+            if (parse_num(a, v, &x) != 0)
+                return -1;
+            if (!(x > 0 && x <= 2000)) {
+                fprintf(stderr, "bonecap synth: --rate: must be in (0, 2000] Hz, got %s\n", v);
+                return -1;
+            }
+            o->cfg.rate = x;
+            o->have_rate = true;
+        } else if (!strcmp(a, "--noise-mm")) {
+            if (parse_num(a, v, &x) != 0)
+                return -1;
+            if (!(x >= 0 && x <= 100)) {
+                fprintf(stderr, "bonecap synth: --noise-mm: must be in [0, 100] mm, got %s\n", v);
+                return -1;
+            }
+            o->cfg.noise_mm = x;
+        } else if (!strcmp(a, "--skid-mm")) {
+            if (parse_num(a, v, &x) != 0)
+                return -1;
+            if (!(x >= 0 && x <= 200)) {
+                fprintf(stderr, "bonecap synth: --skid-mm: must be in [0, 200] mm, got %s\n", v);
+                return -1;
+            }
+            o->cfg.skid_mm = x;
+        } else if (!strcmp(a, "--occlude")) {
+            if (parse_num(a, v, &x) != 0)
+                return -1;
+            if (!(x >= 0 && x < 1)) {
+                fprintf(stderr, "bonecap synth: --occlude: must be a probability in [0, 1), got %s\n",
+                        v);
+                return -1;
+            }
+            o->cfg.occlude = x;
+        } else if (!strcmp(a, "--occlude-run")) {
+            if (parse_num(a, v, &x) != 0)
+                return -1;
+            if (!(x >= 0 && x <= 1e6)) {
+                fprintf(stderr, "bonecap synth: --occlude-run: must be in [0, 1e6] frames, got %s\n",
+                        v);
+                return -1;
+            }
+            o->cfg.occlude_run = x;
+        } else if (!strcmp(a, "--seed")) {
+            char *end;
+            errno = 0;
+            unsigned long long s = strtoull(v, &end, 10);
+            if (end == v || *end || errno == ERANGE || v[0] == '-') {
+                fprintf(stderr, "bonecap synth: --seed: expected an integer 0..2^64-1, got '%s'\n", v);
+                return -1;
+            }
+            o->cfg.seed = (uint64_t)s;
+        } else {
+            fprintf(stderr, "bonecap synth: unknown option %s\n", a);
+            return -1;
+        }
+    }
+    const char *missing = !o->model          ? "--model"
+                          : !o->have_motion  ? "--motion"
+                          : !o->have_seconds ? "--seconds"
+                          : !o->have_rate    ? "--rate"
+                          : !o->dir          ? "-o"
+                                             : NULL;
+    if (missing) {
+        fprintf(stderr, "bonecap synth: %s is required\n", missing);
+        usage(stderr);
+        return -1;
+    }
+    return 0;
+}
+
+/* mkdir -p. Prints the failing path. */
+static int make_dirs(const char *dir)
+{
+    size_t n = strlen(dir);
+    char *p = malloc(n + 1);
+    if (!p) {
+        fprintf(stderr, "bonecap synth: out of memory\n");
+        return -1;
+    }
+    memcpy(p, dir, n + 1);
+    for (size_t i = 1; i <= n; i++) {
+        if (p[i] != '/' && p[i] != 0)
+            continue;
+        char c = p[i];
+        p[i] = 0;
+        if (mkdir(p, 0777) != 0 && errno != EEXIST) {
+            fprintf(stderr, "bonecap synth: %s: %s\n", p, strerror(errno));
+            free(p);
+            return -1;
+        }
+        p[i] = c;
+    }
+    struct stat st;
+    int rc = 0;
+    if (stat(dir, &st) != 0 || !S_ISDIR(st.st_mode)) {
+        fprintf(stderr, "bonecap synth: %s: not a directory\n", dir);
+        rc = -1;
+    }
+    free(p);
+    return rc;
+}
+
+static char *path_join(const char *dir, const char *name, const char *suffix)
+{
+    size_t n = strlen(dir) + strlen(name) + strlen(suffix) + 2;
+    char *p = malloc(n);
+    if (p)
+        snprintf(p, n, "%s/%s%s", dir, name, suffix);
+    return p;
+}
+
+static double now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+int cmd_synth(int argc, char **argv)
+{
+    synth_opts o;
+    int pa = parse_args(argc, argv, &o);
+    if (pa != 0)
+        return pa > 0 ? 0 : 2;
+
+    int rc = 1;
+    solver_subject *subj = NULL;
+    solver_synth *sy = NULL;
+    double *xyz = NULL;
+    float *all = NULL;
+    solver_pose *truth = NULL;
+    proto_bone_frame *bf = NULL;
+    const char **labels = NULL;
+    char *line = NULL, *c3d_path = NULL, *truth_path = NULL;
+    uint8_t *c3d = NULL;
+    FILE *tf = NULL;
+    const char *motion = solver_synth_motion_name(o.cfg.motion);
+
+    if (cli_load_subject(o.model, &subj) != 0)
+        goto fail;
+    size_t nm = subj->nmarkers, nb = subj->nbones;
+    if (nm == 0) {
+        fprintf(stderr, "bonecap synth: %s: the model has no markers\n", o.model);
+        goto fail;
+    }
+    double frames_d = floor(o.seconds * o.cfg.rate + 0.5);
+    if (frames_d < 1) {
+        fprintf(stderr, "bonecap synth: --seconds %g at --rate %g gives no frame\n", o.seconds,
+                o.cfg.rate);
+        rc = 2;
+        goto fail;
+    }
+    if (frames_d * (double)nm > SYNTH_MAX_SAMPLES) {
+        fprintf(stderr,
+                "bonecap synth: %.0f frames x %zu markers is more than %.0f samples; "
+                "shorten --seconds or lower --rate\n",
+                frames_d, nm, SYNTH_MAX_SAMPLES);
+        rc = 2;
+        goto fail;
+    }
+    size_t nframes = (size_t)frames_d;
+
+    int e = solver_synth_new(subj, &o.cfg, &sy);
+    if (e != 0) {
+        fprintf(stderr, "bonecap synth: %s: cannot set up the generator: %s\n", o.model,
+                solver_strerror(e));
+        goto fail;
+    }
+    xyz = malloc(nm * 3 * sizeof *xyz);
+    all = malloc(nframes * nm * 3 * sizeof *all);
+    truth = calloc(nb, sizeof *truth);
+    bf = calloc(nb, sizeof *bf);
+    labels = calloc(nm, sizeof *labels);
+    size_t line_size = 256 + nb * 256;
+    line = malloc(line_size);
+    c3d_path = path_join(o.dir, motion, ".c3d");
+    truth_path = path_join(o.dir, motion, "_truth.ndjson");
+    if (!xyz || !all || !truth || !bf || !labels || !line || !c3d_path || !truth_path) {
+        fprintf(stderr, "bonecap synth: out of memory (%zu frames x %zu markers)\n", nframes, nm);
+        goto fail;
+    }
+    if (make_dirs(o.dir) != 0)
+        goto fail;
+    if (!(tf = fopen(truth_path, "w"))) {
+        fprintf(stderr, "bonecap synth: %s: %s\n", truth_path, strerror(errno));
+        goto fail;
+    }
+    for (size_t b = 0; b < nb; b++)
+        bf[b].name = subj->bones[b].name;
+    for (size_t m = 0; m < nm; m++)
+        labels[m] = subj->markers[m].name;
+
+    size_t missing = 0;
+    double last_progress = now_s();
+    for (size_t f = 0; f < nframes; f++) {
+        solver_synth_next(sy, xyz, truth);
+        float *dst = all + f * nm * 3;
+        for (size_t k = 0; k < nm * 3; k++)
+            dst[k] = (float)xyz[k];
+        for (size_t m = 0; m < nm; m++)
+            missing += isnan(xyz[3 * m]);
+
+        long frame = 1 + (long)f;
+        char tc[16];
+        proto_timecode(frame, 1, o.cfg.rate, tc);
+        for (size_t b = 0; b < nb; b++) {
+            memcpy(bf[b].p, truth[b].p, sizeof bf[b].p);
+            memcpy(bf[b].q, truth[b].q, sizeof bf[b].q);
+            bf[b].state = "tracked";
+            bf[b].err_mm = 0;
+            bf[b].markers = truth[b].markers;
+        }
+        proto_subject_frame sf = {subj->name, nb, bf, 0, NULL, NULL};
+        proto_frame fr = {frame, o.cfg.rate, tc, 1, &sf};
+        int len = proto_frame_json(&fr, PROTO_UNITS_MM, line, line_size);
+        if (len < 0) {
+            fprintf(stderr, "bonecap synth: frame %ld: truth line exceeds %zu bytes\n", frame,
+                    line_size);
+            goto fail;
+        }
+        if (fwrite(line, 1, (size_t)len, tf) != (size_t)len) {
+            fprintf(stderr, "bonecap synth: %s: write error\n", truth_path);
+            goto fail;
+        }
+        if (!o.quiet && nframes > 5000 && now_s() - last_progress > 1.0) {
+            fprintf(stderr, "bonecap synth: frame %zu/%zu\r", f + 1, nframes);
+            last_progress = now_s();
+        }
+    }
+    int close_rc = fclose(tf);
+    tf = NULL;
+    if (close_rc != 0) {
+        fprintf(stderr, "bonecap synth: %s: write error\n", truth_path);
+        goto fail;
+    }
+
+    proto_c3d_spec spec;
+    memset(&spec, 0, sizeof spec);
+    spec.rate = o.cfg.rate;
+    spec.first_frame = 1;
+    spec.nframes = nframes;
+    spec.npoints = nm;
+    spec.labels = labels;
+    spec.xyz = all;
+    spec.subject = subj->name[0] ? subj->name : NULL;
+    size_t c3d_len = 0;
+    proto_error perr;
+    memset(&perr, 0, sizeof perr);
+    e = proto_c3d_write(&spec, &c3d, &c3d_len, &perr);
+    if (e != 0) {
+        fprintf(stderr, "bonecap synth: %s: cannot encode: %s\n", c3d_path,
+                perr.msg[0] ? perr.msg : proto_strerror(e));
+        goto fail;
+    }
+    FILE *cf = fopen(c3d_path, "wb");
+    if (!cf) {
+        fprintf(stderr, "bonecap synth: %s: %s\n", c3d_path, strerror(errno));
+        goto fail;
+    }
+    bool ok = fwrite(c3d, 1, c3d_len, cf) == c3d_len;
+    ok = fclose(cf) == 0 && ok;
+    if (!ok) {
+        fprintf(stderr, "bonecap synth: %s: write error\n", c3d_path);
+        goto fail;
+    }
+    if (!o.quiet)
+        fprintf(stderr,
+                "bonecap synth: %s: %zu frames at %g Hz, %zu markers (%.1f%% samples missing), "
+                "%zu bones -> %s, %s\n",
+                motion, nframes, o.cfg.rate, nm, 100.0 * (double)missing / (double)(nframes * nm),
+                nb, c3d_path, truth_path);
+    rc = 0;
+
+fail:
+    if (tf)
+        fclose(tf);
+    free(c3d);
+    free(truth_path);
+    free(c3d_path);
+    free(line);
+    free(labels);
+    free(bf);
+    free(truth);
+    free(all);
+    free(xyz);
+    solver_synth_free(sy);
+    solver_subject_free(subj);
+    return rc;
+}
