@@ -202,10 +202,11 @@ static void test_good_subject_loads_with_exact_values(void **state)
     assert_int_equal(s->bones[3].roll_ref, -1);
     assert_string_equal(fl->models_json, "{\"skid\":{\"sigma_mm\":4.5,\"markers\":[\"LTHI\"]}}");
     assert_string_equal(s->bones[5].mesh, "");
-    /* Hip centre in the pelvis frame: behind, below and to the left. */
-    assert_near(fl->joint_in_parent[0], -60, 1e-9);
-    assert_near(fl->joint_in_parent[1], -80, 1e-9);
+    /* Left hip centre in the pelvis frame (origin mid-hips): to the left. */
+    assert_near(fl->joint_in_parent[0], 0, 1e-9);
+    assert_near(fl->joint_in_parent[1], 0, 1e-9);
     assert_near(fl->joint_in_parent[2], -85, 1e-9);
+    assert_near(s->bones[3].joint_in_parent[1], -420, 1e-9);   /* knee below the hip */
     assert_near(fl->rest_q_rel[3], 1, 1e-9);
     /* talus q (0.5, 0.5, 0.5, 0.5) relative to the tibia's x+90. */
     double want[4], qc[4];
@@ -291,7 +292,7 @@ static void test_metres_are_scaled_to_mm(void **state)
 {
     solver_subject *mm = load(FIXTURES "good.json");
     solver_subject *m = load(FIXTURES "good_m.json");
-    assert_near(m->bones[1].rest_p[2], 870, 1e-9);
+    assert_near(m->bones[1].rest_p[2], 950, 1e-9);
     assert_near(m->markers[5].pos[1], -420, 1e-9);
     assert_near(m->marker_diameter, 14, 1e-12);
     assert_near(m->predict_max_s, 0.1, 0);   /* seconds are not a length */
@@ -299,7 +300,7 @@ static void test_metres_are_scaled_to_mm(void **state)
     /* dump always writes mm */
     char *text = solver_subject_dump(m);
     assert_non_null(strstr(text, "\"units\": \"mm\""));
-    assert_non_null(strstr(text, "\"p\": [-60.0, 85.0, 870.0]"));
+    assert_non_null(strstr(text, "\"p\": [0.0, 85.0, 950.0]"));
     free(text);
     solver_subject_free(m);
     solver_subject_free(mm);
@@ -502,6 +503,7 @@ static void test_dump_parses_back_to_the_same_subject(void **state)
     assert_int_equal(parse_str(t1, &b, &e), 0);
     assert_same_subject(a, b, 1e-6);
     t2 = solver_subject_dump(b);
+    assert_string_equal(t1, t2);
     solver_subject *c = NULL;
     assert_int_equal(parse_str(t2, &c, &e), 0);
     char *t3 = solver_subject_dump(c);
@@ -608,6 +610,27 @@ static void test_mutants_never_crash(void **state)
     free(good);
 }
 
+static void test_the_documented_example_is_valid_and_is_the_fixture(void **state)
+{
+    size_t len, glen;
+    char *doc = slurp("docs/subject.md", &len);
+    char *good = slurp(FIXTURES "good.json", &glen);
+    char *start = strstr(doc, "```json\n");
+    assert_non_null(start);
+    start += strlen("```json\n");
+    char *end = strstr(start, "```");
+    assert_non_null(end);
+    assert_int_equal((size_t)(end - start), glen);
+    assert_memory_equal(start, good, glen);
+    solver_subject *s = NULL;
+    solver_error e;
+    assert_int_equal(solver_subject_parse(start, (size_t)(end - start), "docs", &s, &e), 0);
+    assert_int_equal(s->nbones, 6);
+    solver_subject_free(s);
+    free(good);
+    free(doc);
+}
+
 static void test_bad_arguments_are_rejected(void **state)
 {
     solver_subject *s = NULL;
@@ -639,6 +662,7 @@ int main(void)
         cmocka_unit_test(test_quaternions_are_normalised_and_canonical),
         cmocka_unit_test(test_dump_parses_back_to_the_same_subject),
         cmocka_unit_test(test_mutants_never_crash),
+        cmocka_unit_test(test_the_documented_example_is_valid_and_is_the_fixture),
         cmocka_unit_test(test_bad_arguments_are_rejected),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
