@@ -556,7 +556,14 @@ static void solve_walk(const solver_subject *s, const char *label, double noise,
     *worst_deg = *worst_mm = 0;
     for (size_t b = 0; b < nb; b++) {
         double ra = sqrt(sq_ang[b] / (double)frames), rp = sqrt(sq_pos[b] / (double)frames);
-        printf("  %-16s %10.3f %10.3f\n", s->bones[b].name, ra, rp);
+        int own = 0;
+        for (size_t m = 0; m < nm; m++)
+            own += s->markers[m].bone == (int)b;
+        /* a bone without markers only follows its parent: its own joint
+         * motion cannot be seen, so it does not count */
+        printf("  %-16s %10.3f %10.3f%s\n", s->bones[b].name, ra, rp, own ? "" : "  (no markers)");
+        if (!own)
+            continue;
         if (ra > *worst_deg)
             *worst_deg = ra;
         if (rp > *worst_mm)
