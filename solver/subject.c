@@ -915,8 +915,8 @@ static int find_bone(const solver_bone *fb, size_t n, const char *name)
 /* Resolves parents, rejects cycles, and writes order[] (file indices,
  * parents first: each bone keeps its file position unless an ancestor that
  * comes later in the file must be placed before it). */
-static int order_bones(pctx *c, json_t *jbones, const solver_bone *fb, pbone *pb, size_t n,
-                       size_t *order, int *stack)
+static int order_bones(pctx *c, const solver_bone *fb, pbone *pb, size_t n, size_t *order,
+                       int *stack)
 {
     for (size_t i = 0; i < n; i++) {
         pb[i].resolved = -1;
@@ -954,7 +954,6 @@ static int order_bones(pctx *c, json_t *jbones, const solver_bone *fb, pbone *pb
         push_key(c, "parent");
         return perr(c, AT_VALUE, "parent cycle: %s", chain);
     }
-    (void)jbones;
 
     bool *placed = calloc(n, sizeof *placed);
     if (!placed)
@@ -1156,7 +1155,7 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     /* Stored parents first; fb's owned strings move into s. */
     push_key(c, "bones");
     /* newidx doubles as order_bones' ancestor stack before it is filled. */
-    CHECK(order_bones(c, jbones, fb, pb, nb, order, newidx));
+    CHECK(order_bones(c, fb, pb, nb, order, newidx));
     pop(c);
     for (size_t k = 0; k < nb; k++)
         newidx[order[k]] = (int)k;
@@ -1238,6 +1237,63 @@ fail:
 #undef CHECK
 }
 
+/* JSON path of the innermost value being read at byte offset pos of text
+ * that may be invalid from somewhere before pos on: used to name where a
+ * syntax error happened. Tracks, per open container, the last key or the
+ * element index; strings are skipped whole so brackets in them don't count. */
+static void syntax_path(const char *b, size_t n, size_t pos, char *out, size_t size)
+{
+    struct {
+        bool obj;
+        size_t index, ks, kl;   /* element index, or key start and length */
+    } st[SUBJECT_MAX_DEPTH];
+    int depth = 0;
+    bool expect_key = false;
+
+    if (pos > n)
+        pos = n;
+    for (size_t i = 0; i < pos; i++) {
+        char ch = b[i];
+        if (ch == '"') {
+            size_t e = tk_string(b, n, i);
+            if (expect_key && depth > 0 && depth <= SUBJECT_MAX_DEPTH) {
+                st[depth - 1].ks = i + 1;
+                st[depth - 1].kl = e > i + 1 ? e - i - 2 : 0;
+            }
+            expect_key = false;
+            i = e - 1;
+        } else if (ch == '{' || ch == '[') {
+            if (depth < SUBJECT_MAX_DEPTH) {
+                st[depth].obj = ch == '{';
+                st[depth].index = 0;
+                st[depth].kl = 0;
+                st[depth].ks = 0;
+            }
+            depth++;
+            expect_key = ch == '{';
+        } else if (ch == '}' || ch == ']') {
+            if (depth > 0)
+                depth--;
+            expect_key = false;
+        } else if (ch == ',' && depth > 0 && depth <= SUBJECT_MAX_DEPTH) {
+            if (st[depth - 1].obj) {
+                expect_key = true;
+                st[depth - 1].kl = 0;
+            } else {
+                st[depth - 1].index++;
+            }
+        }
+    }
+    size_t w = (size_t)snprintf(out, size, "$");
+    for (int d = 0; d < depth && d < SUBJECT_MAX_DEPTH && w < size; d++) {
+        if (!st[d].obj)
+            w += (size_t)snprintf(out + w, size - w, "[%zu]", st[d].index);
+        else if (st[d].kl > 0)
+            w += (size_t)snprintf(out + w, size - w, ".%.*s", (int)(st[d].kl > 40 ? 40 : st[d].kl),
+                                  b + st[d].ks);
+    }
+}
+
 int solver_subject_parse(const char *buf, size_t len, const char *source,
                          solver_subject **out, solver_error *err)
 {
@@ -1257,7 +1313,11 @@ int solver_subject_parse(const char *buf, size_t len, const char *source,
     json_t *root = json_loadb(buf, len, JSON_REJECT_DUPLICATES, &je);
     if (!root) {
         /* Jansson's line/column are 1-based, -1 when unknown. */
-        err_set(err, je.line > 0 ? je.line : 0, je.column > 0 ? je.column : 0, "$", "%s",
+        char path[128];
+        /* Jansson's position is just past the offending token; stop before
+         * its last byte so a stray ']' or '}' does not close its container. */
+        syntax_path(buf, len, je.position > 1 ? (size_t)je.position - 1 : 0, path, sizeof path);
+        err_set(err, je.line > 0 ? je.line : 0, je.column > 0 ? je.column : 0, path, "%s",
                 je.text[0] ? je.text : "invalid JSON");
         return SOLVER_EPARSE;
     }

@@ -341,12 +341,12 @@ typedef struct bad_case {
 } bad_case;
 
 static const bad_case bad_cases[] = {
-    {"syntax_comma", SOLVER_EPARSE, "$", 4, 9, "'}' expected"},
-    {"syntax_trailing", SOLVER_EPARSE, "$", 14, 3, "unexpected token"},
+    {"syntax_comma", SOLVER_EPARSE, "$.name", 4, 9, "'}' expected"},
+    {"syntax_trailing", SOLVER_EPARSE, "$.markers[2]", 14, 3, "unexpected token"},
     {"empty", SOLVER_EPARSE, "$", 1, 0, "expected near end of file"},
-    {"duplicate_key", SOLVER_EPARSE, "$", 3, 24, "duplicate object key"},
-    {"nan", SOLVER_EPARSE, "$", 7, 29, "invalid token"},
-    {"overflow", SOLVER_EPARSE, "$", 7, 31, "real number overflow"},
+    {"duplicate_key", SOLVER_EPARSE, "$.name", 3, 24, "duplicate object key"},
+    {"nan", SOLVER_EPARSE, "$.bones[0].rest.p[2]", 7, 29, "invalid token"},
+    {"overflow", SOLVER_EPARSE, "$.bones[0].rest.p[2]", 7, 31, "real number overflow"},
     {"not_object", SOLVER_ESCHEMA, "$", 1, 1, "expected the subject object, got an array"},
     {"version", SOLVER_ESCHEMA, "$.bonecap_subject", 2, 22, "format version"},
     {"missing_units", SOLVER_ESCHEMA, "$.units", 1, 1, "missing required key 'units'"},
@@ -516,6 +516,12 @@ static void test_dump_parses_back_to_the_same_subject(void **state)
     solver_subject_free(a);
 }
 
+/* Override (-DSUBJECT_MUTANTS=n) for a longer run; the time limit applies to
+ * the default count. */
+#ifndef SUBJECT_MUTANTS
+#define SUBJECT_MUTANTS 4000
+#endif
+
 static uint64_t rng_next(uint64_t *x)
 {
     *x ^= *x << 13;
@@ -535,7 +541,7 @@ static void test_mutants_never_crash(void **state)
     clock_t t0 = clock();
     assert_non_null(buf);
 
-    for (int iter = 0; iter < 4000; iter++) {
+    for (int iter = 0; iter < SUBJECT_MUTANTS; iter++) {
         size_t n = len;
         memcpy(buf, good, len);
         int edits = 1 + (int)(rng_next(&x) % 3);
@@ -605,7 +611,8 @@ static void test_mutants_never_crash(void **state)
     assert_true(ok > 50);
     assert_true(parse > 500);
     assert_true(schema > 200);
-    assert_true(secs < 2.0);
+    if (SUBJECT_MUTANTS == 4000)
+        assert_true(secs < 2.0);
     free(buf);
     free(good);
 }
