@@ -685,8 +685,10 @@ static int rd_positive(pctx *c, json_t *v, double *out)
 {
     double x;
     TRY(rd_number(c, v, &x));
-    if (!(x > 0) || !(x < 1e9))
+    if (!(x > 0))
         return perr(c, AT_VALUE, "must be > 0 (got %g)", x);
+    if (!(x < 1e9))
+        return perr(c, AT_VALUE, "must be < 1e9 (got %g)", x);
     *out = x;
     return 0;
 }
