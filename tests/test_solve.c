@@ -20,8 +20,10 @@
 #define NM_MAX 64
 #define DEG (180.0 / M_PI)
 
-/* ---- allocation counting (glibc): solver_solve must not allocate ---- */
-#ifdef __GLIBC__
+/* ---- allocation counting (glibc): solver_solve must not allocate ----
+ * Not under AddressSanitizer, which supplies its own allocator. */
+#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
+#define COUNT_ALLOCS 1
 extern void *__libc_malloc(size_t);
 extern void *__libc_calloc(size_t, size_t);
 extern void *__libc_realloc(void *, size_t);
@@ -1214,7 +1216,7 @@ static void test_solve_rejects_null_arguments(void **state)
 
 static void test_solve_never_allocates(void **state)
 {
-#ifndef __GLIBC__
+#ifndef COUNT_ALLOCS
     skip();
 #else
     solver_subject *s = fullbody_subject();
