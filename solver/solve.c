@@ -502,29 +502,23 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
             memcpy(Rref, s->R + 9 * i, sizeof Rref);
         if (solve_two(s, i, k0, k1, par_ok, Rref, xyz, R, t)) {
             ok = true;
-            /* Only the pair counts as used. */
-            int keep0 = s->pidx[k0], keep1 = s->pidx[k1];
-            double sum = 0;
-            int c = 0;
-            const int keep[2] = {keep0, keep1};
-            const size_t kk[2] = {k0, k1};
-            for (int j = 0; j < 2; j++) {
-                if (keep[j] < 0)
-                    continue;
-                double f[3];
-                vm_mat_mulv(f, R, s->pa + 3 * kk[j]);
-                vm_add(f, f, t);
-                vm_sub(f, f, s->pb + 3 * kk[j]);
-                sum += vm_dot(f, f);
-                c++;
+            /* Only the pair counts as used: move it to the front so the
+             * residual sees just those two points. */
+            if (k0 != 0 || k1 != 1) {
+                double ta[6], tb[6], tw[2];
+                int ti[2] = {s->pidx[k0], s->pidx[k1]};
+                vm_copy(ta, s->pa + 3 * k0);
+                vm_copy(ta + 3, s->pa + 3 * k1);
+                vm_copy(tb, s->pb + 3 * k0);
+                vm_copy(tb + 3, s->pb + 3 * k1);
+                tw[0] = s->pw[k0];
+                tw[1] = s->pw[k1];
+                memcpy(s->pa, ta, sizeof ta);
+                memcpy(s->pb, tb, sizeof tb);
+                memcpy(s->pw, tw, sizeof tw);
+                memcpy(s->pidx, ti, sizeof ti);
             }
-            s->used[i] = c;
-            s->err[i] = c ? sqrt(sum / c) : 0.0;
-            store_R(s, i, R);
-            vm_copy(s->p + 3 * i, t);
-            s->st[i] = SOLVER_TRACKED;
-            hist_push(&s->hist[i], t_s, s->p + 3 * i, s->q + 4 * i);
-            return;
+            n = 2;
         }
     }
     if (!ok) {
