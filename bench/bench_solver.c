@@ -28,10 +28,12 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <strings.h>
 #include <sys/stat.h>
 #include <time.h>
 
 #include "protocol/trial.h"
+#include "solver/calib.h"
 #include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/synth.h"
@@ -41,6 +43,7 @@
 #define BENCH_WARMUP 200
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define REAL_TRIAL "c3d/pyCGM/Movement_trial.c3d"
+#define STATIC_TRIAL "c3d/pyCGM/Static_trial.c3d"
 
 /* ------------------------------------------------ allocation counting --- */
 
@@ -181,6 +184,93 @@ static void single_core(void)
     }
 }
 
+static proto_trial *load_trial(const char *path)
+{
+    size_t len;
+    char *buf = read_file(path, &len);
+    if (!buf)
+        return NULL;
+    proto_trial *t = NULL;
+    proto_error err;
+    memset(&err, 0, sizeof err);
+    int rc = proto_c3d_read((const uint8_t *)buf, len, 0, &t, &err);
+    free(buf);
+    if (rc != 0) {
+        fprintf(stderr, "bench_solver: %s: byte %ld: %s\n", path, err.offset, err.msg);
+        return NULL;
+    }
+    return t;
+}
+
+/* Calibrates model (NULL: the built-in Plug-in Gait model) from the mean
+ * marker positions of a static trial and the measurements of its
+ * PROCESSING group. Returns a new subject or NULL (reason in why). */
+static solver_subject *calibrate(const char *path, const solver_subject *model, char *why,
+                                 size_t whysize)
+{
+    proto_trial *t = load_trial(path);
+    if (!t) {
+        snprintf(why, whysize, "%s unreadable", path);
+        return NULL;
+    }
+    calib_point *pts = calloc(t->npoints + 1, sizeof *pts);
+    if (!pts) {
+        proto_trial_free(t);
+        snprintf(why, whysize, "out of memory");
+        return NULL;
+    }
+    size_t np = 0;
+    for (size_t p = 0; p < t->npoints; p++) {
+        if (t->kinds[p] != PROTO_POINT_MARKER || strlen(t->names[p]) >= SOLVER_NAME_MAX)
+            continue;
+        double sum[3] = {0, 0, 0};
+        size_t k = 0;
+        for (size_t f = 0; f < t->nframes; f++) {
+            const float *x = proto_trial_xyz(t, f, p);
+            if (isnan(x[0]))
+                continue;
+            sum[0] += x[0];
+            sum[1] += x[1];
+            sum[2] += x[2];
+            k++;
+        }
+        snprintf(pts[np].name, sizeof pts[np].name, "%s", t->names[p]);
+        if (k)
+            vm_scale(pts[np].p, sum, 1.0 / (double)k);
+        else
+            vm_set(pts[np].p, NAN, NAN, NAN);
+        np++;
+    }
+    calib_input in;
+    calib_input_init(&in);
+    in.markers = pts;
+    in.nmarkers = np;
+    in.model = model;
+    in.name = t->nsubjects ? t->subject_names[0] : "static";
+    for (size_t i = 0; i < t->nparams; i++) {
+        const proto_param *pp = &t->params[i];
+        double v;
+        int id = calib_meas_find(pp->name);
+        if (strcasecmp(pp->group, "PROCESSING") || id < 0 || pp->type == PROTO_PARAM_CHAR ||
+            proto_param_double(pp, 0, &v) != 0 || !(v > 0))
+            continue;
+        in.meas[id].value = v;
+        snprintf(in.meas[id].source, sizeof in.meas[id].source, "c3d PROCESSING");
+    }
+    solver_subject *s = NULL;
+    solver_error err;
+    memset(&err, 0, sizeof err);
+    int rc = calib_static(&in, &s, NULL, &err);
+    if (rc != 0) {
+        snprintf(why, whysize, "calib_static: %.127s%s%.199s", err.path, err.path[0] ? ": " : "",
+                 err.msg[0] ? err.msg : solver_strerror(rc));
+        s = NULL;
+    }
+    free(pts);
+    proto_trial_free(t);
+    return s;
+}
+
 /* ------------------------------------------------------------- inputs --- */
 
 typedef struct bench_input {
@@ -205,23 +295,15 @@ typedef struct bench_result {
 
 static int load_real(bench_input *in, const solver_subject *s, const char *path)
 {
-    size_t len;
-    char *buf = read_file(path, &len);
-    if (!buf)
+    proto_trial *t = load_trial(path);
+    if (!t)
         return -1;
-    proto_trial *t = NULL;
-    proto_error err;
-    memset(&err, 0, sizeof err);
-    int rc = proto_c3d_read((const uint8_t *)buf, len, 0, &t, &err);
-    free(buf);
-    if (rc != 0) {
-        fprintf(stderr, "bench_solver: %s: byte %ld: %s\n", path, err.offset, err.msg);
-        return -1;
-    }
+    /* Restrict to the subject's own labels only when labels carry prefixes
+     * (SUBJECTS:NAMES alone leaves the per-point subject empty). */
     const char *prefix = NULL;
-    for (size_t i = 0; i < t->nsubjects; i++)
-        if (!strcmp(t->subject_names[i], s->name))
-            prefix = t->subject_names[i];
+    for (size_t i = 0; i < t->npoints; i++)
+        if (t->subjects[i] && !strcmp(t->subjects[i], s->name))
+            prefix = s->name;
     size_t nm = s->nmarkers, mapped = 0;
     long *map = calloc(nm ? nm : 1, sizeof *map);
     in->xyz = malloc((t->nframes * nm * 3 + 1) * sizeof *in->xyz);
@@ -416,38 +498,62 @@ int main(void)
         return 1;
     }
     single_core();
-    const char *model = getenv("BONECAP_MODEL");
-    if (!model || !*model)
-        model = DEFAULT_MODEL;
-    solver_subject *subj = load_subject(model);
-    if (!subj) {
-        fprintf(stderr, "bench_solver: no subject model (%s); set BONECAP_MODEL\n", model);
-        return 1;
-    }
     const char *data = getenv("BONECAP_DATA");
     if (!data || !*data)
         data = "../shared/data";
-    char real_path[1024];
+    char real_path[1024], static_path[1024], why[1200] = "";
     snprintf(real_path, sizeof real_path, "%s/%s", data, REAL_TRIAL);
+    snprintf(static_path, sizeof static_path, "%s/%s", data, STATIC_TRIAL);
+    struct stat st;
+    bool real_present = stat(real_path, &st) == 0;
+
+    /* The generic model; without it the built-in Plug-in Gait model,
+     * calibrated on the static trial, stands in for it. */
+    const char *model = getenv("BONECAP_MODEL");
+    if (!model || !*model)
+        model = DEFAULT_MODEL;
+    solver_subject *generic = stat(model, &st) == 0 ? load_subject(model) : NULL;
+    /* The subject for the real recording: calibrated from the static trial of
+     * the same session when the calibration API manages it, else the generic
+     * model. */
+    solver_subject *calibrated = NULL;
+    if (real_present)
+        calibrated = calibrate(static_path, generic, why, sizeof why);
+    solver_subject *real_subj = calibrated ? calibrated : generic;
+    solver_subject *synth_subj = generic ? generic : calibrated;
+    if (!synth_subj) {
+        fprintf(stderr, "bench_solver: no subject: %s absent and no static trial to calibrate (%s)\n",
+                model, why[0] ? why : static_path);
+        return 1;
+    }
+    char real_desc[1400], synth_desc[1200];
+    if (calibrated)
+        snprintf(real_desc, sizeof real_desc, "%s calibrated from %s (calib_static)",
+                 generic ? model : "built-in Plug-in Gait model", STATIC_TRIAL);
+    else
+        snprintf(real_desc, sizeof real_desc, "generic model %s (calibration failed: %s)", model,
+                 why);
+    if (generic)
+        snprintf(synth_desc, sizeof synth_desc, "generic model %s", model);
+    else
+        snprintf(synth_desc, sizeof synth_desc, "%s absent: the calibrated subject", model);
 
     bench_input in[3];
     memset(in, 0, sizeof in);
     size_t nin = 0;
-    struct stat st;
     bool have_real = false;
-    if (stat(real_path, &st) != 0) {
+    if (!real_present) {
         printf("real recording %s absent: benchmarking synthetic input only\n", real_path);
-    } else if (load_real(&in[nin], subj, real_path) != 0) {
+    } else if (!real_subj || load_real(&in[nin], real_subj, real_path) != 0) {
         printf("real recording %s unusable (see above): benchmarking synthetic input only\n",
                real_path);
         free(in[nin].xyz);
         memset(&in[nin], 0, sizeof in[nin]);
     } else {
-        snprintf(in[nin].note + strlen(in[nin].note), sizeof in[nin].note - strlen(in[nin].note),
-                 ", subject: generic model");
         nin++;
         have_real = true;
     }
+    solver_subject *subj = synth_subj;
     if (make_synth(&in[nin], subj, "synth_walk", 0.5, 0, 0, 0) == 0)
         nin++;
     if (make_synth(&in[nin], subj, "synth_hard", 0.5, 5, 0.05, 5) == 0)
@@ -455,8 +561,12 @@ int main(void)
 
     bench_result res[3];
     memset(res, 0, sizeof res);
-    printf("solver benchmark: model %s (%zu bones, %zu markers), >= %d frames per input, one core\n",
-           model, subj->nbones, subj->nmarkers, BENCH_MIN_FRAMES);
+    printf("solver benchmark: >= %d frames per input, one core\n", BENCH_MIN_FRAMES);
+    if (have_real)
+        printf("  subject for real: %s (%zu bones, %zu markers)\n", real_desc, real_subj->nbones,
+               real_subj->nmarkers);
+    printf("  subject for synth: %s (%zu bones, %zu markers)\n", synth_desc, subj->nbones,
+           subj->nmarkers);
     for (size_t i = 0; i < nin; i++) {
         if (run(&in[i], &res[i]) != 0) {
             fprintf(stderr, "bench_solver: %s: solver setup failed\n", in[i].name);
@@ -502,6 +612,7 @@ int main(void)
         free(in[i].xyz);
         free(in[i].truth);
     }
-    solver_subject_free(subj);
+    solver_subject_free(calibrated);
+    solver_subject_free(generic);
     return worst_allocs == 0 ? 0 : 1;
 }
