@@ -393,7 +393,9 @@ static bool param_num(const proto_trial *t, const char *g, const char *n, size_t
         d += 65536.0;
     else if (as_unsigned && d < 0 && p->type == PROTO_PARAM_BYTE)
         d += 256.0;
-    if (!isfinite(d))
+    /* Counts stored as floats by some writers must still fit a frame or
+     * block number (32 bits); anything else is treated as absent. */
+    if (!isfinite(d) || (as_unsigned && (d < 0 || d > 4294967295.0)))
         return false;
     *v = d;
     return true;
@@ -643,6 +645,8 @@ static int read_points_meta(const c3d_rd *r, const c3d_hdr *h, proto_trial *t)
     size_t n = h->npoints;
     if (param_num(t, "POINT", "USED", 0, true, &v))
         n = (size_t)v;
+    if (n > 65535)
+        return fail(r, PROTO_EFORMAT, 0, "POINT:USED %zu exceeds 65535", n);
     t->npoints = n;
     t->labels = strv_new(n);
     t->names = strv_new(n);
@@ -722,7 +726,7 @@ static void read_analog_meta(const c3d_hdr *h, proto_trial *t, c3d_layout *lay)
     double v;
     size_t used = 0;
     lay->analog_total = h->analog_total;
-    if (param_num(t, "ANALOG", "USED", 0, true, &v))
+    if (param_num(t, "ANALOG", "USED", 0, true, &v) && v <= 65535)
         used = (size_t)v;
     double arate = 0;
     if (param_num(t, "ANALOG", "RATE", 0, false, &v) && v > 0)
@@ -730,12 +734,14 @@ static void read_analog_meta(const c3d_hdr *h, proto_trial *t, c3d_layout *lay)
     size_t per = 0;
     if (used && lay->analog_total % used == 0)
         per = lay->analog_total / used;
-    else if (used && arate > 0 && t->rate > 0)
+    else if (used && arate > 0 && t->rate > 0 && arate / t->rate < 65536.0)
         per = (size_t)lround(arate / t->rate);
-    if (used && per && used * per != lay->analog_total && h->analog_total == 0)
+    /* The frame layout must match what the analog reader walks, so the
+     * channel count and samples define it whenever both are known. */
+    if (used && per)
         lay->analog_total = used * per;
-    if (!per)
-        used = 0;
+    else
+        used = per = 0;
     t->analog_channels = used;
     t->analog_per_frame = per;
     t->analog_rate = arate > 0 ? arate : t->rate * (double)per;
