@@ -169,19 +169,28 @@ static solver_subject *load_subject(const char *path)
     return s;
 }
 
-/* Only one core: pin to the CPU we run on, and keep OpenBLAS single-threaded. */
-static void single_core(void)
+/* Only one core: pin to the CPU we run on, and keep OpenBLAS (when it is the
+ * BLAS in use) single-threaded. Writes what it did into note. */
+static void single_core(char *note, size_t size)
 {
     void (*set_threads)(int) = (void (*)(int))dlsym(RTLD_DEFAULT, "openblas_set_num_threads");
+    int (*get_threads)(void) = (int (*)(void))dlsym(RTLD_DEFAULT, "openblas_get_num_threads");
     if (set_threads)
         set_threads(1);
     int cpu = sched_getcpu();
+    bool pinned = false;
     if (cpu >= 0) {
         cpu_set_t set;
         CPU_ZERO(&set);
         CPU_SET(cpu, &set);
-        sched_setaffinity(0, sizeof set, &set);
+        pinned = sched_setaffinity(0, sizeof set, &set) == 0;
     }
+    char threads[48];
+    if (get_threads)
+        snprintf(threads, sizeof threads, "OpenBLAS threads %d", get_threads());
+    else
+        snprintf(threads, sizeof threads, "no OpenBLAS thread control found");
+    snprintf(note, size, "%s CPU %d, %s", pinned ? "pinned to" : "not pinned, on", cpu, threads);
 }
 
 static proto_trial *load_trial(const char *path)
@@ -497,7 +506,8 @@ int main(void)
         fprintf(stderr, "bench_solver: malloc interposition is not effective\n");
         return 1;
     }
-    single_core();
+    char core_note[128];
+    single_core(core_note, sizeof core_note);
     const char *data = getenv("BONECAP_DATA");
     if (!data || !*data)
         data = "../shared/data";
@@ -561,7 +571,8 @@ int main(void)
 
     bench_result res[3];
     memset(res, 0, sizeof res);
-    printf("solver benchmark: >= %d frames per input, one core\n", BENCH_MIN_FRAMES);
+    printf("solver benchmark: >= %d frames per input, one thread (%s)\n", BENCH_MIN_FRAMES,
+           core_note);
     if (have_real)
         printf("  subject for real: %s (%zu bones, %zu markers)\n", real_desc, real_subj->nbones,
                real_subj->nmarkers);

@@ -686,15 +686,19 @@ static void test_solver_recovers_synthetic_walk_of_code_subject(void **state)
 
 /* The Plug-in Gait marker set on the full body. The done-criterion (1 deg,
  * 2 mm RMS at 0.5 mm noise) is asserted for the pelvis, legs, feet, torso
- * and head. The arms do not meet it yet, for two reasons in the local-mode
- * method rather than in the data: the humerus is fitted to the shoulder
- * anchor, UPA and ELB, and UPA lies about 14 mm off the shoulder-ELB line,
- * so 0.5 mm of noise turns into ~2.5 deg of humerus roll; the ulna has one
- * marker (WRB) and takes the minimal rotation onto the anchor-WRB
- * direction, which is not the elbow's flexion rotation when that direction
- * is not perpendicular to the flexion axis (~3 deg even without noise). The
- * arms are held to a regression bound until the solver uses the hinge and
- * the forearm markers for them. */
+ * and head. The arms do not meet it yet, for reasons in the local-mode
+ * method rather than in the data:
+ *   - the ulna has one marker (WRB): with the elbow anchor that is two
+ *     points, and the solver takes the minimal rotation onto the anchor-WRB
+ *     direction, which is not the elbow's flexion rotation when that
+ *     direction is not perpendicular to the flexion axis: ~3 deg RMS in the
+ *     walk and ~10 deg in the twist motion even without noise (the hand,
+ *     with one marker FIN, the same way: ~3 deg in the twist);
+ *   - on the subject calibrated from the shared static trial, UPA lies
+ *     about 14 mm off the shoulder-ELB line, so 0.5 mm of noise becomes
+ *     ~2.5 deg of humerus roll (the generic model's geometry is better).
+ * The arms are held to a regression bound until the solver constrains
+ * them better (hinge at the elbow, forearm markers for the humerus roll). */
 #define ARM_DEG_BOUND 4.0
 #define ARM_MM_BOUND 3.5
 
