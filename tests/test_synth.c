@@ -13,6 +13,10 @@
 
 #include <cmocka.h>
 
+#include <jansson.h>
+#include <unistd.h>
+
+#include "clients/cmd.h"
 #include "protocol/trial.h"
 #include "solver/calib.h"
 #include "solver/solve.h"
@@ -740,6 +744,160 @@ static void test_solver_recovers_synthetic_walk_of_generic_model(void **state)
     solver_subject_free(s);
 }
 
+/* ------------------------------------------------------ bonecap synth --- */
+
+static int run_cmd(int argc, const char *const *argv)
+{
+    char **v = malloc((size_t)argc * sizeof *v);
+    assert_non_null(v);
+    for (int i = 0; i < argc; i++)
+        v[i] = (char *)argv[i];
+    int rc = cmd_synth(argc, v);
+    free(v);
+    return rc;
+}
+
+static uint8_t *slurp(const char *path, size_t *len)
+{
+    FILE *f = fopen(path, "rb");
+    assert_non_null(f);
+    fseek(f, 0, SEEK_END);
+    long n = ftell(f);
+    fseek(f, 0, SEEK_SET);
+    uint8_t *buf = malloc((size_t)n + 1);
+    assert_non_null(buf);
+    assert_int_equal(fread(buf, 1, (size_t)n, f), (size_t)n);
+    buf[n] = 0;
+    fclose(f);
+    *len = (size_t)n;
+    return buf;
+}
+
+static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **state)
+{
+    (void)state;
+    char tmp[] = "/tmp/bonecap_test_synth_XXXXXX";
+    assert_non_null(mkdtemp(tmp));
+    char model[256], out[256], c3d[300], truth_path[300];
+    snprintf(model, sizeof model, "%s/model.json", tmp);
+    snprintf(out, sizeof out, "%s/a/b", tmp); /* created by the command */
+    snprintf(c3d, sizeof c3d, "%s/walk.c3d", out);
+    snprintf(truth_path, sizeof truth_path, "%s/walk_truth.ndjson", out);
+    solver_subject *s = code_subject();
+    char *json = solver_subject_dump(s);
+    assert_non_null(json);
+    FILE *f = fopen(model, "w");
+    assert_non_null(f);
+    assert_int_equal(fputs(json, f) >= 0, 1);
+    assert_int_equal(fclose(f), 0);
+    free(json);
+
+    const char *argv[] = {"synth", "--model", model, "--motion", "walk", "--seconds", "0.5",
+                          "--rate", "100", "--noise-mm", "0.5", "--occlude", "0.1", "--seed", "9",
+                          "-o", out, "--quiet"};
+    assert_int_equal(run_cmd(sizeof argv / sizeof argv[0], argv), 0);
+
+    /* the C3D holds exactly what the generator gives for the same options */
+    size_t len;
+    uint8_t *buf = slurp(c3d, &len);
+    proto_trial *t = NULL;
+    assert_int_equal(proto_c3d_read(buf, len, 0, &t, NULL), 0);
+    free(buf);
+    assert_int_equal(t->nframes, 50);
+    assert_int_equal(t->first_frame, 1);
+    assert_double_near(t->rate, 100, 0, "rate");
+    assert_int_equal(t->npoints, s->nmarkers);
+    assert_int_equal(t->nsubjects, 1);
+    assert_string_equal(t->subject_names[0], "synthetic");
+    for (size_t m = 0; m < s->nmarkers; m++)
+        assert_string_equal(t->names[m], s->markers[m].name);
+
+    solver_synth *sy = make_synth(s, SOLVER_SYNTH_WALK, 0.5, 0, 0.1, 0, 9);
+    double *xyz = malloc(s->nmarkers * 3 * sizeof *xyz);
+    solver_pose *tr = malloc(50 * s->nbones * sizeof *tr);
+    assert_true(xyz && tr);
+    size_t missing = 0;
+    for (size_t fr = 0; fr < 50; fr++) {
+        assert_int_equal(solver_synth_next(sy, xyz, tr + fr * s->nbones), 0);
+        for (size_t m = 0; m < s->nmarkers; m++) {
+            const float *got = proto_trial_xyz(t, fr, m);
+            for (int k = 0; k < 3; k++) {
+                double want = xyz[3 * m + k];
+                if (isnan(want))
+                    assert_true(isnan(got[k]));
+                else
+                    assert_double_near(got[k], want, 1e-4 * fabs(want) + 1e-3, "C3D coordinate");
+            }
+            missing += isnan(xyz[3 * m]);
+        }
+    }
+    assert_true(missing > 0);
+
+    /* one frame object per line with the exact poses, frame numbers from 1 */
+    buf = slurp(truth_path, &len);
+    size_t lines = 0;
+    char *save = NULL;
+    for (char *line = strtok_r((char *)buf, "\n", &save); line; line = strtok_r(NULL, "\n", &save)) {
+        json_error_t jerr;
+        json_t *o = json_loads(line, 0, &jerr);
+        assert_non_null(o);
+        assert_string_equal(json_string_value(json_object_get(o, "type")), "frame");
+        assert_int_equal(json_integer_value(json_object_get(o, "frame")), (json_int_t)lines + 1);
+        json_t *sub = json_array_get(json_object_get(o, "subjects"), 0);
+        assert_string_equal(json_string_value(json_object_get(sub, "name")), "synthetic");
+        json_t *bones = json_object_get(sub, "bones");
+        assert_int_equal(json_array_size(bones), s->nbones);
+        for (size_t b = 0; b < s->nbones; b++) {
+            json_t *jb = json_array_get(bones, b);
+            const solver_pose *P = &tr[lines * s->nbones + b];
+            assert_string_equal(json_string_value(json_object_get(jb, "name")), s->bones[b].name);
+            assert_string_equal(json_string_value(json_object_get(jb, "state")), "tracked");
+            assert_int_equal(json_integer_value(json_object_get(jb, "markers")), P->markers);
+            for (int k = 0; k < 3; k++)
+                assert_double_near(json_number_value(json_array_get(json_object_get(jb, "p"), k)),
+                                   P->p[k], 0.0006, "truth p (3 decimals)");
+            for (int k = 0; k < 4; k++)
+                assert_double_near(json_number_value(json_array_get(json_object_get(jb, "q"), k)),
+                                   P->q[k], 1e-6, "truth q");
+        }
+        json_decref(o);
+        lines++;
+    }
+    assert_int_equal(lines, 50);
+    free(buf);
+    free(xyz);
+    free(tr);
+    solver_synth_free(sy);
+    proto_trial_free(t);
+
+    /* misuse is exit status 2, naming the option */
+    const char *bad_rate[] = {"synth", "--model", model, "--motion", "walk", "--seconds", "1",
+                              "--rate", "0", "-o", out};
+    assert_int_equal(run_cmd(sizeof bad_rate / sizeof bad_rate[0], bad_rate), 2);
+    const char *bad_motion[] = {"synth", "--model", model, "--motion", "jog", "--seconds", "1",
+                                "--rate", "100", "-o", out};
+    assert_int_equal(run_cmd(sizeof bad_motion / sizeof bad_motion[0], bad_motion), 2);
+    const char *no_out[] = {"synth", "--model", model, "--motion", "rom", "--seconds", "1",
+                            "--rate", "100"};
+    assert_int_equal(run_cmd(sizeof no_out / sizeof no_out[0], no_out), 2);
+    const char *bad_occ[] = {"synth", "--model", model, "--motion", "rom", "--seconds", "1",
+                             "--rate", "100", "--occlude", "1", "-o", out};
+    assert_int_equal(run_cmd(sizeof bad_occ / sizeof bad_occ[0], bad_occ), 2);
+    const char *no_model[] = {"synth", "--model", "/nonexistent/model.json", "--motion", "rom",
+                              "--seconds", "1", "--rate", "100", "-o", out};
+    assert_int_equal(run_cmd(sizeof no_model / sizeof no_model[0], no_model), 1);
+
+    remove(c3d);
+    remove(truth_path);
+    rmdir(out);
+    char ab[300];
+    snprintf(ab, sizeof ab, "%s/a", tmp);
+    rmdir(ab);
+    remove(model);
+    rmdir(tmp);
+    solver_subject_free(s);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -752,6 +910,7 @@ int main(void)
         cmocka_unit_test(test_occlusion_rate_matches_the_probability),
         cmocka_unit_test(test_skid_is_bounded_and_zero_when_off),
         cmocka_unit_test(test_same_seed_gives_the_same_bits),
+        cmocka_unit_test(test_cmd_synth_writes_c3d_and_truth_that_match_the_generator),
         cmocka_unit_test(test_solver_recovers_synthetic_walk_of_code_subject),
         cmocka_unit_test(test_solver_recovers_synthetic_walk_of_calibrated_full_body),
         cmocka_unit_test(test_solver_recovers_synthetic_walk_of_generic_model),
