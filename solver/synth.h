@@ -22,10 +22,10 @@
  * Skid law (soft tissue). Each marker m gets, from the seeded PRNG, a unit
  * direction u_m and a unit sensitivity axis a_m (both bone-local). The
  * joints that move the skin under it are its bone's own joint (unless the
- * bone is the root) and the joints of the bone's children, weighted by
- * w_j = (1 / (d_j + 50 mm)) / sum, d_j the rest distance from the marker to
- * joint j. With r_j the rotation vector (axis * angle, rad) of joint j
- * relative to rest:
+ * bone is the root) and the joints of the bone's children (the six nearest
+ * at most), weighted by w_j = (1 / (d_j + 50 mm)) / sum, d_j the distance
+ * from the marker to joint j in the bone frame. With r_j the rotation vector
+ * (axis * angle, rad) of joint j relative to rest:
  *     skid_m = skid_mm * k_role * u_m * sum_j w_j tanh((a_m . r_j) / 0.5)
  * k_role is 1.0 for the femur, 0.8 humerus, 0.6 tibia and forearm bones,
  * 0.5 pelvis, trunk and unknown bones, 0.3 foot, toes, hand and clavicle,
