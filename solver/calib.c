@@ -365,10 +365,13 @@ static int need(ctx *c, const char *name)
     return SOLVER_EMISSING;
 }
 
-static bool any_present(const ctx *c, const char *const *names, size_t n)
+/* A part is attempted when at least one of its markers is seen: labels that
+ * never carry data (a full-body label set on a lower-body session) do not
+ * count. */
+static bool any_seen(const ctx *c, const char *const *names, size_t n)
 {
     for (size_t i = 0; i < n; i++)
-        if (marker_state(c, names[i]) != 0)
+        if (marker_state(c, names[i]) == 1)
             return true;
     return false;
 }
@@ -975,6 +978,28 @@ static void to_local(const bone_geo *b, const double w[3], double l[3])
     vm_mat_tmulv(l, b->R, d);
 }
 
+/* Computed points that old files may list as markers: Plug-in Gait segment
+ * points (PELO, LFEA ...), joint centres, angles, forces, unlabelled points. */
+static bool looks_like_output(const char *n)
+{
+    static const char *const seg[] = {"PEL", "LFE", "RFE", "LTI", "RTI", "LFO", "RFO",
+                                      "LTO", "RTO", "HED", "TRX", "LCL", "RCL", "LHU",
+                                      "RHU", "LRA", "RRA", "LHN", "RHN"};
+    size_t len = strlen(n);
+    if (len == 4 && strchr("OALP", n[3]))
+        for (size_t i = 0; i < sizeof seg / sizeof *seg; i++)
+            if (!strncmp(n, seg[i], 3))
+                return true;
+    if (!n[0] || n[0] == '*' || n[0] == '#')
+        return true;
+    static const char *const words[] = {"Angle", "Force", "Moment", "Power",
+                                        "CentreOfMass", "Center", "Centre"};
+    for (size_t i = 0; i < sizeof words / sizeof *words; i++)
+        if (strstr(n, words[i]))
+            return true;
+    return len >= 3 && !strcmp(n + len - 2, "JC");
+}
+
 static bool is_required(const char *name)
 {
     const char *const *lists[] = {req_lower, req_upper, req_head, req_hand};
@@ -1024,13 +1049,13 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
         rc = need(&c, miss);
         goto fail;
     }
-    bool upper = any_present(&c, trig_upper, sizeof trig_upper / sizeof *trig_upper);
+    bool upper = any_seen(&c, trig_upper, sizeof trig_upper / sizeof *trig_upper);
     if (upper && (rc = need_all(&c, req_upper, sizeof req_upper / sizeof *req_upper)))
         goto fail;
-    bool head = upper && any_present(&c, req_head, 4);
+    bool head = upper && any_seen(&c, req_head, 4);
     if (head && (rc = need_all(&c, req_head, 4)))
         goto fail;
-    bool hands = upper && any_present(&c, req_hand, 2);
+    bool hands = upper && any_seen(&c, req_hand, 2);
     if (hands && (rc = need_all(&c, req_hand, 2)))
         goto fail;
     rep->upper_body = upper;
@@ -1143,7 +1168,8 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
     /* Extra markers: the assign map, else the nearest bone segment. */
     for (size_t i = 0; i < in->nmarkers; i++) {
         const calib_point *pt = &in->markers[i];
-        if (model_marker_find(&mm, pt->name) >= 0 || is_required(pt->name))
+        if (model_marker_find(&mm, pt->name) >= 0 || is_required(pt->name) ||
+            looks_like_output(pt->name))
             continue;
         if (!vm_isfinite3(pt->p)) {
             if (rep->ndropped < CALIB_MAX_NOTES)
