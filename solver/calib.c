@@ -182,19 +182,26 @@ static const bone_def pig_bones[] = {
 
 typedef struct marker_def {
     const char *name, *bone;
+    double weight;
 } marker_def;
 
+/* The knee and ankle markers sit on the epicondyle and malleolus, next to
+ * the joint centres the rules hang from them; the wands (THI, TIB) move with
+ * the soft tissue. Weighting KNE and ANK like the joint anchor keeps the
+ * solved knee and ankle centres on them (docs/calibration.md). */
+#define BONY_WEIGHT 10.0
+
 static const marker_def pig_markers[] = {
-    {"LASI", "pelvis"},    {"RASI", "pelvis"},    {"LPSI", "pelvis"},    {"RPSI", "pelvis"},
-    {"SACR", "pelvis"},    {"LTHI", "femur_l"},   {"LKNE", "femur_l"},   {"LTIB", "tibia_l"},
-    {"LANK", "tibia_l"},   {"LHEE", "talus_l"},   {"LTOE", "talus_l"},   {"RTHI", "femur_r"},
-    {"RKNE", "femur_r"},   {"RTIB", "tibia_r"},   {"RANK", "tibia_r"},   {"RHEE", "talus_r"},
-    {"RTOE", "talus_r"},   {"C7", "torso"},       {"T10", "torso"},      {"CLAV", "torso"},
-    {"STRN", "torso"},     {"RBAK", "torso"},     {"LSHO", "torso"},     {"RSHO", "torso"},
-    {"LFHD", "head"},      {"RFHD", "head"},      {"LBHD", "head"},      {"RBHD", "head"},
-    {"LUPA", "humerus_l"}, {"LELB", "humerus_l"}, {"LWRB", "ulna_l"},    {"LFRM", "radius_l"},
-    {"LWRA", "radius_l"},  {"LFIN", "hand_l"},    {"RUPA", "humerus_r"}, {"RELB", "humerus_r"},
-    {"RWRB", "ulna_r"},    {"RFRM", "radius_r"},  {"RWRA", "radius_r"},  {"RFIN", "hand_r"},
+    {"LASI", "pelvis", 1.0},    {"RASI", "pelvis", 1.0},    {"LPSI", "pelvis", 1.0},    {"RPSI", "pelvis", 1.0},
+    {"SACR", "pelvis", 1.0},    {"LTHI", "femur_l", 1.0},   {"LKNE", "femur_l", BONY_WEIGHT},   {"LTIB", "tibia_l", 1.0},
+    {"LANK", "tibia_l", BONY_WEIGHT},   {"LHEE", "talus_l", 1.0},   {"LTOE", "talus_l", 1.0},   {"RTHI", "femur_r", 1.0},
+    {"RKNE", "femur_r", BONY_WEIGHT},   {"RTIB", "tibia_r", 1.0},   {"RANK", "tibia_r", BONY_WEIGHT},   {"RHEE", "talus_r", 1.0},
+    {"RTOE", "talus_r", 1.0},   {"C7", "torso", 1.0},       {"T10", "torso", 1.0},      {"CLAV", "torso", 1.0},
+    {"STRN", "torso", 1.0},     {"RBAK", "torso", 1.0},     {"LSHO", "torso", 1.0},     {"RSHO", "torso", 1.0},
+    {"LFHD", "head", 1.0},      {"RFHD", "head", 1.0},      {"LBHD", "head", 1.0},      {"RBHD", "head", 1.0},
+    {"LUPA", "humerus_l", 1.0}, {"LELB", "humerus_l", 1.0}, {"LWRB", "ulna_l", 1.0},    {"LFRM", "radius_l", 1.0},
+    {"LWRA", "radius_l", 1.0},  {"LFIN", "hand_l", 1.0},    {"RUPA", "humerus_r", 1.0}, {"RELB", "humerus_r", 1.0},
+    {"RWRB", "ulna_r", 1.0},    {"RFRM", "radius_r", 1.0},  {"RWRA", "radius_r", 1.0},  {"RFIN", "hand_r", 1.0},
 };
 #define NPIG_MARKERS (sizeof pig_markers / sizeof pig_markers[0])
 
@@ -275,7 +282,7 @@ static int mmodel_init(mmodel *m, const solver_subject *s)
         for (size_t i = 0; i < nm; i++) {
             copy_name(m->markers[i].name, SOLVER_NAME_MAX, pig_markers[i].name);
             copy_name(m->markers[i].bone, SOLVER_NAME_MAX, pig_markers[i].bone);
-            m->markers[i].weight = 1.0;
+            m->markers[i].weight = pig_markers[i].weight;
         }
         return 0;
     }
