@@ -14,10 +14,13 @@
  *   2. else, with the parent tracked or predicted, its joint centre joins
  *      the points as an anchor: three or more usable points give a rigid fit;
  *   3. two points (or a collinear set reduced to two) fix the bone direction
- *      only; the rotation is the minimal one from a reference orientation
- *      (parent times the rest relative rotation, else this bone's previous
- *      rotation), then rolled about the direction so the roll_ref marker
- *      lines up with its rest vector when that is well conditioned;
+ *      only; from a reference orientation (parent times the rest relative
+ *      rotation, else this bone's previous rotation) the bone turns first
+ *      about the joint's flexion axis, then by the smallest remaining swing,
+ *      then rolls about its direction so the roll_ref marker lines up with
+ *      its rest vector when that is well conditioned. An anchored bone whose
+ *      roll_ref has a longer lever than its own off-axis markers takes this
+ *      path too (roll_ref_wins);
  *   4. else extrapolation of the last two tracked poses (constant linear and
  *      angular velocity) for at most predict_max_s, then lost.
  * The current pose of every bone is kept between frames (R, p), which is
@@ -51,6 +54,9 @@ struct solver {
     int *mstart, *mcount, *midx;  /* own markers of bone i: midx[mstart[i]..+mcount[i]) */
     int *cstart, *ccount, *cidx;  /* children of bone i, the same way */
     double *roll_rest;            /* [nb][3] roll_ref marker at rest, bone-local */
+    bool *roll_hinge;             /* roll_ref rides a descendant bone */
+    double *roll_axis;            /* [nb][3] flexion axis of the joint below
+                                     on the way to it, bone-local */
     double *rest_R;               /* [nb][9] rest rotation */
     double *rel_R;                /* [nb][9] rest rotation relative to the parent */
 
@@ -117,6 +123,8 @@ void solver_free(solver *s)
     free(s->ccount);
     free(s->cidx);
     free(s->roll_rest);
+    free(s->roll_hinge);
+    free(s->roll_axis);
     free(s->rest_R);
     free(s->rel_R);
     free(s->R);
@@ -163,6 +171,8 @@ int solver_new(const solver_subject *subject, solver **out)
     s->ccount = calloc(nb, sizeof *s->ccount);
     s->cidx = calloc(nb, sizeof *s->cidx);
     s->roll_rest = calloc(3 * nb, sizeof *s->roll_rest);
+    s->roll_hinge = calloc(nb, sizeof *s->roll_hinge);
+    s->roll_axis = calloc(3 * nb, sizeof *s->roll_axis);
     s->rest_R = calloc(9 * nb, sizeof *s->rest_R);
     s->rel_R = calloc(9 * nb, sizeof *s->rel_R);
     s->R = calloc(9 * nb, sizeof *s->R);
@@ -174,7 +184,7 @@ int solver_new(const solver_subject *subject, solver **out)
     s->hist = calloc(nb, sizeof *s->hist);
     s->work = calloc(solver_rigid_work_size(), sizeof *s->work);
     if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
-        !s->roll_rest || !s->rest_R || !s->rel_R || !s->R || !s->p || !s->q || !s->st ||
+        !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R || !s->p || !s->q || !s->st ||
         !s->err || !s->used || !s->hist || !s->work)
         goto fail;
 
@@ -232,6 +242,14 @@ int solver_new(const solver_subject *subject, solver **out)
         vm_add(w, w, mb->rest_p);
         vm_sub(d, w, b->rest_p);
         vm_mat_tmulv(s->roll_rest + 3 * i, s->rest_R + 9 * i, d);
+        /* A descendant: the joint flexes about the local z of the child on
+         * the way down, which in this bone's frame is rel_R(child) z. */
+        for (int c = m->bone, a = subject->bones[c].parent; a >= 0;
+             c = a, a = subject->bones[a].parent)
+            if (a == (int)i) {
+                s->roll_hinge[i] = true;
+                vm_mat_col(s->roll_axis + 3 * i, s->rel_R + 9 * (size_t)c, 2);
+            }
     }
 
     s->maxpts = maxm + 1;
@@ -307,13 +325,60 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
         return false;
     vm_mat_mulv(dref, Rref, ul);
     vm_normalize(dref);
-    vm_mat_align(M, dref, uw);
-    vm_mat_mul(R, M, Rref);
 
-    /* Axial roll from the roll marker against its rest vector, both taken
-     * from point k0 (on the axis) and projected off the axis. */
+    /* Flexion first: turn about the joint's flexion axis h (the parent's
+     * local z, which is the reference's z) as far as the measured direction
+     * asks, then the smallest remaining swing. A pure hinge is recovered
+     * exactly; a minimal rotation alone would add a spurious roll whenever
+     * the two points are not perpendicular to the hinge. */
+    double h[3], R1[9], d1[3];
+    vm_mat_col(h, Rref, 2);
+    memcpy(R1, Rref, sizeof R1);
+    vm_copy(d1, dref);
+    {
+        double pr[3], pw[3];
+        vm_axpy(pr, dref, -vm_dot(dref, h), h);
+        vm_axpy(pw, uw, -vm_dot(uw, h), h);
+        if (vm_norm(pr) >= SOLVE_ROLL_MIN_FRAC && vm_norm(pw) >= SOLVE_ROLL_MIN_FRAC) {
+            double c[3], q[4], Q[9];
+            vm_cross(c, pr, pw);
+            vm_quat_axis_angle(q, h, atan2(vm_dot(c, h), vm_dot(pr, pw)));
+            vm_quat_to_mat(Q, q);
+            vm_mat_mul(R1, Q, Rref);
+            vm_mat_mulv(d1, Q, dref);
+        }
+    }
+    vm_mat_align(M, d1, uw);
+    vm_mat_mul(R, M, R1);
+
+    /* Axial roll from the roll marker, measured from point k0 (on the
+     * axis). A marker on a descendant bone moves with the joint below: only
+     * its coordinate along that joint's flexion axis (the child's local z)
+     * is kept by a hinge, so the roll is the one that restores it (of the
+     * two, the one nearer the reference). Any other marker keeps its whole
+     * vector: the roll lines up its projection off the axis with the rest
+     * one (the method's marker vector against its rest vector). */
     int rr = s->subj->bones[i].roll_ref;
-    if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr)) {
+    if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr) && s->roll_hinge[i]) {
+        double vl[3], vw[3], h0[3], uh[3];
+        vm_sub(vl, s->roll_rest + 3 * i, a0);
+        vm_sub(vw, xyz + 3 * (size_t)rr, b0);
+        vm_mat_mulv(h0, R, s->roll_axis + 3 * i);
+        vm_cross(uh, uw, h0);
+        double A = vm_dot(h0, vw), B = vm_dot(uh, vw), C = vm_dot(uw, h0) * vm_dot(uw, vw);
+        double K = hypot(A - C, B);
+        if (K >= SOLVE_ROLL_MIN_FRAC * vm_norm(vw)) {
+            double r = (vm_dot(vl, s->roll_axis + 3 * i) - C) / K;
+            r = r > 1 ? 1 : r < -1 ? -1 : r;
+            double phi0 = atan2(B, A - C), d = acos(r);
+            double p1 = remainder(phi0 + d, 2 * M_PI), p2 = remainder(phi0 - d, 2 * M_PI);
+            double q[4], Q[9], Rn[9];
+            vm_quat_axis_angle(q, uw, fabs(p1) <= fabs(p2) ? p1 : p2);
+            vm_quat_to_mat(Q, q);
+            vm_mat_mul(Rn, Q, R);
+            memcpy(R, Rn, sizeof Rn);
+        }
+    } else if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr)) {
         double vl[3], vr[3], vw[3], pr[3], pw[3];
         vm_sub(vl, s->roll_rest + 3 * i, a0);
         vm_mat_mulv(vr, R, vl);
@@ -348,6 +413,46 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
         vm_sub(t, cb, ra);
     }
     return true;
+}
+
+/* Anchored bone i with n points (the anchor last): does its roll_ref marker
+ * fix the axial roll with a longer lever than the bone's own off-axis
+ * markers? Then the two-point rule (anchor, farthest marker, roll from
+ * roll_ref) is better conditioned than the rigid fit - e.g. an upper-arm
+ * marker 15 mm off the shoulder-elbow line against a wrist 150 mm off it. */
+static bool roll_ref_wins(const solver *s, size_t i, size_t n, const double *xyz)
+{
+    int rr = s->subj->bones[i].roll_ref;
+    if (rr < 0 || !vm_isfinite3(xyz + 3 * (size_t)rr))
+        return false;
+    const double *b0 = s->pb + 3 * (n - 1);
+    size_t far = 0;
+    double best = -1;
+    for (size_t k = 0; k + 1 < n; k++) {
+        double d = vm_dist(s->pb + 3 * k, b0);
+        if (d > best) {
+            best = d;
+            far = k;
+        }
+    }
+    double u[3];
+    vm_sub(u, s->pb + 3 * far, b0);
+    if (vm_normalize(u) < SOLVE_MIN_SPAN)
+        return false;
+    double lever_own = 0;
+    for (size_t k = 0; k + 1 < n; k++) {
+        double v[3], pv[3];
+        vm_sub(v, s->pb + 3 * k, b0);
+        vm_axpy(pv, v, -vm_dot(v, u), u);
+        double l = vm_norm(pv);
+        if (l > lever_own)
+            lever_own = l;
+    }
+    double v[3], pv[3];
+    vm_sub(v, xyz + 3 * (size_t)rr, b0);
+    vm_axpy(pv, v, -vm_dot(v, u), u);
+    double lever_rr = vm_norm(pv);
+    return lever_rr >= SOLVE_ROLL_MIN_FRAC * vm_norm(v) && lever_rr > 2 * lever_own;
 }
 
 static void hist_push(solver_hist *h, double t, const double p[3], const double q[4])
@@ -466,7 +571,7 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
         s->pw[n] = b->joint_weight;
         s->pidx[n] = -1;
         n++;
-        if (n >= 3)
+        if (n >= 3 && !roll_ref_wins(s, i, n, xyz))
             ok = solver_rigid_fit(s->pa, s->pb, s->pw, n, R, t, s->work) == SOLVER_OK;
     }
     if (!ok && n >= 2) {

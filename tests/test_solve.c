@@ -100,17 +100,12 @@ static void rng_rot(rng *r, double q[4], double max_rad)
     rng_axis(r, a);
     vm_quat_axis_angle(q, a, max_rad * rng_u(r));
 }
-/* Rotation by up to max_rad about a random axis perpendicular to v, so the
- * minimal rotation between v and its image is the rotation itself. */
-static void rng_swing(rng *r, double q[4], const double v[3], double max_rad)
+/* Rotation by up to +-max_rad about the bone's local z, its flexion axis:
+ * a pure hinge, which the two-point rule recovers exactly. */
+static void rng_hinge(rng *r, double q[4], double max_rad)
 {
-    double a[3], u[3], c[3];
-    vm_copy(u, v);
-    vm_normalize(u);
-    rng_axis(r, a);
-    vm_cross(c, u, a);
-    vm_normalize(c);
-    vm_quat_axis_angle(q, c, max_rad * rng_u(r));
+    double z[3] = {0, 0, 1};
+    vm_quat_axis_angle(q, z, max_rad * (2 * rng_u(r) - 1));
 }
 static void quat_axis_deg(double q[4], double x, double y, double z, double deg)
 {
@@ -657,9 +652,7 @@ static void fullbody_random_joints(const solver_subject *s, rng *r, double J[][4
         if (!strncmp(n, "toes", 4) || !strncmp(n, "clavicle", 8))
             continue;
         if (!strncmp(n, "hand", 4)) {
-            for (size_t k = 0; k < s->nmarkers; k++)
-                if (s->markers[k].bone == (int)i)
-                    rng_swing(r, J[i], s->markers[k].pos, 40 / DEG);
+            rng_hinge(r, J[i], 40 / DEG);   /* one marker: a hinge is observable */
             continue;
         }
         rng_rot(r, J[i], 35 / DEG);
@@ -785,14 +778,14 @@ static void test_occlusion_switches_to_anchored_and_two_point_fits(void **state)
     double J[NB_MAX][4], rq[4], rp[3], xyz[3 * NM_MAX], gaps[NB_MAX];
     solver_pose o[NB_MAX];
     pose_set truth;
-    int rthi = solver_subject_marker_find(s, "RTHI"), rank = solver_subject_marker_find(s, "RANK");
+    int rthi = solver_subject_marker_find(s, "RTHI");
     for (int f = 0; f < 50; f++) {
         random_root(&r, rq, rp);
         chain_random_joints(&r, J);
-        /* Swings without roll about the remaining marker's axis, so the
-         * two-point bones are determined exactly. */
-        rng_swing(&r, J[C_FEMUR_R], s->markers[rthi].pos, 40 / DEG);
-        rng_swing(&r, J[C_TIBIA_R], s->markers[rank].pos, 40 / DEG);
+        /* Hinges about the joint's flexion axis, which two points
+         * determine exactly. */
+        rng_hinge(&r, J[C_FEMUR_R], 40 / DEG);
+        rng_hinge(&r, J[C_TIBIA_R], 40 / DEG);
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
         hide(s, xyz, "RPSI");   /* pelvis: 3 markers */
@@ -863,12 +856,11 @@ static void test_collinear_markers_reduce_to_the_two_farthest(void **state)
     solver_pose o[2];
     pose_set truth;
     identity_joints(J, 2);
-    double axis[3] = {0, 1, 0};
     rng r = {42};
     for (int f = 0; f < 20; f++) {
-        /* A swing of the bar away from rest; the reference is the previous
+        /* A hinge of the bar away from rest; the reference is the previous
          * rotation, so restart from rest every frame. */
-        rng_swing(&r, sw, axis, 30 / DEG);
+        rng_hinge(&r, sw, 30 / DEG);
         vm_quat_mul(rq, q, sw);
         solver_reset(sv);
         fk(s, rq, rp, J, &truth);
