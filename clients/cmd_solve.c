@@ -93,12 +93,14 @@ static int parse_args(int argc, char **argv, solve_opts *o)
 }
 
 /* Which label prefix in the trial belongs to this subject: its own name when
- * the trial has it, else none (match any). */
+ * some label carries it ("Test:LASI"), else none (match any label). Files
+ * that name their one subject in SUBJECTS:NAMES but do not prefix labels
+ * (Nexus with USES_PREFIXES 0, bonecap synth) match without a prefix. */
 static const char *trial_subject(const proto_trial *t, const solver_subject *s)
 {
-    for (size_t i = 0; i < t->nsubjects; i++)
-        if (!strcmp(t->subject_names[i], s->name))
-            return t->subject_names[i];
+    for (size_t p = 0; p < t->npoints; p++)
+        if (t->subjects[p][0] && !strcmp(t->subjects[p], s->name))
+            return t->subjects[p];
     return NULL;
 }
 
