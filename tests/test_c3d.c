@@ -652,14 +652,19 @@ static int read_checked(const uint8_t *buf, size_t len)
     return rc;
 }
 
-static size_t find_param(const uint8_t *buf, size_t len, const char *name)
+static size_t find_param_from(const uint8_t *buf, size_t len, const char *name, size_t from)
 {
     size_t n = strlen(name);
-    for (size_t i = 514; i + n < len; i++)
+    for (size_t i = from; i + n < len; i++)
         if ((size_t)buf[i] == n && !memcmp(buf + i + 2, name, n))
             return i;
     fail_msg("parameter %s not found", name);
     return 0;
+}
+
+static size_t find_param(const uint8_t *buf, size_t len, const char *name)
+{
+    return find_param_from(buf, len, name, 514);
 }
 
 static void test_every_truncation_of_a_written_file_fails_cleanly(void **state)
@@ -807,6 +812,22 @@ static void test_hand_made_corruptions_report_offset_and_cause(void **state)
     assert_string_equal(t->labels[2], "*2");
     assert_int_equal(t->kinds[2], PROTO_POINT_OTHER);
     proto_trial_free(t);
+
+    /* ANALOG:USED that does not divide header word 3 (found by the fuzzer:
+     * the analog walk once ran past the frame the layout check covered). */
+    RESET();
+    size_t aused = find_param_from(b, len, "USED", used + 4) + 2 + 4 + 2 + 2;
+    b[aused] = 2;
+    b[4] = 1;
+    /* Cut exactly where 4 frames of 12 + 1 words end, so an overrun is
+     * outside the allocation (ASan, valgrind). */
+    size_t cut = 1024 + 4 * (12 + 1) * 4;
+    uint8_t *exact = malloc(cut);
+    memcpy(exact, b, cut);
+    assert_int_equal(read_checked(exact, cut), PROTO_ETRUNC);
+    free(exact);
+    b[4] = 3;
+    read_checked(b, len);
 
     /* Unknown processor, bad type, zero parameter pointer, no magic. */
     RESET();
