@@ -28,10 +28,10 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <strings.h>
 #include <sys/stat.h>
 #include <time.h>
 
+#include "clients/static_input.h"
 #include "protocol/trial.h"
 #include "solver/calib.h"
 #include "solver/solve.h"
@@ -213,7 +213,8 @@ static proto_trial *load_trial(const char *path)
 
 /* Calibrates model (NULL: the built-in Plug-in Gait model) from the mean
  * marker positions of a static trial and the measurements of its
- * PROCESSING group. Returns a new subject or NULL (reason in why). */
+ * PROCESSING group, reduced as `bonecap calibrate static` does
+ * (clients/static_input.h). Returns a new subject or NULL (reason in why). */
 static solver_subject *calibrate(const char *path, const solver_subject *model, char *why,
                                  size_t whysize)
 {
@@ -222,60 +223,24 @@ static solver_subject *calibrate(const char *path, const solver_subject *model, 
         snprintf(why, whysize, "%s unreadable", path);
         return NULL;
     }
-    calib_point *pts = calloc(t->npoints + 1, sizeof *pts);
-    if (!pts) {
+    cli_static_input si;
+    if (cli_static_input_init(&si, t, 0, t->nframes - 1, NULL, false) != 0) {
+        cli_static_input_fini(&si);
         proto_trial_free(t);
         snprintf(why, whysize, "out of memory");
         return NULL;
     }
-    size_t np = 0;
-    for (size_t p = 0; p < t->npoints; p++) {
-        if (t->kinds[p] != PROTO_POINT_MARKER || strlen(t->names[p]) >= SOLVER_NAME_MAX)
-            continue;
-        double sum[3] = {0, 0, 0};
-        size_t k = 0;
-        for (size_t f = 0; f < t->nframes; f++) {
-            const float *x = proto_trial_xyz(t, f, p);
-            if (isnan(x[0]))
-                continue;
-            sum[0] += x[0];
-            sum[1] += x[1];
-            sum[2] += x[2];
-            k++;
-        }
-        snprintf(pts[np].name, sizeof pts[np].name, "%s", t->names[p]);
-        if (k)
-            vm_scale(pts[np].p, sum, 1.0 / (double)k);
-        else
-            vm_set(pts[np].p, NAN, NAN, NAN);
-        np++;
-    }
-    calib_input in;
-    calib_input_init(&in);
-    in.markers = pts;
-    in.nmarkers = np;
-    in.model = model;
-    in.name = t->nsubjects ? t->subject_names[0] : "static";
-    for (size_t i = 0; i < t->nparams; i++) {
-        const proto_param *pp = &t->params[i];
-        double v;
-        int id = calib_meas_find(pp->name);
-        if (strcasecmp(pp->group, "PROCESSING") || id < 0 || pp->type == PROTO_PARAM_CHAR ||
-            proto_param_double(pp, 0, &v) != 0 || !(v > 0))
-            continue;
-        in.meas[id].value = v;
-        snprintf(in.meas[id].source, sizeof in.meas[id].source, "c3d PROCESSING");
-    }
+    si.in.model = model;
     solver_subject *s = NULL;
     solver_error err;
     memset(&err, 0, sizeof err);
-    int rc = calib_static(&in, &s, NULL, &err);
+    int rc = calib_static(&si.in, &s, NULL, &err);
     if (rc != 0) {
         snprintf(why, whysize, "calib_static: %.127s%s%.199s", err.path, err.path[0] ? ": " : "",
                  err.msg[0] ? err.msg : solver_strerror(rc));
         s = NULL;
     }
-    free(pts);
+    cli_static_input_fini(&si);
     proto_trial_free(t);
     return s;
 }
@@ -401,15 +366,9 @@ static int run(const bench_input *in, bench_result *r)
     solver_pose *poses = malloc(nb * sizeof *poses);
     double *gaps = malloc(nb * sizeof *gaps);
     double *sq_ang = calloc(nb, sizeof *sq_ang), *sq_pos = calloc(nb, sizeof *sq_pos);
-    if (!dt || !poses || !gaps || !sq_ang || !sq_pos) {
-        free(dt);
-        free(poses);
-        free(gaps);
-        free(sq_ang);
-        free(sq_pos);
-        solver_free(sv);
-        return -1;
-    }
+    int rc = -1;
+    if (!dt || !poses || !gaps || !sq_ang || !sq_pos)
+        goto done;
 
     atomic_store(&n_allocs, 0);
     atomic_store(&n_frees, 0);
@@ -477,13 +436,15 @@ static int run(const bench_input *in, bench_result *r)
         }
         free(own);
     }
-    free(dt);
-    free(poses);
-    free(gaps);
-    free(sq_ang);
+    rc = 0;
+done:
     free(sq_pos);
+    free(sq_ang);
+    free(gaps);
+    free(poses);
+    free(dt);
     solver_free(sv);
-    return 0;
+    return rc;
 }
 
 /* The counter must see an allocation made through the ordinary entry

@@ -1,9 +1,10 @@
-/* cli_util.c - file helpers shared by the bonecap subcommands. */
+/* cli_util.c - file, range and clock helpers shared by the bonecap subcommands. */
 #include <errno.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/stat.h>
+#include <time.h>
 
 #include "clients/cmd.h"
 
@@ -153,4 +154,11 @@ int cli_frame_indices(const proto_trial *t, long a, long b, size_t *i0, size_t *
     *i0 = (size_t)(a - first);
     *i1 = (size_t)(b - first);
     return 0;
+}
+
+double cli_now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }

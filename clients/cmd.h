@@ -38,4 +38,7 @@ int cli_parse_range(const char *s, long *a, long *b);
  * trial, clamped; prints an error and returns -1 when the range is empty. */
 int cli_frame_indices(const proto_trial *t, long a, long b, size_t *i0, size_t *i1);
 
+/* Seconds on CLOCK_MONOTONIC, for durations and progress reports. */
+double cli_now_s(void);
+
 #endif

@@ -17,10 +17,10 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <strings.h>
 #include <sys/stat.h>
 
 #include "clients/cmd.h"
+#include "clients/static_input.h"
 #include "clients/vsk.h"
 #include "solver/calib.h"
 
@@ -156,79 +156,6 @@ static const char *base_name(const char *path)
 {
     const char *s = strrchr(path, '/');
     return s ? s + 1 : path;
-}
-
-/* Plug-in Gait model outputs and other computed points that are not markers. */
-static bool is_output_name(const char *n)
-{
-    static const char *const seg[] = {"PEL", "LFE", "RFE", "LTI", "RTI", "LFO", "RFO",
-                                      "LTO", "RTO", "HED", "TRX", "LCL", "RCL", "LHU",
-                                      "RHU", "LRA", "RRA", "LHN", "RHN"};
-    if (strlen(n) == 4 && strchr("OALP", n[3]))
-        for (size_t i = 0; i < sizeof seg / sizeof *seg; i++)
-            if (!strncmp(n, seg[i], 3))
-                return true;
-    if (n[0] == '*' || n[0] == '#' || !n[0])
-        return true;
-    static const char *const words[] = {"Angle", "Force", "Moment", "Power", "CentreOfMass",
-                                        "Center", "Centre", "GRF"};
-    for (size_t i = 0; i < sizeof words / sizeof *words; i++)
-        if (strstr(n, words[i]))
-            return true;
-    size_t len = strlen(n);
-    if (len >= 3 && !strcmp(n + len - 2, "JC"))
-        return true; /* LHJC, RKJC ... */
-    return false;
-}
-
-/* Subject whose points are used: --name, SUBJECTS:NAMES, else a label prefix. */
-static void pick_subject(const proto_trial *t, const char *opt, char *name, size_t size,
-                         char *prefix, size_t psize)
-{
-    name[0] = prefix[0] = 0;
-    const proto_param *p = proto_trial_param(t, "SUBJECTS", "NAMES");
-    if (p)
-        proto_param_string(p, 0, name, size);
-    for (size_t i = 0; i < t->npoints && !prefix[0]; i++)
-        if (t->subjects[i][0] && (!name[0] || !strcmp(t->subjects[i], name)))
-            snprintf(prefix, psize, "%s", t->subjects[i]);
-    if (!name[0] && prefix[0])
-        snprintf(name, size, "%s", prefix);
-    if (opt)
-        snprintf(name, size, "%s", opt);
-}
-
-static void mean_point(const proto_trial *t, size_t p, size_t i0, size_t i1, double out[3])
-{
-    double s[3] = {0, 0, 0};
-    size_t n = 0;
-    for (size_t f = i0; f <= i1; f++) {
-        const float *x = proto_trial_xyz(t, f, p);
-        if (isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2])) {
-            s[0] += x[0];
-            s[1] += x[1];
-            s[2] += x[2];
-            n++;
-        }
-    }
-    for (int k = 0; k < 3; k++)
-        out[k] = n ? s[k] / (double)n : NAN;
-}
-
-/* Measurements from the C3D PROCESSING group (zeros are absent). */
-static void meas_from_trial(const proto_trial *t, calib_meas *m)
-{
-    for (size_t i = 0; i < t->nparams; i++) {
-        const proto_param *p = &t->params[i];
-        if (strcasecmp(p->group, "PROCESSING") || p->type == PROTO_PARAM_CHAR)
-            continue;
-        int id = calib_meas_find(p->name);
-        double v;
-        if (id < 0 || proto_param_double(p, 0, &v) != 0 || !isfinite(v) || v == 0)
-            continue;
-        m[id].value = v;
-        snprintf(m[id].source, sizeof m[id].source, "c3d PROCESSING:%s", p->name);
-    }
 }
 
 static int meas_from_vsk(const char *path, calib_meas *m)
@@ -369,7 +296,8 @@ static int run_static(const cal_opts *o)
     int status = 1;
     proto_trial *t = NULL;
     solver_subject *model = NULL, *s = NULL;
-    calib_point *pts = NULL, *outs = NULL;
+    cli_static_input si;
+    memset(&si, 0, sizeof si);
     calib_report *rep = calloc(1, sizeof *rep);
     if (!rep)
         return 1;
@@ -382,50 +310,15 @@ static int run_static(const cal_opts *o)
         goto done;
     long fa = t->first_frame + (long)i0, fb = t->first_frame + (long)i1;
 
-    char name[64], prefix[64];
-    pick_subject(t, o->name, name, sizeof name, prefix, sizeof prefix);
-
-    pts = calloc(t->npoints ? t->npoints : 1, sizeof *pts);
-    outs = calloc(t->npoints ? t->npoints : 1, sizeof *outs);
-    if (!pts || !outs) {
+    if (cli_static_input_init(&si, t, i0, i1, o->name, o->use_outputs) != 0) {
         fprintf(stderr, "bonecap: out of memory\n");
         goto done;
     }
-    size_t npts = 0, nouts = 0;
-    for (size_t p = 0; p < t->npoints; p++) {
-        if (prefix[0] && strcmp(t->subjects[p], prefix))
-            continue; /* another subject's point */
-        const char *n = t->names[p];
-        proto_point_kind k = t->kinds[p];
-        if (k == PROTO_POINT_MODELED || (k == PROTO_POINT_MARKER && is_output_name(n))) {
-            snprintf(outs[nouts].name, sizeof outs[nouts].name, "%s", n);
-            mean_point(t, p, i0, i1, outs[nouts].p);
-            nouts++;
-        } else if (k == PROTO_POINT_MARKER) {
-            bool dup = false;
-            for (size_t q = 0; q < npts; q++)
-                dup |= !strcasecmp(pts[q].name, n);
-            if (dup || strlen(n) >= SOLVER_NAME_MAX)
-                continue;
-            snprintf(pts[npts].name, sizeof pts[npts].name, "%s", n);
-            mean_point(t, p, i0, i1, pts[npts].p);
-            npts++;
-        }
-    }
-
-    calib_input in;
-    calib_input_init(&in);
-    in.markers = pts;
-    in.nmarkers = npts;
-    in.outputs = outs;
-    in.noutputs = nouts;
-    in.model = model;
-    in.name = name;
-    in.use_model_outputs = o->use_outputs;
-    meas_from_trial(t, in.meas);
-    if (o->vsk && meas_from_vsk(o->vsk, in.meas) != 0)
+    calib_input *in = &si.in;
+    in->model = model;
+    if (o->vsk && meas_from_vsk(o->vsk, in->meas) != 0)
         goto done;
-    if (meas_from_sets(o, in.meas) != 0) {
+    if (meas_from_sets(o, in->meas) != 0) {
         status = 2;
         goto done;
     }
@@ -441,13 +334,13 @@ static int run_static(const cal_opts *o)
         d = o->diameter;
         dsrc = "option --marker-diameter";
     }
-    in.marker_diameter = d;
+    in->marker_diameter = d;
 
     solver_error err;
     memset(&err, 0, sizeof err);
-    int rc = calib_static(&in, &s, rep, &err);
+    int rc = calib_static(in, &s, rep, &err);
     if (rc == SOLVER_EMISSING && rep->missing[0]) {
-        bool output = o->use_outputs && is_output_name(rep->missing);
+        bool output = o->use_outputs && cli_is_output_name(rep->missing);
         const char *what = output ? "Vicon output" : "marker";
         if (rep->missing_empty)
             fprintf(stderr, "bonecap: %s %s missing from every frame of %s %ld:%ld\n", what,
@@ -482,9 +375,8 @@ static int run_static(const cal_opts *o)
 done:
     solver_subject_free(s);
     solver_subject_free(model);
+    cli_static_input_fini(&si);
     proto_trial_free(t);
-    free(pts);
-    free(outs);
     free(rep);
     return status;
 }

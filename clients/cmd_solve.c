@@ -3,7 +3,6 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <time.h>
 
 #include "clients/cmd.h"
 #include "protocol/stream.h"
@@ -128,13 +127,6 @@ static void csv_row(FILE *f, long frame, const char *tc, const solver_subject *s
     fprintf(f, "\n");
 }
 
-static double now_s(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
 int cmd_solve(int argc, char **argv)
 {
     solve_opts o;
@@ -213,7 +205,7 @@ int cmd_solve(int argc, char **argv)
         csv_header(out, subj);
 
     double scale = o.units == PROTO_UNITS_M ? 0.001 : 1.0;
-    double solve_time = 0, last_progress = now_s();
+    double solve_time = 0, last_progress = cli_now_s();
     size_t n = i1 - i0 + 1;
     for (size_t f = i0; f <= i1; f++) {
         for (size_t m = 0; m < nm; m++) {
@@ -229,9 +221,9 @@ int cmd_solve(int argc, char **argv)
         }
         long frame = t->first_frame + (long)f;
         double ts = (double)f / t->rate;
-        double t0 = now_s();
+        double t0 = cli_now_s();
         solver_solve(sv, xyz, ts, poses, gaps);
-        solve_time += now_s() - t0;
+        solve_time += cli_now_s() - t0;
 
         char tc[16];
         proto_timecode(frame, t->first_frame, t->rate, tc);
@@ -261,9 +253,9 @@ int cmd_solve(int argc, char **argv)
             }
             fwrite(line, 1, (size_t)len, out);
         }
-        if (!o.quiet && n > 2000 && now_s() - last_progress > 1.0) {
+        if (!o.quiet && n > 2000 && cli_now_s() - last_progress > 1.0) {
             fprintf(stderr, "bonecap solve: frame %ld (%zu/%zu)\r", frame, f - i0 + 1, n);
-            last_progress = now_s();
+            last_progress = cli_now_s();
         }
     }
     if (fflush(out) != 0 || ferror(out)) {

@@ -11,7 +11,6 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/stat.h>
-#include <time.h>
 
 #include "clients/cmd.h"
 #include "protocol/stream.h"
@@ -220,13 +219,6 @@ static char *path_join(const char *dir, const char *name, const char *suffix)
     return p;
 }
 
-static double now_s(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
 int cmd_synth(int argc, char **argv)
 {
     synth_opts o;
@@ -302,7 +294,7 @@ int cmd_synth(int argc, char **argv)
         labels[m] = subj->markers[m].name;
 
     size_t missing = 0;
-    double last_progress = now_s();
+    double last_progress = cli_now_s();
     for (size_t f = 0; f < nframes; f++) {
         solver_synth_next(sy, xyz, truth);
         float *dst = all + f * nm * 3;
@@ -333,9 +325,9 @@ int cmd_synth(int argc, char **argv)
             fprintf(stderr, "bonecap synth: %s: write error\n", truth_path);
             goto fail;
         }
-        if (!o.quiet && nframes > 5000 && now_s() - last_progress > 1.0) {
+        if (!o.quiet && nframes > 5000 && cli_now_s() - last_progress > 1.0) {
             fprintf(stderr, "bonecap synth: frame %zu/%zu\r", f + 1, nframes);
-            last_progress = now_s();
+            last_progress = cli_now_s();
         }
     }
     int close_rc = fclose(tf);

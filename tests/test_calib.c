@@ -18,6 +18,7 @@
 #include <unistd.h>
 
 #include "clients/cmd.h"
+#include "clients/static_input.h"
 #include "clients/vsk.h"
 #include "protocol/trial.h"
 #include "solver/calib.h"
@@ -226,46 +227,6 @@ static void mean_of(const proto_trial *t, long p, size_t i0, size_t i1, double o
     }
     for (int k = 0; k < 3; k++)
         out[k] = n ? s[k] / (double)n : NAN;
-}
-
-/* Calibration input straight from a trial (markers and outputs averaged over
- * [i0, i1], PROCESSING measurements). Caller frees *pts and *outs. */
-static void input_from_trial(const proto_trial *t, size_t i0, size_t i1, calib_input *in,
-                             calib_point **pts, calib_point **outs)
-{
-    calib_input_init(in);
-    *pts = calloc(t->npoints + 2, sizeof **pts);
-    *outs = calloc(t->npoints + 2, sizeof **outs);
-    assert_non_null(*pts);
-    assert_non_null(*outs);
-    size_t np = 0, no = 0;
-    for (size_t p = 0; p < t->npoints; p++) {
-        if (strlen(t->names[p]) >= SOLVER_NAME_MAX)
-            continue;
-        calib_point *dst = NULL;
-        if (t->kinds[p] == PROTO_POINT_MARKER)
-            dst = &(*pts)[np++];
-        else if (t->kinds[p] == PROTO_POINT_MODELED)
-            dst = &(*outs)[no++];
-        else
-            continue;
-        snprintf(dst->name, sizeof dst->name, "%s", t->names[p]);
-        mean_of(t, (long)p, i0, i1, dst->p);
-    }
-    in->markers = *pts;
-    in->nmarkers = np;
-    in->outputs = *outs;
-    in->noutputs = no;
-    for (size_t i = 0; i < t->nparams; i++) {
-        const proto_param *pp = &t->params[i];
-        double v;
-        int id = calib_meas_find(pp->name);
-        if (strcasecmp(pp->group, "PROCESSING") || id < 0 || pp->type == PROTO_PARAM_CHAR ||
-            proto_param_double(pp, 0, &v) != 0 || !(v > 0))
-            continue;
-        in->meas[id].value = v;
-        snprintf(in->meas[id].source, sizeof in->meas[id].source, "c3d PROCESSING");
-    }
 }
 
 static const double *joint_of(const calib_report *r, const char *name)
@@ -544,40 +505,41 @@ static void test_solved_joint_centres_on_sample04_are_bounded(void **state)
 
 /* ------------------------------------------------------------ variants --- */
 
+/* A trial and its calibration input, reduced as `bonecap calibrate static`
+ * does (all frames, no subject name given). */
 typedef struct cal_fixture {
     proto_trial *t;
-    calib_input in;
-    calib_point *pts, *outs;
+    cli_static_input si;
 } cal_fixture;
 
 static void fixture_load(cal_fixture *f, const char *rel)
 {
     f->t = load_trial(rel);
-    input_from_trial(f->t, 0, f->t->nframes - 1, &f->in, &f->pts, &f->outs);
+    assert_int_equal(cli_static_input_init(&f->si, f->t, 0, f->t->nframes - 1, NULL, false), 0);
 }
 
 static void fixture_free(cal_fixture *f)
 {
+    cli_static_input_fini(&f->si);
     proto_trial_free(f->t);
-    free(f->pts);
-    free(f->outs);
 }
 
 static calib_point *point_named(cal_fixture *f, const char *name)
 {
-    for (size_t i = 0; i < f->in.nmarkers; i++)
-        if (!strcasecmp(f->pts[i].name, name))
-            return &f->pts[i];
+    for (size_t i = 0; i < f->si.in.nmarkers; i++)
+        if (!strcasecmp(f->si.markers[i].name, name))
+            return &f->si.markers[i];
     return NULL;
 }
 
 /* Removes a marker from the input (keeps order). */
 static void drop_point(cal_fixture *f, const char *name)
 {
-    for (size_t i = 0; i < f->in.nmarkers; i++)
-        if (!strcasecmp(f->pts[i].name, name)) {
-            memmove(&f->pts[i], &f->pts[i + 1], (f->in.nmarkers - i - 1) * sizeof *f->pts);
-            f->in.nmarkers--;
+    for (size_t i = 0; i < f->si.in.nmarkers; i++)
+        if (!strcasecmp(f->si.markers[i].name, name)) {
+            memmove(&f->si.markers[i], &f->si.markers[i + 1],
+                    (f->si.in.nmarkers - i - 1) * sizeof *f->si.markers);
+            f->si.in.nmarkers--;
             return;
         }
 }
@@ -594,7 +556,7 @@ static void test_missing_marker_is_named(void **state)
 
     vm_set(point_named(&f, "RKNE")->p, NAN, NAN, NAN);
     memset(&err, 0, sizeof err);
-    assert_int_equal(calib_static(&f.in, &s, &rep, &err), SOLVER_EMISSING);
+    assert_int_equal(calib_static(&f.si.in, &s, &rep, &err), SOLVER_EMISSING);
     assert_null(s);
     assert_string_equal(rep.missing, "RKNE");
     assert_true(rep.missing_empty);
@@ -602,7 +564,7 @@ static void test_missing_marker_is_named(void **state)
 
     drop_point(&f, "RKNE");
     memset(&err, 0, sizeof err);
-    assert_int_equal(calib_static(&f.in, &s, &rep, &err), SOLVER_EMISSING);
+    assert_int_equal(calib_static(&f.si.in, &s, &rep, &err), SOLVER_EMISSING);
     assert_string_equal(rep.missing, "RKNE");
     assert_false(rep.missing_empty);
     assert_string_equal(err.msg, "marker RKNE is not in the static trial");
@@ -611,14 +573,14 @@ static void test_missing_marker_is_named(void **state)
     fixture_free(&f);
     fixture_load(&f, "c3d/pyCGM/Static_trial.c3d");
     drop_point(&f, "LWRB");
-    assert_int_equal(calib_static(&f.in, &s, &rep, &err), SOLVER_EMISSING);
+    assert_int_equal(calib_static(&f.si.in, &s, &rep, &err), SOLVER_EMISSING);
     assert_string_equal(rep.missing, "LWRB");
 
     /* An optional marker (the heel) is only reported. */
     fixture_free(&f);
     fixture_load(&f, "c3d/pyCGM/Static_trial.c3d");
     drop_point(&f, "LHEE");
-    assert_int_equal(calib_static(&f.in, &s, &rep, &err), 0);
+    assert_int_equal(calib_static(&f.si.in, &s, &rep, &err), 0);
     assert_int_equal(solver_subject_marker_find(s, "LHEE"), -1);
     bool reported = false;
     for (size_t i = 0; i < rep.ndropped; i++)
@@ -721,14 +683,14 @@ static void test_lower_body_trial_gives_lower_body_subject(void **state)
     solver_subject *full = NULL, *low = NULL;
     calib_report rf, rl;
     solver_error err;
-    assert_int_equal(calib_static(&f.in, &full, &rf, &err), 0);
+    assert_int_equal(calib_static(&f.si.in, &full, &rf, &err), 0);
     static const char *const upper[] = {"LFHD", "RFHD", "LBHD", "RBHD", "C7",   "T10",  "CLAV",
                                         "STRN", "RBAK", "LSHO", "LUPA", "LELB", "LFRM", "LWRA",
                                         "LWRB", "LFIN", "RSHO", "RUPA", "RELB", "RFRM", "RWRA",
                                         "RWRB", "RFIN"};
     for (size_t i = 0; i < sizeof upper / sizeof *upper; i++)
         drop_point(&f, upper[i]);
-    assert_int_equal(calib_static(&f.in, &low, &rl, &err), 0);
+    assert_int_equal(calib_static(&f.si.in, &low, &rl, &err), 0);
     assert_true(rf.upper_body && rf.head && rf.hands);
     assert_false(rl.upper_body || rl.head || rl.hands);
     assert_int_equal(full->nbones, 19);
@@ -754,7 +716,7 @@ static void test_sacr_replaces_the_posterior_pelvis_markers(void **state)
     solver_subject *psis = NULL, *sacr = NULL;
     calib_report rp, rs;
     solver_error err;
-    assert_int_equal(calib_static(&f.in, &psis, &rp, &err), 0);
+    assert_int_equal(calib_static(&f.si.in, &psis, &rp, &err), 0);
     double mid[3];
     vm_mid(mid, point_named(&f, "LPSI")->p, point_named(&f, "RPSI")->p);
     calib_point *l = point_named(&f, "LPSI");
@@ -762,7 +724,7 @@ static void test_sacr_replaces_the_posterior_pelvis_markers(void **state)
     memcpy(l->name, "SACR", 5);
     vm_copy(l->p, mid);
     drop_point(&f, "RPSI");
-    assert_int_equal(calib_static(&f.in, &sacr, &rs, &err), 0);
+    assert_int_equal(calib_static(&f.si.in, &sacr, &rs, &err), 0);
     for (size_t k = 0; k < 6; k++) {
         const double *a = joint_of(&rp, compare_pairs[k][0]), *b = joint_of(&rs, compare_pairs[k][0]);
         assert_near(vm_dist(a, b), 0, 1e-9);
@@ -773,7 +735,7 @@ static void test_sacr_replaces_the_posterior_pelvis_markers(void **state)
     assert_int_equal(solver_subject_marker_find(sacr, "LPSI"), -1);
     /* Without either the pelvis cannot be framed: SACR is named. */
     drop_point(&f, "SACR");
-    assert_int_equal(calib_static(&f.in, &sacr, &rs, &err), SOLVER_EMISSING);
+    assert_int_equal(calib_static(&f.si.in, &sacr, &rs, &err), SOLVER_EMISSING);
     assert_string_equal(rs.missing, "LPSI");
     solver_subject_free(psis);
     solver_subject_free(sacr);
@@ -799,7 +761,7 @@ static void test_extra_markers_go_to_the_nearest_bone(void **state)
     calib_report r;
     solver_error err;
     memset(&err, 0, sizeof err);
-    int rc = calib_static(&f.in, &s, &r, &err);
+    int rc = calib_static(&f.si.in, &s, &r, &err);
     if (rc)
         print_error("%s\n", err.msg);
     assert_int_equal(rc, 0);
@@ -851,9 +813,9 @@ static void test_extra_markers_go_to_the_nearest_bone(void **state)
         kin->p[k] = 2 * kjc[k] - point_named(&f, "LKNE")->p[k];
         ain->p[k] = 2 * ajc[k] - point_named(&f, "LANK")->p[k];
     }
-    f.in.meas[CALIB_L_KNEE_WIDTH].value = NAN;
-    f.in.meas[CALIB_L_ANKLE_WIDTH].value = NAN;
-    assert_int_equal(calib_static(&f.in, &s, &r, &err), 0);
+    f.si.in.meas[CALIB_L_KNEE_WIDTH].value = NAN;
+    f.si.in.meas[CALIB_L_ANKLE_WIDTH].value = NAN;
+    assert_int_equal(calib_static(&f.si.in, &s, &r, &err), 0);
     assert_string_equal(extra_bone(&r, "LKNEin"), "femur_l");
     assert_string_equal(extra_bone(&r, "LANKin"), "tibia_l");
     assert_string_equal(r.meas[CALIB_L_KNEE_WIDTH].source, "estimated: LKNE-LKNEin minus diameter");
@@ -873,8 +835,8 @@ static void test_extra_markers_go_to_the_nearest_bone(void **state)
     snprintf(as[model->nassign].marker, SOLVER_NAME_MAX, "LF03");
     as[model->nassign].bone = solver_subject_bone_find(model, "tibia_l");
     model->nassign++;
-    f.in.model = model;
-    assert_int_equal(calib_static(&f.in, &s, &r, &err), 0);
+    f.si.in.model = model;
+    assert_int_equal(calib_static(&f.si.in, &s, &r, &err), 0);
     assert_string_equal(extra_bone(&r, "LF03"), "tibia_l");
     for (size_t i = 0; i < r.nextra; i++)
         if (!strcmp(r.extra[i].marker, "LF03"))
@@ -899,12 +861,12 @@ static void test_use_model_outputs_takes_vicon_joint_centres(void **state)
     TD_REQUIRE();
     cal_fixture f;
     fixture_load(&f, "c3d/pyCGM/Static_trial.c3d");
-    f.in.use_model_outputs = true;
+    f.si.in.use_model_outputs = true;
     solver_subject *s = NULL;
     calib_report r;
     solver_error err;
     memset(&err, 0, sizeof err);
-    int rc = calib_static(&f.in, &s, &r, &err);
+    int rc = calib_static(&f.si.in, &s, &r, &err);
     if (rc)
         print_error("%s\n", err.msg);
     assert_int_equal(rc, 0);
@@ -923,8 +885,8 @@ static void test_use_model_outputs_takes_vicon_joint_centres(void **state)
     solver_subject_free(s);
     /* Without the outputs the missing one is named. */
     s = NULL;
-    f.in.noutputs = 0;
-    assert_int_equal(calib_static(&f.in, &s, &r, &err), SOLVER_EMISSING);
+    f.si.in.noutputs = 0;
+    assert_int_equal(calib_static(&f.si.in, &s, &r, &err), SOLVER_EMISSING);
     assert_string_equal(r.missing, "LFEP");
     assert_null(s);
     fixture_free(&f);

@@ -9,7 +9,6 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <strings.h>
 
 #include <cmocka.h>
 
@@ -17,6 +16,7 @@
 #include <unistd.h>
 
 #include "clients/cmd.h"
+#include "clients/static_input.h"
 #include "protocol/trial.h"
 #include "solver/calib.h"
 #include "solver/solve.h"
@@ -134,7 +134,8 @@ static solver_subject *file_subject(const char *path)
 
 /* A full-body subject calibrated (solver/calib.h, built-in Plug-in Gait
  * model) from the mean marker positions of the shared static trial and the
- * measurements in its PROCESSING group. NULL when the data is absent. */
+ * measurements in its PROCESSING group, reduced as `bonecap calibrate
+ * static` does (clients/static_input.h). NULL when the data is absent. */
 static solver_subject *calibrated_subject(void)
 {
     char path[1024];
@@ -153,53 +154,16 @@ static solver_subject *calibrated_subject(void)
     assert_int_equal(proto_c3d_read(buf, (size_t)n, 0, &t, NULL), 0);
     free(buf);
 
-    calib_point *pts = calloc(t->npoints, sizeof *pts);
-    assert_non_null(pts);
-    size_t np = 0;
-    for (size_t p = 0; p < t->npoints; p++) {
-        if (t->kinds[p] != PROTO_POINT_MARKER || strlen(t->names[p]) >= SOLVER_NAME_MAX)
-            continue;
-        double sum[3] = {0, 0, 0};
-        size_t k = 0;
-        for (size_t fr = 0; fr < t->nframes; fr++) {
-            const float *x = proto_trial_xyz(t, fr, p);
-            if (isnan(x[0]))
-                continue;
-            sum[0] += x[0];
-            sum[1] += x[1];
-            sum[2] += x[2];
-            k++;
-        }
-        snprintf(pts[np].name, sizeof pts[np].name, "%s", t->names[p]);
-        if (k)
-            vm_scale(pts[np].p, sum, 1.0 / (double)k);
-        else
-            vm_set(pts[np].p, NAN, NAN, NAN);
-        np++;
-    }
-    calib_input in;
-    calib_input_init(&in);
-    in.markers = pts;
-    in.nmarkers = np;
-    in.name = t->nsubjects ? t->subject_names[0] : "static";
-    for (size_t i = 0; i < t->nparams; i++) {
-        const proto_param *pp = &t->params[i];
-        double v;
-        int id = calib_meas_find(pp->name);
-        if (strcasecmp(pp->group, "PROCESSING") || id < 0 || pp->type == PROTO_PARAM_CHAR ||
-            proto_param_double(pp, 0, &v) != 0 || !(v > 0))
-            continue;
-        in.meas[id].value = v;
-        snprintf(in.meas[id].source, sizeof in.meas[id].source, "c3d PROCESSING");
-    }
+    cli_static_input si;
+    assert_int_equal(cli_static_input_init(&si, t, 0, t->nframes - 1, NULL, false), 0);
     solver_subject *s = NULL;
     solver_error err;
     memset(&err, 0, sizeof err);
-    int rc = calib_static(&in, &s, NULL, &err);
+    int rc = calib_static(&si.in, &s, NULL, &err);
     if (rc != 0)
         print_error("calib_static %s: %s: %s\n", path, err.path, err.msg);
     assert_int_equal(rc, 0);
-    free(pts);
+    cli_static_input_fini(&si);
     proto_trial_free(t);
     return s;
 }
