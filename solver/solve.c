@@ -252,7 +252,7 @@ int solver_new(const solver_subject *subject, solver **out)
             }
     }
 
-    s->maxpts = maxm + 1;
+    s->maxpts = maxm + 2;   /* own markers, a rigid roll_ref, the anchor */
     s->pa = calloc(3 * s->maxpts, sizeof *s->pa);
     s->pb = calloc(3 * s->maxpts, sizeof *s->pb);
     s->pw = calloc(s->maxpts, sizeof *s->pw);
@@ -316,6 +316,7 @@ static double own_rms(const solver *s, size_t n, const double R[9], const double
 static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
                       const double Rref[9], const double *xyz, double R[9], double t[3])
 {
+    const double *prior = s->st[i] == SOLVER_TRACKED && s->hist[i].n ? s->R + 9 * i : Rref;
     const double *a0 = s->pa + 3 * k0, *a1 = s->pa + 3 * k1;
     const double *b0 = s->pb + 3 * k0, *b1 = s->pb + 3 * k1;
     double ul[3], uw[3], dref[3], M[9];
@@ -355,9 +356,10 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
      * axis). A marker on a descendant bone moves with the joint below: only
      * its coordinate along that joint's flexion axis (the child's local z)
      * is kept by a hinge, so the roll is the one that restores it (of the
-     * two, the one nearer the reference). Any other marker keeps its whole
-     * vector: the roll lines up its projection off the axis with the rest
-     * one (the method's marker vector against its rest vector). */
+     * two, the one nearer the prior: this bone's last tracked rotation, else
+     * the reference). Any other marker keeps its whole vector: the roll
+     * lines up its projection off the axis with the rest one (the method's
+     * marker vector against its rest vector). */
     int rr = s->subj->bones[i].roll_ref;
     if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr) && s->roll_hinge[i]) {
         double vl[3], vw[3], h0[3], uh[3];
@@ -371,12 +373,20 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
             double r = (vm_dot(vl, s->roll_axis + 3 * i) - C) / K;
             r = r > 1 ? 1 : r < -1 ? -1 : r;
             double phi0 = atan2(B, A - C), d = acos(r);
-            double p1 = remainder(phi0 + d, 2 * M_PI), p2 = remainder(phi0 - d, 2 * M_PI);
-            double q[4], Q[9], Rn[9];
-            vm_quat_axis_angle(q, uw, fabs(p1) <= fabs(p2) ? p1 : p2);
-            vm_quat_to_mat(Q, q);
-            vm_mat_mul(Rn, Q, R);
-            memcpy(R, Rn, sizeof Rn);
+            double best[9], best_tr = -4;
+            for (int k = -1; k <= 1; k += 2) {
+                double q[4], Q[9], Rn[9], D[9];
+                vm_quat_axis_angle(q, uw, phi0 + k * d);
+                vm_quat_to_mat(Q, q);
+                vm_mat_mul(Rn, Q, R);
+                vm_mat_tmul(D, Rn, prior);   /* trace grows as the angle shrinks */
+                double tr = D[0] + D[4] + D[8];
+                if (tr > best_tr) {
+                    best_tr = tr;
+                    memcpy(best, Rn, sizeof best);
+                }
+            }
+            memcpy(R, best, sizeof best);
         }
     } else if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr)) {
         double vl[3], vr[3], vw[3], pr[3], pw[3];
@@ -423,7 +433,7 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
 static bool roll_ref_wins(const solver *s, size_t i, size_t n, const double *xyz)
 {
     int rr = s->subj->bones[i].roll_ref;
-    if (rr < 0 || !vm_isfinite3(xyz + 3 * (size_t)rr))
+    if (rr < 0 || !s->roll_hinge[i] || !vm_isfinite3(xyz + 3 * (size_t)rr))
         return false;
     const double *b0 = s->pb + 3 * (n - 1);
     size_t far = 0;
@@ -566,6 +576,17 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
     if (nown >= 3)
         ok = solver_rigid_fit(s->pa, s->pb, s->pw, n, R, t, s->work) == SOLVER_OK;
     if (!ok && par_ok) {
+        /* A roll_ref that is not on a descendant keeps its whole vector in
+         * this bone's frame: it is one more point of the fit (not counted
+         * as an own marker). */
+        int rr = b->roll_ref;
+        if (rr >= 0 && !s->roll_hinge[i] && vm_isfinite3(xyz + 3 * (size_t)rr)) {
+            vm_copy(s->pa + 3 * n, s->roll_rest + 3 * i);
+            vm_copy(s->pb + 3 * n, xyz + 3 * (size_t)rr);
+            s->pw[n] = subj->markers[rr].weight;
+            s->pidx[n] = -2;
+            n++;
+        }
         vm_copy(s->pa + 3 * n, b->proximal);
         joint_world(s, i, s->pb + 3 * n);
         s->pw[n] = b->joint_weight;

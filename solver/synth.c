@@ -49,6 +49,7 @@ typedef struct synth_bone {
     int side;          /* -1 left, +1 right, 0 midline */
     double share;      /* fraction of a distributed chain angle (trunk, neck+head) */
     bool twist_only;   /* radius hanging off an ulna: it only pronates */
+    double twist_axis[3]; /* bone-local axis of that pronation */
 } synth_bone;
 
 typedef struct synth_marker {
@@ -465,8 +466,10 @@ static void joint_quat(const solver_synth *sy, size_t b, double t, double q[4])
         case SOLVER_SYNTH_TWIST: a = twist_angles(sb->role, sb->side, t); break;
         case SOLVER_SYNTH_ROM: a = rom_angles(sb->role, sb->side, t); break;
         }
-        if (sb->twist_only) /* a radius under its ulna: pronation only */
-            a.flex = a.abd = 0;
+        if (sb->twist_only) { /* a radius under its ulna: pronation only */
+            vm_quat_axis_angle(q, sb->twist_axis, a.axial);
+            return;
+        }
         if (sb->share > 0) {
             a.flex *= sb->share;
             a.abd *= sb->share;
@@ -612,6 +615,33 @@ static role role_from_name(const char *lower)
     return ROLE_OTHER;
 }
 
+/* The forearm pronates about the line from the radial head (the radius
+ * origin, at the elbow) to the ulnar head: use the ulna's marker farthest
+ * from the elbow (the ulnar styloid) at rest, in the radius frame; the radius
+ * long axis when the ulna has no marker. */
+static void twist_axis(const solver_subject *s, size_t rad, int ulna, double axis[3])
+{
+    const solver_bone *r = &s->bones[rad], *u = &s->bones[ulna];
+    double Rr[9], Ru[9], best = 0;
+    vm_set(axis, 0, 1, 0);
+    vm_quat_to_mat(Rr, r->rest_q);
+    vm_quat_to_mat(Ru, u->rest_q);
+    for (size_t m = 0; m < s->nmarkers; m++) {
+        if (s->markers[m].bone != ulna)
+            continue;
+        double w[3], d[3], l[3];
+        vm_mat_mulv(w, Ru, s->markers[m].pos);
+        vm_add(w, w, u->rest_p);
+        vm_sub(d, w, r->rest_p);
+        double n = vm_norm(d);
+        if (n > best) {
+            best = n;
+            vm_mat_tmulv(l, Rr, d);
+            vm_scale(axis, l, 1.0 / n);
+        }
+    }
+}
+
 static void classify(solver_synth *sy)
 {
     const solver_subject *s = sy->subject;
@@ -683,6 +713,8 @@ static void classify(solver_synth *sy)
         int par = s->bones[b].parent;
         sy->bones[b].twist_only = sy->bones[b].role == ROLE_RADIUS && par >= 0 &&
                                   sy->bones[par].role == ROLE_ULNA;
+        if (sy->bones[b].twist_only)
+            twist_axis(s, b, par, sy->bones[b].twist_axis);
     }
 }
 

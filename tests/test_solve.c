@@ -623,6 +623,7 @@ static void test_solve_recovers_random_chain_poses_exactly(void **state)
         chain_random_joints(&r, J);
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
+        solver_reset(sv); /* independent random poses: each frame a new stream */
         assert_int_equal(solver_solve(sv, xyz, f * 0.01, o, gaps), SOLVER_OK);
         check_exact(s, &truth, o, gaps, 1e-6, 1e-6);
         for (int i = 0; i < C_NB; i++) {
@@ -711,6 +712,7 @@ static void noise_run(solver_subject *s, bool fullbody, double *rms_deg, double 
         marker_xyz(s, &truth, xyz);
         for (size_t k = 0; k < 3 * s->nmarkers; k++)
             xyz[k] += 0.5 * rng_gauss(&r);
+        solver_reset(sv); /* independent random poses: each frame a new stream */
         assert_int_equal(solver_solve(sv, xyz, f * 0.01, o, NULL), SOLVER_OK);
         for (size_t i = 0; i < s->nbones; i++) {
             assert_int_equal(o[i].state, SOLVER_TRACKED);
@@ -792,6 +794,7 @@ static void test_occlusion_switches_to_anchored_and_two_point_fits(void **state)
         hide(s, xyz, "RKNE");   /* femur_r: hip anchor + RTHI */
         hide(s, xyz, "RTIB");   /* tibia_r: knee anchor + RANK */
         hide(s, xyz, "LTIB");   /* tibia_l: knee anchor + LANK */
+        solver_reset(sv); /* independent random poses: each frame a new stream */
         assert_int_equal(solver_solve(sv, xyz, f * 0.01, o, gaps), SOLVER_OK);
         check_exact(s, &truth, o, gaps, 1e-6, 1e-6);
         const int want[C_NB] = {3, 1, 1, 2, 0, 1, 1};
@@ -814,6 +817,7 @@ static void test_occlusion_switches_to_anchored_and_two_point_fits(void **state)
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
         hide(s, xyz, "RKNE");
+        solver_reset(sv); /* independent random poses: each frame a new stream */
         assert_int_equal(solver_solve(sv, xyz, f * 0.01, o, gaps), SOLVER_OK);
         double Rt[9], Re[9], dt[3], de[3];
         vm_quat_to_mat(Rt, truth.q[C_FEMUR_R]);
@@ -1034,6 +1038,7 @@ static void test_roll_marker_recovers_a_twisted_two_point_bone(void **state)
         quat_axis_deg(J[C_FEMUR_L], lkne[0], lkne[1], lkne[2], twist);
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
+        solver_reset(sv); /* independent random poses: each frame a new stream */
         assert_int_equal(solver_solve(sv, xyz, f * 0.01, o, gaps), SOLVER_OK);
         assert_int_equal(o[C_FEMUR_L].state, SOLVER_TRACKED);
         assert_int_equal(o[C_FEMUR_L].markers, 1);

@@ -577,19 +577,19 @@ static void test_same_seed_gives_the_same_bits(void **state)
  * without markers only follow their parent (their own joint motion cannot be
  * seen) and are left out. */
 typedef struct walk_errors {
-    double body_deg, body_mm, arm_deg, arm_mm;
+    double body_deg, body_mm, arm_deg, arm_mm, hand_deg, hand_mm;
 } walk_errors;
 
 static bool is_arm(const char *role)
 {
-    return !strcmp(role, "humerus") || !strcmp(role, "ulna") || !strcmp(role, "radius") ||
-           !strcmp(role, "hand");
+    return !strcmp(role, "humerus") || !strcmp(role, "ulna") || !strcmp(role, "radius");
 }
 
-static walk_errors solve_walk(const solver_subject *s, const char *label, double noise)
+static walk_errors solve_motion(const solver_subject *s, const char *label,
+                                solver_synth_motion motion, double noise)
 {
     size_t nb = s->nbones, nm = s->nmarkers, frames = 1000;
-    solver_synth *sy = make_synth(s, SOLVER_SYNTH_WALK, noise, 0, 0, 0, 11);
+    solver_synth *sy = make_synth(s, motion, noise, 0, 0, 0, 11);
     solver *slv = NULL;
     assert_int_equal(solver_new(s, &slv), 0);
     double *xyz = malloc(nm * 3 * sizeof *xyz);
@@ -606,10 +606,11 @@ static walk_errors solve_walk(const solver_subject *s, const char *label, double
             sq_pos[b] += d * d;
         }
     }
-    printf("solver on synthetic walk (%s, %zu bones, %zu markers, noise %.2f mm, %zu frames):\n",
-           label, nb, nm, noise, frames);
+    static const char *const mnames[] = {"walk", "twist", "rom", "run"};
+    printf("solver on synthetic %s (%s, %zu bones, %zu markers, noise %.2f mm, %zu frames):\n",
+           (size_t)motion < 4 ? mnames[motion] : "?", label, nb, nm, noise, frames);
     printf("  %-12s %-8s %7s %9s %9s\n", "bone", "role", "markers", "rms_deg", "rms_mm");
-    walk_errors e = {0, 0, 0, 0};
+    walk_errors e = {0, 0, 0, 0, 0, 0};
     for (size_t b = 0; b < nb; b++) {
         double ra = sqrt(sq_ang[b] / (double)frames), rp = sqrt(sq_pos[b] / (double)frames);
         int own = 0;
@@ -620,13 +621,14 @@ static walk_errors solve_walk(const solver_subject *s, const char *label, double
                own ? "" : "  (no markers: not counted)");
         if (!own)
             continue;
-        double *wd = is_arm(role) ? &e.arm_deg : &e.body_deg;
-        double *wm = is_arm(role) ? &e.arm_mm : &e.body_mm;
+        bool hand = !strcmp(role, "hand");
+        double *wd = hand ? &e.hand_deg : is_arm(role) ? &e.arm_deg : &e.body_deg;
+        double *wm = hand ? &e.hand_mm : is_arm(role) ? &e.arm_mm : &e.body_mm;
         *wd = fmax(*wd, ra);
         *wm = fmax(*wm, rp);
     }
-    printf("  worst: body %.3f deg %.3f mm, arms %.3f deg %.3f mm (criterion 1 deg, 2 mm)\n",
-           e.body_deg, e.body_mm, e.arm_deg, e.arm_mm);
+    printf("  worst: body %.3f deg %.3f mm, arms %.3f deg %.3f mm, hands %.3f deg %.3f mm\n",
+           e.body_deg, e.body_mm, e.arm_deg, e.arm_mm, e.hand_deg, e.hand_mm);
     free(xyz);
     free(truth);
     free(got);
@@ -642,45 +644,56 @@ static void test_solver_recovers_synthetic_walk_of_code_subject(void **state)
     (void)state;
     solver_subject *s = code_subject();
     /* four markers on every bone: the done-criterion holds everywhere */
-    walk_errors e = solve_walk(s, "subject built in code", 0.5);
-    assert_true(e.body_deg <= 1.0 && e.arm_deg <= 1.0);
-    assert_true(e.body_mm <= 2.0 && e.arm_mm <= 2.0);
+    walk_errors e = solve_motion(s, "subject built in code", SOLVER_SYNTH_WALK, 0.5);
+    assert_true(e.body_deg <= 1.0 && e.arm_deg <= 1.0 && e.hand_deg <= 1.0);
+    assert_true(e.body_mm <= 2.0 && e.arm_mm <= 2.0 && e.hand_mm <= 2.0);
     /* noise-free: exact */
-    e = solve_walk(s, "subject built in code", 0.0);
-    assert_true(e.body_deg <= 1e-6 && e.arm_deg <= 1e-6);
-    assert_true(e.body_mm <= 1e-6 && e.arm_mm <= 1e-6);
+    e = solve_motion(s, "subject built in code", SOLVER_SYNTH_WALK, 0.0);
+    assert_true(e.body_deg <= 1e-6 && e.arm_deg <= 1e-6 && e.hand_deg <= 1e-6);
+    assert_true(e.body_mm <= 1e-6 && e.arm_mm <= 1e-6 && e.hand_mm <= 1e-6);
     solver_subject_free(s);
 }
 
-/* The Plug-in Gait marker set on the full body. The done-criterion (1 deg,
- * 2 mm RMS at 0.5 mm noise) is asserted for the pelvis, legs, feet, torso
- * and head. The arms do not meet it yet, for reasons in the local-mode
- * method rather than in the data:
- *   - the ulna has one marker (WRB): with the elbow anchor that is two
- *     points, and the solver takes the minimal rotation onto the anchor-WRB
- *     direction, which is not the elbow's flexion rotation when that
- *     direction is not perpendicular to the flexion axis: ~3 deg RMS in the
- *     walk and ~10 deg in the twist motion even without noise (the hand,
- *     with one marker FIN, the same way: ~3 deg in the twist);
- *   - on the subject calibrated from the shared static trial, UPA lies
- *     about 14 mm off the shoulder-ELB line, so 0.5 mm of noise becomes
- *     ~2.5 deg of humerus roll (the generic model's geometry is better).
- * The arms are held to a regression bound until the solver constrains
- * them better (hinge at the elbow, forearm markers for the humerus roll). */
-#define ARM_DEG_BOUND 4.0
-#define ARM_MM_BOUND 3.5
-
+/* The Plug-in Gait marker set on the full body: the done-criterion (1 deg,
+ * 2 mm RMS per bone at 0.5 mm noise) for every bone with markers. The arms
+ * rely on the two-point rules: the ulna (WRB) and hand (FIN) turn about
+ * their joint's flexion axis first, the humerus rolls by the hinge law from
+ * the forearm's WRB, the radius by WRB against its rest vector. */
 static void check_pig_walk(const solver_subject *s, const char *label)
 {
-    walk_errors e = solve_walk(s, label, 0.5);
+    walk_errors e = solve_motion(s, label, SOLVER_SYNTH_WALK, 0.5);
     assert_true(e.body_deg <= 1.0);
     assert_true(e.body_mm <= 2.0);
-    if (e.arm_deg > 1.0 || e.arm_mm > 2.0)
-        printf("  NOTE: arms miss the 1 deg / 2 mm criterion (%.2f deg, %.2f mm): see the "
-               "comment above check_pig_walk\n",
-               e.arm_deg, e.arm_mm);
-    assert_true(e.arm_deg <= ARM_DEG_BOUND);
-    assert_true(e.arm_mm <= ARM_MM_BOUND);
+    assert_true(e.arm_deg <= 1.0);
+    assert_true(e.arm_mm <= 2.0);
+    assert_true(e.hand_deg <= 1.0);
+    assert_true(e.hand_mm <= 2.0);
+}
+
+/* Forearm twist (+-80 deg pronation) and range of motion (shoulder circles,
+ * knee to 100 deg): the same bounds for everything but the hands. A hand
+ * with one marker (FIN) and the wrist anchor has two points: its radial/
+ * ulnar deviation and its roll cannot be told apart, so the hands are held
+ * to a looser bound. */
+static void test_solver_follows_twist_and_range_of_motion(void **state)
+{
+    (void)state;
+    solver_subject *s = file_subject(GENERIC_MODEL);
+    if (!s) {
+        fprintf(stderr, "skip: %s absent\n", GENERIC_MODEL);
+        skip();
+    }
+    const solver_synth_motion motions[2] = {SOLVER_SYNTH_TWIST, SOLVER_SYNTH_ROM};
+    for (int k = 0; k < 2; k++) {
+        walk_errors e = solve_motion(s, GENERIC_MODEL, motions[k], 0.5);
+        assert_true(e.body_deg <= 1.0);
+        assert_true(e.body_mm <= 2.0);
+        assert_true(e.arm_deg <= 1.0);
+        assert_true(e.arm_mm <= 2.0);
+        assert_true(e.hand_deg <= 5.0);
+        assert_true(e.hand_mm <= 2.0);
+    }
+    solver_subject_free(s);
 }
 
 static void test_solver_recovers_synthetic_walk_of_calibrated_full_body(void **state)
@@ -878,6 +891,7 @@ int main(void)
         cmocka_unit_test(test_solver_recovers_synthetic_walk_of_code_subject),
         cmocka_unit_test(test_solver_recovers_synthetic_walk_of_calibrated_full_body),
         cmocka_unit_test(test_solver_recovers_synthetic_walk_of_generic_model),
+        cmocka_unit_test(test_solver_follows_twist_and_range_of_motion),
     };
     return cmocka_run_group_tests_name("synth", tests, NULL, NULL);
 }
