@@ -373,16 +373,29 @@ static void test_static_joint_centres_on_gait_trials_with_estimated_measurements
 
 /* -------------------------------------------- solved dynamic trials --- */
 
+/* Joint centres the solver places (bone origins) against Vicon's stored
+ * ones: hips, knees, ankles (the issue's criterion), then shoulders, elbows
+ * and wrists where the trial has the upper body (printed, held to a looser
+ * bound: Vicon re-applies its rules every frame, so its elbow moves with
+ * flexion and twist while a calibrated bone does not - see the notes). */
+#define NJ 12
+static const char *const jbone[NJ] = {"femur_l", "femur_r", "tibia_l", "tibia_r",
+                                      "talus_l", "talus_r", "humerus_l", "humerus_r",
+                                      "ulna_l", "ulna_r", "hand_l", "hand_r"};
+static const char *const jvicon[NJ] = {"LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO",
+                                       "LCLO", "RCLO", "LHUO", "RHUO", "LRAO", "RRAO"};
+static const char *const jname[NJ] = {"hip_l",      "hip_r",      "knee_l",  "knee_r",
+                                      "ankle_l",    "ankle_r",    "shoulder_l", "shoulder_r",
+                                      "elbow_l",    "elbow_r",    "wrist_l", "wrist_r"};
+
 typedef struct dyn_result {
-    double mean[6]; /* hip l r, knee l r, ankle l r */
-    size_t n[6];
+    double mean[NJ];
+    size_t n[NJ];
+    bool present[NJ];
 } dyn_result;
 
 static void solve_and_compare(const solver_subject *s, const proto_trial *t, dyn_result *r)
 {
-    static const char *const bones[6] = {"femur_l", "femur_r", "tibia_l",
-                                         "tibia_r", "talus_l", "talus_r"};
-    static const char *const vic[6] = {"LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO"};
     memset(r, 0, sizeof *r);
     solver *sv = NULL;
     assert_int_equal(solver_new(s, &sv), 0);
@@ -394,15 +407,16 @@ static void solve_and_compare(const solver_subject *s, const proto_trial *t, dyn
     assert_non_null(poses);
     for (size_t m = 0; m < s->nmarkers; m++)
         map[m] = find_point(t, s->markers[m].name);
-    int bi[6];
-    long vi[6];
-    for (int k = 0; k < 6; k++) {
-        bi[k] = solver_subject_bone_find(s, bones[k]);
-        vi[k] = find_point(t, vic[k]);
-        assert_true(bi[k] >= 0);
-        assert_true(vi[k] >= 0);
+    int bi[NJ];
+    long vi[NJ];
+    for (int k = 0; k < NJ; k++) {
+        bi[k] = solver_subject_bone_find(s, jbone[k]);
+        vi[k] = find_point(t, jvicon[k]);
+        r->present[k] = bi[k] >= 0 && vi[k] >= 0;
+        if (k < 6)
+            assert_true(r->present[k]); /* every trial here has the lower body */
     }
-    double sum[6] = {0};
+    double sum[NJ] = {0};
     for (size_t f = 0; f < t->nframes; f++) {
         for (size_t m = 0; m < s->nmarkers; m++) {
             const float *x = map[m] >= 0 ? proto_trial_xyz(t, f, (size_t)map[m]) : NULL;
@@ -410,7 +424,9 @@ static void solve_and_compare(const solver_subject *s, const proto_trial *t, dyn
                 xyz[3 * m + k] = x ? x[k] : NAN;
         }
         assert_int_equal(solver_solve(sv, xyz, (double)f / t->rate, poses, NULL), 0);
-        for (int k = 0; k < 6; k++) {
+        for (int k = 0; k < NJ; k++) {
+            if (!r->present[k])
+                continue;
             const float *v = proto_trial_xyz(t, f, (size_t)vi[k]);
             if (!isfinite(v[0]) || poses[bi[k]].state != SOLVER_TRACKED)
                 continue;
@@ -419,7 +435,7 @@ static void solve_and_compare(const solver_subject *s, const proto_trial *t, dyn
             r->n[k]++;
         }
     }
-    for (int k = 0; k < 6; k++)
+    for (int k = 0; k < NJ; k++)
         r->mean[k] = r->n[k] ? sum[k] / (double)r->n[k] : NAN;
     free(map);
     free(xyz);
@@ -430,7 +446,7 @@ static void solve_and_compare(const solver_subject *s, const proto_trial *t, dyn
 typedef struct dyn_case {
     static_case cal;
     const char *dynamic;
-    double lim_hip, lim_knee, lim_ankle;
+    double lim_hip, lim_knee, lim_ankle, lim_upper;
 } dyn_case;
 
 static void check_dynamic(const dyn_case *c)
@@ -442,16 +458,17 @@ static void check_dynamic(const dyn_case *c)
     proto_trial *t = load_trial(c->dynamic);
     dyn_result r;
     solve_and_compare(s, t, &r);
-    static const char *const names[6] = {"hip_l", "hip_r", "knee_l", "knee_r", "ankle_l",
-                                         "ankle_r"};
     fprintf(stderr, "  %-42s", c->dynamic);
-    for (int k = 0; k < 6; k++)
-        fprintf(stderr, " %s %.2f (%zu)", names[k], r.mean[k], r.n[k]);
+    for (int k = 0; k < NJ; k++)
+        if (r.present[k])
+            fprintf(stderr, "%s %s %.2f (%zu)", k == 6 ? "\n  " : "", jname[k], r.mean[k], r.n[k]);
     fprintf(stderr, "\n");
-    for (int k = 0; k < 6; k++) {
+    for (int k = 0; k < NJ; k++) {
+        if (!r.present[k])
+            continue;
         assert_true(r.n[k] > t->nframes / 2);
-        double lim = k < 2 ? c->lim_hip : k < 4 ? c->lim_knee : c->lim_ankle;
-        assert_at_most_(r.mean[k], lim, names[k], __FILE__, __LINE__);
+        double lim = k < 2 ? c->lim_hip : k < 4 ? c->lim_knee : k < 6 ? c->lim_ankle : c->lim_upper;
+        assert_at_most_(r.mean[k], lim, jname[k], __FILE__, __LINE__);
     }
     proto_trial_free(t);
     solver_subject_free(s);
@@ -464,9 +481,9 @@ static void test_solved_joint_centres_follow_vicon_on_dynamic_trials(void **stat
     /* The criterion: knee and ankle within 10 mm mean, hips 15 mm. */
     static const dyn_case cases[] = {
         {{"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d", NULL, 16, 0, true, 0, 0, 0, 0},
-         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 15, 10, 10},
+         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 15, 10, 10, 15},
         {{"c3d/c3d.org/sample03/gait-pig.c3d", NULL, 0, 51, false, 0, 0, 0, 0},
-         "c3d/c3d.org/sample03/gait-pig.c3d", 15, 10, 10},
+         "c3d/c3d.org/sample03/gait-pig.c3d", 15, 10, 10, 1000},
     };
     fprintf(stderr, "solved joint centre - Vicon, mean over frames (mm) (frames):\n");
     for (size_t i = 0; i < sizeof cases / sizeof *cases; i++)
@@ -484,7 +501,7 @@ static void test_solved_joint_centres_on_movement_trial_are_bounded(void **state
      * No rigid shank can be within 10 mm of both ends; the rigid solve splits
      * the difference. These bounds guard against regressions. */
     static const dyn_case c = {{"c3d/pyCGM/Static_trial.c3d", NULL, 0, 0, true, 0, 0, 0, 0},
-                               "c3d/pyCGM/Movement_trial.c3d", 15, 30, 30};
+                               "c3d/pyCGM/Movement_trial.c3d", 15, 30, 30, 50};
     fprintf(stderr, "solved joint centre - Vicon on Movement_trial (mm):\n");
     check_dynamic(&c);
 }
@@ -498,7 +515,7 @@ static void test_solved_joint_centres_on_sample04_are_bounded(void **state)
      * not the criterion. */
     static const dyn_case c = {{"c3d/c3d.org/sample04/sub_labels.c3d", NULL, 0, 101, false, 0, 0,
                                 0, 0},
-                               "c3d/c3d.org/sample04/sub_labels.c3d", 40, 60, 50};
+                               "c3d/c3d.org/sample04/sub_labels.c3d", 40, 60, 50, 1000};
     fprintf(stderr, "solved joint centre - Vicon on sample04 (mm):\n");
     check_dynamic(&c);
 }
