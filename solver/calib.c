@@ -79,6 +79,41 @@ int calib_chord(const double a[3], const double b[3], const double c[3], double 
     return 0;
 }
 
+int calib_kad_vertex(const double kax[3], const double kd1[3], const double kd2[3],
+                     const double ref[3], double out[3])
+{
+    double e1[3], e2[3], n[3], m[3], p[2][3];
+    vm_sub(e1, kd1, kax);
+    vm_sub(e2, kd2, kax);
+    vm_cross(n, e1, e2);
+    double side = (vm_dist(kax, kd1) + vm_dist(kax, kd2) + vm_dist(kd1, kd2)) / 3.0;
+    if (!(vm_normalize(n) > 1e-9 * side * side) || !(side > 0))
+        return SOLVER_ESINGULAR;
+    for (int k = 0; k < 3; k++)
+        m[k] = (kax[k] + kd1[k] + kd2[k]) / 3.0;
+    /* Three perpendicular arms of length a = s / sqrt(2): the corner lies
+     * a / sqrt(3) = s / sqrt(6) from the centroid of their tips. */
+    double h = side / sqrt(6.0);
+    vm_axpy(p[0], m, h, n);
+    vm_axpy(p[1], m, -h, n);
+    vm_copy(out, vm_dist(p[0], ref) <= vm_dist(p[1], ref) ? p[0] : p[1]);
+    return 0;
+}
+
+double calib_axis_angle(const double axis[3], const double u[3], const double v[3])
+{
+    double a[3], pu[3], pv[3], x[3];
+    vm_copy(a, axis);
+    if (!(vm_normalize(a) > 0))
+        return NAN;
+    vm_axpy(pu, u, -vm_dot(u, a), a);
+    vm_axpy(pv, v, -vm_dot(v, a), a);
+    if (!(vm_normalize(pu) > 0) || !(vm_normalize(pv) > 0))
+        return NAN;
+    vm_cross(x, pu, pv);
+    return atan2(vm_dot(x, a), vm_dot(pu, pv)) * 180.0 / 3.14159265358979323846;
+}
+
 double calib_asis_troc_estimate(double leg_length)
 {
     return ATD_SLOPE * leg_length - ATD_OFFSET;
@@ -323,6 +358,14 @@ typedef struct ctx {
     calib_report *rep;
     solver_error *err;
     double r; /* marker radius */
+    /* Per side (0 left, 1 right), set before the measurements: a Knee
+     * Alignment Device seen (then vkne is its virtual KNE), the medial
+     * malleolus marker seen (NULL when not), and the knee point the rules
+     * hang the knee centre from (the KNE marker or vkne). */
+    bool kad[2];
+    double vkne[2][3];
+    const double *mal[2];
+    const double *kne[2];
 } ctx;
 
 static void set_err(ctx *c, const char *fmt, const char *arg)
@@ -511,7 +554,10 @@ static bool have(const calib_meas *m)
 }
 
 static const char *const knee_medial[] = {"KNEin", "KNEM", "MKNE", "KNM", NULL};
-static const char *const ankle_medial[] = {"ANKin", "ANKM", "MANK", "MMAL", "MAL", NULL};
+static const char *const ankle_medial[] = {"ANKin", "ANKM", "MANK", "MMAL", "MAL", "MED", "MMA",
+                                           NULL};
+/* The Knee Alignment Device's markers (Plug-in Gait names, after the side letter). */
+static const char *const kad_names[] = {"KAX", "KD1", "KD2"};
 
 /* Width from a medial marker: centre distance less one marker diameter. */
 static bool medial_width(ctx *c, char side, const char *lateral, const char *const *suffixes,
@@ -551,12 +597,12 @@ static void complete_measurements(ctx *c, calib_meas *m, bool upper)
     for (int s = 0; s < 2; s++) {
         int id = s ? CALIB_R_LEG : CALIB_L_LEG;
         if (!have(&m[id])) {
-            char a[8], k[8], n[8];
+            char a[8], n[8];
             snprintf(a, sizeof a, "%cASI", sides[s]);
-            snprintf(k, sizeof k, "%cKNE", sides[s]);
             snprintf(n, sizeof n, "%cANK", sides[s]);
-            set_meas(&m[id], vm_dist(mk(c, a), mk(c, k)) + vm_dist(mk(c, k), mk(c, n)),
-                     "estimated: ASIS-KNE-ANK marker path");
+            set_meas(&m[id], vm_dist(mk(c, a), c->kne[s]) + vm_dist(c->kne[s], mk(c, n)),
+                     c->kad[s] ? "estimated: ASIS-KAD knee-ANK marker path"
+                               : "estimated: ASIS-KNE-ANK marker path");
         }
     }
     double leg = 0.5 * (m[CALIB_L_LEG].value + m[CALIB_R_LEG].value);
@@ -648,24 +694,60 @@ static int compute_geometry(ctx *c, const calib_meas *m, bool upper, bool head, 
         snprintf(kne, sizeof kne, "%cKNE", sides[s]);
         snprintf(tib, sizeof tib, "%cTIB", sides[s]);
         snprintf(ank, sizeof ank, "%cANK", sides[s]);
-        double w[3];
+        char kax[8];
+        snprintf(kax, sizeof kax, "%cKAX", sides[s]);
+        double w[3], wthi[3];
         double dk = m[s ? CALIB_R_KNEE_WIDTH : CALIB_L_KNEE_WIDTH].value / 2 + r;
+        /* With a KAD the plane of the chord is that of the hip centre, the
+         * virtual KNE and KAX, which contains the knee flexion axis; the
+         * thigh wand plane gives the thigh rotation offset. */
+        const double *plane = c->kad[s] ? mk(c, kax) : mk(c, thi);
         if (!c->in->use_model_outputs &&
-            calib_chord(mk(c, thi), hjc[s], mk(c, kne), dk, NULL, w) != 0) {
-            set_err(c, "knee rule degenerate (%s, thigh marker and hip collinear or too close)",
+            calib_chord(plane, hjc[s], c->kne[s], dk, NULL, w) != 0) {
+            set_err(c, c->kad[s] ? "knee rule degenerate (%s, KAD and hip collinear or too close)"
+                                 : "knee rule degenerate (%s, thigh marker and hip collinear or "
+                                   "too close)",
                     kne);
             return SOLVER_ESINGULAR;
         }
         if ((rc = joint(c, s ? "knee_r" : "knee_l", s ? "RFEO" : "LFEO", NULL, w, kjc[s])))
             return rc;
+        if (c->rep && c->kad[s] &&
+            calib_chord(mk(c, thi), hjc[s], c->kne[s], dk, NULL, wthi) == 0) {
+            double ax[3], u[3], v[3];
+            vm_sub(ax, hjc[s], c->kne[s]);
+            vm_sub(u, wthi, c->kne[s]);
+            vm_sub(v, kjc[s], c->kne[s]);
+            c->rep->thigh_rotation[s] = (s ? -1.0 : 1.0) * calib_axis_angle(ax, u, v);
+        }
         double da = m[s ? CALIB_R_ANKLE_WIDTH : CALIB_L_ANKLE_WIDTH].value / 2 + r;
-        if (!c->in->use_model_outputs &&
-            calib_chord(mk(c, tib), kjc[s], mk(c, ank), da, NULL, w) != 0) {
+        /* The ankle chord's plane: both malleoli when the medial one is seen
+         * (the centre on its side), else the KAD axis, else the shank wand. */
+        int arc;
+        if (c->mal[s]) {
+            double toward[3];
+            vm_sub(toward, c->mal[s], mk(c, ank));
+            arc = calib_chord(c->mal[s], kjc[s], mk(c, ank), da, toward, w);
+        } else {
+            arc = calib_chord(c->kad[s] ? mk(c, kax) : mk(c, tib), kjc[s], mk(c, ank), da, NULL, w);
+        }
+        if (!c->in->use_model_outputs && arc != 0) {
             set_err(c, "ankle rule degenerate (%s, tibia marker and knee collinear)", ank);
             return SOLVER_ESINGULAR;
         }
         if ((rc = joint(c, s ? "ankle_r" : "ankle_l", s ? "RTIO" : "LTIO", NULL, w, ajc[s])))
             return rc;
+        if (c->rep && (c->kad[s] || c->mal[s])) {
+            /* Knee axis lateral = knee point - knee centre; ankle axis
+             * lateral = ANK - ankle centre; about the tibia's proximal axis
+             * an external rotation is positive on the left, negative on the
+             * right. */
+            double ax[3], u[3], v[3];
+            vm_sub(ax, kjc[s], ajc[s]);
+            vm_sub(u, c->kne[s], kjc[s]);
+            vm_sub(v, mk(c, ank), ajc[s]);
+            c->rep->tibial_torsion[s] = (s ? -1.0 : 1.0) * calib_axis_angle(ax, u, v);
+        }
     }
 
     /* Pelvis bone: origin mid-hip, y up, z right. */
@@ -683,14 +765,13 @@ static int compute_geometry(ctx *c, const calib_meas *m, bool upper, bool head, 
 
     for (int s = 0; s < 2; s++) {
         const double sign = s ? 1.0 : -1.0; /* lateral = sign * right */
-        char kne[8], ank[8], toem[8];
-        snprintf(kne, sizeof kne, "%cKNE", sides[s]);
+        char ank[8], toem[8];
         snprintf(ank, sizeof ank, "%cANK", sides[s]);
         snprintf(toem, sizeof toem, "%cTOE", sides[s]);
         double y[3], z[3];
         bone_geo *fe = &g->b[pig_index(s ? "femur_r" : "femur_l")];
         vm_sub(y, hjc[s], kjc[s]);
-        vm_sub(z, mk(c, kne), kjc[s]);
+        vm_sub(z, c->kne[s], kjc[s]);
         vm_scale(z, z, sign);
         if (frame_yz(y, z, fe->R))
             return SOLVER_ESINGULAR;
@@ -1026,7 +1107,7 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
     if (!rep)
         rep = &local_rep;
     memset(rep, 0, sizeof *rep);
-    ctx c = {in, rep, err, 0};
+    ctx c = {.in = in, .rep = rep, .err = err, .r = 0};
     if (!in || !out || !(in->marker_diameter > 0) || (in->nmarkers && !in->markers)) {
         if (err)
             snprintf(err->msg, sizeof err->msg, "bad calibration input");
@@ -1045,9 +1126,56 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
         goto fail;
     }
 
-    /* 1. Which parts can be calibrated. */
-    if ((rc = need_all(&c, req_lower, sizeof req_lower / sizeof *req_lower)))
-        goto fail;
+    /* 1. Which parts can be calibrated. A Knee Alignment Device seen in
+     * the static replaces the KNE marker of its side (Plug-in Gait). */
+    for (int sd = 0; sd < 2; sd++) {
+        rep->thigh_rotation[sd] = NAN;
+        rep->tibial_torsion[sd] = NAN;
+        char n[16];
+        c.kad[sd] = true;
+        for (size_t k = 0; k < sizeof kad_names / sizeof *kad_names; k++) {
+            snprintf(n, sizeof n, "%c%s", sd ? 'R' : 'L', kad_names[k]);
+            c.kad[sd] = c.kad[sd] && mk(&c, n);
+        }
+        for (size_t k = 0; !c.mal[sd] && ankle_medial[k]; k++) {
+            snprintf(n, sizeof n, "%c%s", sd ? 'R' : 'L', ankle_medial[k]);
+            c.mal[sd] = mk(&c, n);
+        }
+    }
+    for (size_t i = 0; i < sizeof req_lower / sizeof *req_lower; i++) {
+        const char *n = req_lower[i];
+        if (!strcmp(n + 1, "KNE") && c.kad[n[0] == 'R'])
+            continue;
+        if ((rc = need(&c, n)))
+            goto fail;
+    }
+    for (int sd = 0; sd < 2; sd++) {
+        char n[16];
+        if (!c.kad[sd]) {
+            snprintf(n, sizeof n, "%cKNE", sd ? 'R' : 'L');
+            c.kne[sd] = mk(&c, n);
+            continue;
+        }
+        /* The device's corner is the one on the leg's side: nearer the
+         * midpoint of ASIS and ankle marker than its mirror image. */
+        const double *p[3];
+        double ref[3];
+        for (size_t k = 0; k < 3; k++) {
+            snprintf(n, sizeof n, "%c%s", sd ? 'R' : 'L', kad_names[k]);
+            p[k] = mk(&c, n);
+        }
+        vm_mid(ref, mk(&c, sd ? "RASI" : "LASI"), mk(&c, sd ? "RANK" : "LANK"));
+        if (calib_kad_vertex(p[0], p[1], p[2], ref, c.vkne[sd])) {
+            set_err(&c, "knee alignment device degenerate (%s markers collinear)",
+                    sd ? "RKAX RKD1 RKD2" : "LKAX LKD1 LKD2");
+            rc = SOLVER_ESINGULAR;
+            goto fail;
+        }
+        c.kne[sd] = c.vkne[sd];
+    }
+    memcpy(rep->kad, c.kad, sizeof rep->kad);
+    rep->mal[0] = c.mal[0] != NULL;
+    rep->mal[1] = c.mal[1] != NULL;
     if (!(mk(&c, "LPSI") && mk(&c, "RPSI")) && !mk(&c, "SACR")) {
         /* Name the marker the user most likely lacks. */
         const char *miss = marker_state(&c, "SACR") != 0 ? "SACR"
@@ -1159,6 +1287,11 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
         const double *p = mk(&c, mm.markers[i].name);
         if (bi < 0)
             continue; /* its bone is omitted */
+        /* A KNE the KAD replaced sits where the device's corner was, which
+         * is where the dynamic trials' KNE marker goes. */
+        for (int sd = 0; !p && sd < 2; sd++)
+            if (c.kad[sd] && !strcasecmp(mm.markers[i].name, sd ? "RKNE" : "LKNE"))
+                p = c.vkne[sd];
         if (!p) {
             /* Required markers were checked above; others are optional. */
             if (rep->ndropped < CALIB_MAX_NOTES)

@@ -8,7 +8,11 @@
  *   hip       Davis et al. 1991 regression in the pelvis frame;
  *   knee      chord rule: KneeWidth/2 + marker radius from KNE, in the plane
  *             of hip centre, THI and KNE, right angle at the joint centre;
- *   ankle     chord rule with knee centre, TIB, ANK and AnkleWidth;
+ *             with a Knee Alignment Device (KAX KD1 KD2) the device's corner
+ *             replaces KNE and KAX replaces THI;
+ *   ankle     chord rule with knee centre, TIB, ANK and AnkleWidth; a medial
+ *             malleolus marker (MAL ...) replaces TIB and gives the width,
+ *             else a KAD's KAX does;
  *   shoulder  chord rule: ShoulderOffset + radius from SHO, plane of the
  *             thorax origin, SHO and the thorax "wand" direction;
  *   elbow     chord rule: ElbowWidth/2 + radius from ELB, plane of the
@@ -55,6 +59,23 @@ void calib_hip_regression(double mean_leg, double asis_troc, double inter_asis,
 
 /* Plug-in Gait's estimate of the ASIS-trochanter distance: 0.1288 L - 48.56. */
 double calib_asis_troc_estimate(double leg_length);
+
+/* Knee Alignment Device (KAD). The device's three arms meet at right angles
+ * at its corner, which rests on the lateral knee; the markers KAX (on the
+ * arm along the knee flexion axis), KD1 and KD2 sit one arm length from it,
+ * so they form an equilateral triangle of side s and the corner lies
+ * s / sqrt(6) from the triangle's centroid along its normal. Of the two
+ * such points this returns the one nearer ref (a point on the leg's medial
+ * side of the device, e.g. the midpoint of the hip centre and the ankle
+ * marker). The result is Plug-in Gait's virtual KNE marker. Returns 0, or
+ * SOLVER_ESINGULAR when the three markers are collinear. */
+int calib_kad_vertex(const double kax[3], const double kd1[3], const double kd2[3],
+                     const double ref[3], double out[3]);
+
+/* Signed angle (degrees) from u to v about axis, both projected onto the
+ * plane perpendicular to axis: positive when the turn from u to v is
+ * anticlockwise looking down axis. NaN when a projection vanishes. */
+double calib_axis_angle(const double axis[3], const double u[3], const double v[3]);
 
 /* ---- measurements ---- */
 
@@ -138,6 +159,19 @@ typedef struct calib_report {
     char missing[SOLVER_NAME_MAX];         /* on SOLVER_EMISSING: the marker
                                               or output that was missing */
     bool missing_empty;                    /* it is labelled but never seen */
+    /* Per side (0 left, 1 right): which optional calibration markers the
+     * rules used, and the angles they measured (degrees, NaN when not
+     * measured). kad: KAX KD1 KD2 seen, the knee flexion axis came from the
+     * device and the virtual KNE stood in for the KNE marker. mal: a medial
+     * malleolus marker seen, the ankle centre lies in the plane of the knee
+     * centre and both malleoli. thigh_rotation: Plug-in Gait's thigh
+     * rotation offset, the angle about the thigh axis from the THI-wand
+     * plane to the KAD plane. tibial_torsion: the angle about the tibia
+     * axis from the knee flexion axis to the ankle axis (AJC to ANK),
+     * positive for external rotation of the ankle axis; thigh_rotation is
+     * positive when the KAD's axis is externally rotated from the wand's. */
+    bool kad[2], mal[2];
+    double thigh_rotation[2], tibial_torsion[2];
 } calib_report;
 
 /* Extra markers farther than this from every bone segment are left out. */
