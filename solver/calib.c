@@ -190,28 +190,29 @@ enum { G_LOWER = 0, G_UPPER, G_HEAD, G_HAND };
 typedef struct bone_def {
     const char *name, *parent, *unity, *roll_ref;
     int group;
+    const char *anchor_marker; /* the joint slides with this parent marker */
 } bone_def;
 
 static const bone_def pig_bones[] = {
-    {"pelvis", NULL, "Hips", NULL, G_LOWER},
-    {"femur_l", "pelvis", "LeftUpperLeg", NULL, G_LOWER},
-    {"tibia_l", "femur_l", "LeftLowerLeg", NULL, G_LOWER},
-    {"talus_l", "tibia_l", "LeftFoot", NULL, G_LOWER},
-    {"toes_l", "talus_l", "LeftToes", NULL, G_LOWER},
-    {"femur_r", "pelvis", "RightUpperLeg", NULL, G_LOWER},
-    {"tibia_r", "femur_r", "RightLowerLeg", NULL, G_LOWER},
-    {"talus_r", "tibia_r", "RightFoot", NULL, G_LOWER},
-    {"toes_r", "talus_r", "RightToes", NULL, G_LOWER},
-    {"torso", "pelvis", "Spine", NULL, G_UPPER},
-    {"head", "torso", "Head", NULL, G_HEAD},
-    {"humerus_l", "torso", "LeftUpperArm", "LWRB", G_UPPER},
-    {"ulna_l", "humerus_l", "", NULL, G_UPPER},
-    {"radius_l", "ulna_l", "LeftLowerArm", "LWRB", G_UPPER},
-    {"hand_l", "radius_l", "LeftHand", NULL, G_HAND},
-    {"humerus_r", "torso", "RightUpperArm", "RWRB", G_UPPER},
-    {"ulna_r", "humerus_r", "", NULL, G_UPPER},
-    {"radius_r", "ulna_r", "RightLowerArm", "RWRB", G_UPPER},
-    {"hand_r", "radius_r", "RightHand", NULL, G_HAND},
+    {"pelvis", NULL, "Hips", NULL, G_LOWER, NULL},
+    {"femur_l", "pelvis", "LeftUpperLeg", NULL, G_LOWER, NULL},
+    {"tibia_l", "femur_l", "LeftLowerLeg", NULL, G_LOWER, NULL},
+    {"talus_l", "tibia_l", "LeftFoot", NULL, G_LOWER, NULL},
+    {"toes_l", "talus_l", "LeftToes", NULL, G_LOWER, NULL},
+    {"femur_r", "pelvis", "RightUpperLeg", NULL, G_LOWER, NULL},
+    {"tibia_r", "femur_r", "RightLowerLeg", NULL, G_LOWER, NULL},
+    {"talus_r", "tibia_r", "RightFoot", NULL, G_LOWER, NULL},
+    {"toes_r", "talus_r", "RightToes", NULL, G_LOWER, NULL},
+    {"torso", "pelvis", "Spine", NULL, G_UPPER, NULL},
+    {"head", "torso", "Head", NULL, G_HEAD, NULL},
+    {"humerus_l", "torso", "LeftUpperArm", "LWRB", G_UPPER, "LSHO"},
+    {"ulna_l", "humerus_l", "", NULL, G_UPPER, NULL},
+    {"radius_l", "ulna_l", "LeftLowerArm", "LWRB", G_UPPER, NULL},
+    {"hand_l", "radius_l", "LeftHand", NULL, G_HAND, NULL},
+    {"humerus_r", "torso", "RightUpperArm", "RWRB", G_UPPER, "RSHO"},
+    {"ulna_r", "humerus_r", "", NULL, G_UPPER, NULL},
+    {"radius_r", "ulna_r", "RightLowerArm", "RWRB", G_UPPER, NULL},
+    {"hand_r", "radius_r", "RightHand", NULL, G_HAND, NULL},
 };
 #define NPIG_BONES (sizeof pig_bones / sizeof pig_bones[0])
 
@@ -255,7 +256,7 @@ static const char *const req_hand[] = {"LFIN", "RFIN"};
 /* ---- internal model description (from a solver_subject or the table) ---- */
 typedef struct mbone {
     char name[SOLVER_NAME_MAX], parent[SOLVER_NAME_MAX];
-    char unity[32], mesh[256], roll_ref[SOLVER_NAME_MAX];
+    char unity[32], mesh[256], roll_ref[SOLVER_NAME_MAX], anchor_marker[SOLVER_NAME_MAX];
     double joint_weight;
     const char *models_json; /* borrowed from the model */
 } mbone;
@@ -312,6 +313,7 @@ static int mmodel_init(mmodel *m, const solver_subject *s)
             copy_name(b->parent, sizeof b->parent, pig_bones[i].parent);
             copy_name(b->unity, sizeof b->unity, pig_bones[i].unity);
             copy_name(b->roll_ref, sizeof b->roll_ref, pig_bones[i].roll_ref);
+            copy_name(b->anchor_marker, sizeof b->anchor_marker, pig_bones[i].anchor_marker);
             b->joint_weight = DEFAULT_JOINT_WEIGHT;
         }
         for (size_t i = 0; i < nm; i++) {
@@ -334,6 +336,9 @@ static int mmodel_init(mmodel *m, const solver_subject *s)
         copy_name(b->mesh, sizeof b->mesh, sb->mesh);
         if (sb->roll_ref >= 0 && (size_t)sb->roll_ref < s->nmarkers)
             copy_name(b->roll_ref, sizeof b->roll_ref, s->markers[sb->roll_ref].name);
+        if (sb->anchor_marker >= 0 && (size_t)sb->anchor_marker < s->nmarkers)
+            copy_name(b->anchor_marker, sizeof b->anchor_marker,
+                      s->markers[sb->anchor_marker].name);
         b->joint_weight = sb->joint_weight > 0 ? sb->joint_weight : DEFAULT_JOINT_WEIGHT;
         b->models_json = sb->models_json;
     }
@@ -1268,6 +1273,7 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
         copy_name(b->mesh, sizeof b->mesh, mm.bones[i].mesh);
         copy_name(b->unity, sizeof b->unity, mm.bones[i].unity);
         b->roll_ref = -1;
+        b->anchor_marker = -1;
         b->joint_weight = mm.bones[i].joint_weight;
         if (mm.bones[i].models_json) {
             b->models_json = strdup(mm.bones[i].models_json);
@@ -1358,14 +1364,20 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
         sm->weight = 1.0;
     }
 
-    /* Roll references by marker name. */
+    /* Roll references and sliding-joint markers by name; an anchor marker
+     * counts only when it rides the parent in this subject. */
     for (size_t i = 0; i < s->nbones; i++) {
         for (size_t k = 0; k < mm.nbones; k++) {
-            if (strcmp(mm.bones[k].name, s->bones[i].name) || !mm.bones[k].roll_ref[0])
+            if (strcmp(mm.bones[k].name, s->bones[i].name))
                 continue;
-            for (size_t j = 0; j < s->nmarkers; j++)
-                if (!strcasecmp(s->markers[j].name, mm.bones[k].roll_ref))
+            for (size_t j = 0; j < s->nmarkers; j++) {
+                if (mm.bones[k].roll_ref[0] && !strcasecmp(s->markers[j].name, mm.bones[k].roll_ref))
                     s->bones[i].roll_ref = (int)j;
+                if (mm.bones[k].anchor_marker[0] &&
+                    !strcasecmp(s->markers[j].name, mm.bones[k].anchor_marker) &&
+                    s->markers[j].bone == s->bones[i].parent)
+                    s->bones[i].anchor_marker = (int)j;
+            }
         }
     }
 

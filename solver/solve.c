@@ -70,6 +70,7 @@ struct solver {
     solver_hist *hist;
     double last_t;
     bool have_t;
+    const double *xyz;            /* this frame's markers, during solver_solve */
 
     /* Per-bone scratch, maxpts points. */
     size_t maxpts;
@@ -283,12 +284,25 @@ static void store_q(solver *s, size_t i, const double q[4])
     vm_quat_to_mat(s->R + 9 * i, qi);
 }
 
-/* Where the parent's current pose puts bone i's joint centre. */
+/* Where the parent's current pose puts bone i's joint centre. A bone with an
+ * anchor_marker (a marker on the parent, seen this frame) has a sliding
+ * joint: the centre moves with that marker's deviation from where the
+ * parent's fit puts it (the shoulder follows the acromion marker as the
+ * shoulder girdle moves on the thorax, as Plug-in Gait's rule has it). */
 static void joint_world(const solver *s, size_t i, double out[3])
 {
-    int par = s->subj->bones[i].parent;
-    vm_mat_mulv(out, s->R + 9 * (size_t)par, s->subj->bones[i].joint_in_parent);
-    vm_add(out, out, s->p + 3 * (size_t)par);
+    const solver_bone *b = &s->subj->bones[i];
+    const double *Rp = s->R + 9 * (size_t)b->parent, *pp = s->p + 3 * (size_t)b->parent;
+    vm_mat_mulv(out, Rp, b->joint_in_parent);
+    vm_add(out, out, pp);
+    int am = b->anchor_marker;
+    if (am >= 0 && s->xyz && vm_isfinite3(s->xyz + 3 * (size_t)am)) {
+        double pred[3], dev[3];
+        vm_mat_mulv(pred, Rp, s->subj->markers[am].pos);
+        vm_add(pred, pred, pp);
+        vm_sub(dev, s->xyz + 3 * (size_t)am, pred);
+        vm_add(out, out, dev);
+    }
 }
 
 /* RMS distance of the own markers among the n points under (R, t). */
@@ -671,6 +685,7 @@ int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, d
     s->last_t = t_s;
 
     const solver_subject *subj = s->subj;
+    s->xyz = xyz;
     for (size_t i = 0; i < s->nb; i++)
         solve_bone(s, i, xyz, t_s);
 
@@ -700,5 +715,6 @@ int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, d
             }
         }
     }
+    s->xyz = NULL;
     return SOLVER_OK;
 }

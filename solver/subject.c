@@ -59,6 +59,7 @@ static void bone_defaults(solver_bone *b)
     vm_quat_identity(b->rest_q);
     vm_quat_identity(b->rest_q_rel);
     b->roll_ref = -1;
+    b->anchor_marker = -1;
     b->joint_weight = 10.0;
 }
 
@@ -202,6 +203,17 @@ static int subject_check(solver_subject *s, solver_error *err)
         if (b->roll_ref < -1 || b->roll_ref >= (int)s->nmarkers) {
             err_set(err, 0, 0, path, "bone '%s': roll_ref index %d out of range", b->name,
                     b->roll_ref);
+            return SOLVER_ESCHEMA;
+        }
+        if (b->anchor_marker < -1 || b->anchor_marker >= (int)s->nmarkers) {
+            err_set(err, 0, 0, path, "bone '%s': anchor_marker index %d out of range", b->name,
+                    b->anchor_marker);
+            return SOLVER_ESCHEMA;
+        }
+        if (b->anchor_marker >= 0 &&
+            (b->parent < 0 || s->markers[b->anchor_marker].bone != b->parent)) {
+            err_set(err, 0, 0, path, "bone '%s': anchor_marker '%s' must ride the parent bone",
+                    b->name, s->markers[b->anchor_marker].name);
             return SOLVER_ESCHEMA;
         }
         b->length = vm_dist(b->distal, b->proximal);
@@ -744,14 +756,15 @@ static const char *const axes_convention[3] = {"anterior", "proximal", "right"};
 typedef struct pbone {
     const char *parent;    /* borrowed from the tree, NULL for a root */
     const char *roll_ref;  /* borrowed, NULL if none */
+    const char *anchor_marker; /* borrowed, NULL if none */
     int resolved;          /* parent file index, -1 for a root */
 } pbone;
 
 static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
 {
     static const char *const keys[] = {"name", "parent", "rest", "proximal", "distal", "length",
-                                       "axes", "unity", "mesh", "roll_ref", "joint_weight",
-                                       "models", NULL};
+                                       "axes", "unity", "mesh", "roll_ref", "anchor_marker",
+                                       "joint_weight", "models", NULL};
     static const char *const rest_keys[] = {"p", "q", NULL};
     json_t *v;
 
@@ -855,6 +868,14 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
         char tmp[SOLVER_NAME_MAX];
         TRY(rd_string(c, v, tmp, sizeof tmp));
         pb->roll_ref = json_string_value(v);
+    }
+    pop(c);
+
+    push_key(c, "anchor_marker");
+    if ((v = json_object_get(jb, "anchor_marker"))) {
+        char tmp[SOLVER_NAME_MAX];
+        TRY(rd_string(c, v, tmp, sizeof tmp));
+        pb->anchor_marker = json_string_value(v);
     }
     pop(c);
 
@@ -1142,6 +1163,16 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     push_key(c, "bones");
     for (size_t i = 0; i < nb; i++) {
         fb[i].roll_ref = -1;
+        fb[i].anchor_marker = -1;
+        if (pb[i].anchor_marker) {
+            fb[i].anchor_marker = solver_subject_marker_find(s, pb[i].anchor_marker);
+            if (fb[i].anchor_marker < 0) {
+                push_index(c, i);
+                push_key(c, "anchor_marker");
+                rc = perr(c, AT_VALUE, "unknown marker '%.47s'", pb[i].anchor_marker);
+                goto fail;
+            }
+        }
         if (!pb[i].roll_ref)
             continue;
         fb[i].roll_ref = solver_subject_marker_find(s, pb[i].roll_ref);
@@ -1493,6 +1524,10 @@ char *solver_subject_dump(const solver_subject *s)
         if (b->roll_ref >= 0 && (size_t)b->roll_ref < s->nmarkers)
             dset(&d, jb, "roll_ref", json_string(s->markers[b->roll_ref].name));
         else if (b->roll_ref != -1)
+            d.failed = true;
+        if (b->anchor_marker >= 0 && (size_t)b->anchor_marker < s->nmarkers)
+            dset(&d, jb, "anchor_marker", json_string(s->markers[b->anchor_marker].name));
+        else if (b->anchor_marker != -1)
             d.failed = true;
         dset(&d, jb, "joint_weight", json_real(b->joint_weight));
         if (b->models_json)

@@ -46,6 +46,9 @@ typedef struct solver_bone {
     int roll_ref;            /* marker index used for axial roll when the bone
                                 has only two points, -1 if none */
     double joint_weight;     /* weight of the parent joint anchor */
+    int anchor_marker;       /* marker index (riding the parent) whose deviation
+                                from the parent's fit the joint anchor follows,
+                                -1 if none (e.g. the shoulder follows SHO) */
     char *models_json;       /* per-bone models (twist, skid...) kept verbatim
                                 as compact JSON text, NULL if none; owned */
 

@@ -1132,6 +1132,53 @@ static void test_gaps_are_zero_when_anchored_and_show_dislocations(void **state)
     solver_subject_free(s);
 }
 
+/* A sliding joint: femur_l's anchor follows LASI's deviation from the
+ * pelvis fit (as the shoulder follows SHO on the thorax). */
+static void test_anchor_marker_slides_the_joint(void **state)
+{
+    solver_subject *s = chain_subject();
+    int lasi = solver_subject_marker_find(s, "LASI");
+    s->bones[C_FEMUR_L].anchor_marker = lasi;
+    assert_int_equal(solver_subject_finish(s, NULL), SOLVER_OK);
+    solver *sv;
+    assert_int_equal(solver_new(s, &sv), SOLVER_OK);
+    double J[NB_MAX][4], rq[4], rp[3], xyz[3 * NM_MAX], gaps[NB_MAX];
+    solver_pose o[NB_MAX];
+    pose_set truth;
+    rng r = {71};
+    random_root(&r, rq, rp);
+    chain_random_joints(&r, J);
+    fk(s, rq, rp, J, &truth);
+    marker_xyz(s, &truth, xyz);
+    assert_int_equal(solver_solve(sv, xyz, 0, o, gaps), SOLVER_OK);
+    check_exact(s, &truth, o, gaps, 1e-6, 1e-6); /* no deviation: no slide */
+
+    double shift[3] = {8, -3, 5};
+    vm_add(xyz + 3 * lasi, xyz + 3 * lasi, shift);
+    assert_int_equal(solver_solve(sv, xyz, 0.01, o, gaps), SOLVER_OK);
+    /* expected anchor: the pelvis fit's joint plus LASI's residual */
+    double R[9], j[3], m[3], dev[3];
+    vm_quat_to_mat(R, o[C_PELVIS].q);
+    vm_mat_mulv(j, R, s->bones[C_FEMUR_L].joint_in_parent);
+    vm_add(j, j, o[C_PELVIS].p);
+    vm_mat_mulv(m, R, s->markers[lasi].pos);
+    vm_add(m, m, o[C_PELVIS].p);
+    vm_sub(dev, xyz + 3 * lasi, m);
+    assert_true(vm_norm(dev) > 3);   /* the fit leaves a real residual */
+    vm_add(j, j, dev);
+    /* femur_l has 2 own markers + the anchor: 3 points, so the anchor is
+     * matched in the least-squares sense; its gap is measured from the slid
+     * joint and stays small */
+    assert_below(vm_dist(o[C_FEMUR_L].p, j), 1.5);
+    assert_below(gaps[C_FEMUR_L], 1.5);
+    /* LASI hidden: no slide */
+    hide(s, xyz, "LASI");
+    assert_int_equal(solver_solve(sv, xyz, 0.02, o, gaps), SOLVER_OK);
+    assert_int_equal(o[C_FEMUR_L].state, SOLVER_TRACKED);
+    solver_free(sv);
+    solver_subject_free(s);
+}
+
 /* ---- stream handling ---- */
 
 /* Field by field (solver_pose has padding), bit for bit. */
@@ -1269,6 +1316,7 @@ int main(void)
         cmocka_unit_test(test_first_frame_without_markers_is_lost_at_rest),
         cmocka_unit_test(test_roll_marker_recovers_a_twisted_two_point_bone),
         cmocka_unit_test(test_gaps_are_zero_when_anchored_and_show_dislocations),
+        cmocka_unit_test(test_anchor_marker_slides_the_joint),
         cmocka_unit_test(test_time_going_backwards_restarts_the_stream),
         cmocka_unit_test(test_solve_rejects_null_arguments),
         cmocka_unit_test(test_solve_never_allocates),
