@@ -390,9 +390,11 @@ bool proto_ingest_text_valid(const uint8_t *s, size_t len);
  * stale, so a late datagram cannot flip the sender back). Fragments of a
  * message already completed or dropped in the last 64 sequence numbers are
  * counted (duplicate or late) and ignored, so a duplicated unfragmented
- * datagram is delivered once. Every datagram lands in exactly one counter
- * below except that a completed message counts in both fragments and
- * messages. */
+ * datagram is delivered once; an unfragmented message up to 63 sequence
+ * numbers old that was not seen is still delivered. Every datagram lands in
+ * exactly one of fragments, duplicates, late, malformed, too_big and
+ * stale_session (so datagrams is their sum); messages, fragmented, dropped
+ * and sessions count events on top. */
 
 typedef struct proto_reasm proto_reasm; /* opaque */
 
