@@ -272,7 +272,7 @@ static void unprefixed_name(const proto_trial *t, const char *path, char *out, s
 
 static bool is_unlabelled(const proto_trial *t, size_t p)
 {
-    return t->kinds[p] == PROTO_POINT_OTHER && t->labels[p][0] == '*';
+    return t->kinds[p] == PROTO_POINT_OTHER && t->names[p][0] == '*';
 }
 
 static bool name_ok(const char *s)
