@@ -92,7 +92,8 @@ typedef struct srv_config_error {
 } srv_config_error;
 
 /* Fills the documented defaults (the same values as configs/default.json,
- * with no subject files). */
+ * subjects: ["configs/models/pig_fullbody.json"], relative to the working
+ * directory). */
 void srv_config_init(srv_config *cfg);
 
 /* Parses JSON text buf[0..len) over the defaults already in *cfg: keys
@@ -117,5 +118,10 @@ const char *srv_log_level_name(srv_log_level l);
 /* Formats an error as one line "FILE:LINE:COL: msg" or "FILE: $.path: msg"
  * into buf. */
 void srv_config_error_format(const srv_config_error *err, char *buf, size_t size);
+
+/* Reads a whole file. On success *buf is malloc'd (NUL-terminated, not
+ * counted in *len; free with free()). On failure returns SRV_EIO or
+ * SRV_ENOMEM and writes "PATH: reason" into why. Any thread. */
+int srv_file_read(const char *path, char **buf, size_t *len, char *why, size_t why_size);
 
 #endif
