@@ -324,7 +324,7 @@ static void close_one(srv_daemon *d)
 {
     assert(d->pending_close > 0);
     d->pending_close--;
-    if (d->pending_close == 0)
+    if (d->pending_close == 0 && d->closing)
         srv_log_info("daemon", "closed");
 }
 

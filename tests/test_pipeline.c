@@ -1,0 +1,539 @@
+/* test_pipeline.c - the solve pipeline without network: synthetic sessions
+ * of two subjects pushed through slots, rings and worker threads, published
+ * once each, in order, with poses bit-identical to solving the same frames
+ * directly; drops counted when rings and slots are tiny; clean shutdown
+ * (uv_loop_close() == 0). Then the daemon with the demo feed and a capturing
+ * output, a reload (SIGHUP's path), and the bonecapd binary under SIGHUP and
+ * SIGTERM. Also run under ThreadSanitizer (make tsan). */
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <cmocka.h>
+
+#include <math.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <uv.h>
+
+#include "server/config.h"
+#include "server/daemon.h"
+#include "server/log.h"
+#include "server/pipeline.h"
+#include "server/source.h"
+#include "solver/solve.h"
+#include "solver/synth.h"
+
+#define MODEL "configs/models/pig_fullbody.json"
+#define NFRAMES 240
+#define RATE 120.0
+
+static solver_subject *load_model(const char *name)
+{
+    char *buf, why[256];
+    size_t len;
+    assert_int_equal(srv_file_read(MODEL, &buf, &len, why, sizeof why), 0);
+    solver_subject *s = NULL;
+    solver_error err;
+    assert_int_equal(solver_subject_parse(buf, len, MODEL, &s, &err), 0);
+    free(buf);
+    snprintf(s->name, sizeof s->name, "%s", name);
+    return s;
+}
+
+/* A session of NFRAMES frames per subject, and the direct solve of it. */
+typedef struct session {
+    size_t nsubjects;
+    solver_subject *models[2];      /* reference copies (the set owns its own) */
+    double *xyz[2];                 /* [NFRAMES][nmarkers*3] */
+    solver_pose *poses[2];          /* [NFRAMES][nbones] */
+    double *gaps[2];                /* [NFRAMES][nbones] */
+} session;
+
+static void session_make(session *ss, size_t nsubjects, bool absent_second_every_7th)
+{
+    memset(ss, 0, sizeof *ss);
+    ss->nsubjects = nsubjects;
+    for (size_t s = 0; s < nsubjects; s++) {
+        solver_subject *m = ss->models[s] = load_model(s ? "B" : "A");
+        solver_synth_config sc;
+        solver_synth_config_init(&sc);
+        sc.rate = RATE;
+        sc.noise_mm = 0.5;
+        sc.skid_mm = 5;
+        sc.occlude = 0.05;
+        sc.seed = 7 + s;
+        sc.motion = s ? SOLVER_SYNTH_RUN : SOLVER_SYNTH_WALK;
+        solver_synth *sy;
+        assert_int_equal(solver_synth_new(m, &sc, &sy), 0);
+        solver *sv;
+        assert_int_equal(solver_new(m, &sv), 0);
+        size_t nm = 3 * m->nmarkers, nb = m->nbones;
+        ss->xyz[s] = malloc(NFRAMES * nm * sizeof(double));
+        ss->poses[s] = malloc(NFRAMES * nb * sizeof(solver_pose));
+        ss->gaps[s] = malloc(NFRAMES * nb * sizeof(double));
+        assert_non_null(ss->xyz[s]);
+        assert_non_null(ss->poses[s]);
+        assert_non_null(ss->gaps[s]);
+        memset(ss->poses[s], 0, NFRAMES * nb * sizeof(solver_pose));
+        for (size_t i = 0; i < NFRAMES; i++) {
+            assert_int_equal(solver_synth_next(sy, ss->xyz[s] + i * nm, NULL), 0);
+            if (s == 1 && absent_second_every_7th && i % 7 == 3)
+                continue;   /* not sent, so not solved either */
+            double t = (double)(i + 1) / RATE;
+            assert_int_equal(solver_solve(sv, ss->xyz[s] + i * nm, t, ss->poses[s] + i * nb,
+                                          ss->gaps[s] + i * nb),
+                             0);
+        }
+        solver_free(sv);
+        solver_synth_free(sy);
+    }
+}
+
+static void session_free(session *ss)
+{
+    for (size_t s = 0; s < ss->nsubjects; s++) {
+        solver_subject_free(ss->models[s]);
+        free(ss->xyz[s]);
+        free(ss->poses[s]);
+        free(ss->gaps[s]);
+    }
+}
+
+static srv_subject_set *make_set(size_t n)
+{
+    solver_subject *m[2] = {load_model("A"), load_model("B")};
+    srv_subject_set *set;
+    if (n < 2)
+        solver_subject_free(m[1]);
+    assert_int_equal(srv_subject_set_new(m, n, 1, &set), 0);
+    return set;
+}
+
+/* ---- capture ---- */
+
+typedef struct capture {
+    const session *ss;
+    size_t published;
+    uint32_t last_frame;
+    uint32_t last_seq;
+    size_t mismatches;
+    size_t unsolved;       /* present subjects published unsolved */
+    size_t absent;         /* absent subjects published unsolved */
+    bool absent_second_every_7th;
+    bool check_poses;
+} capture;
+
+static void capture_cb(const srv_pub *pub, void *arg)
+{
+    capture *c = arg;
+    c->published++;
+    if (pub->seq != c->last_seq + 1 || pub->frame <= c->last_frame)
+        c->mismatches++;
+    c->last_seq = pub->seq;
+    c->last_frame = pub->frame;
+    if (pub->recv_ns == 0 || pub->publish_ns < pub->recv_ns || pub->solved_ns < pub->recv_ns ||
+        pub->publish_ns < pub->solved_ns || pub->session_id != 42 || pub->rate != RATE)
+        c->mismatches++;
+    size_t i = pub->frame - 1;
+    for (size_t s = 0; s < pub->nsubjects; s++) {
+        const srv_pub_subject *ps = &pub->subjects[s];
+        bool absent = s == 1 && c->absent_second_every_7th && i % 7 == 3;
+        if (!ps->solved) {
+            if (absent)
+                c->absent++;
+            else
+                c->unsolved++;
+            if (ps->poses || ps->gaps)
+                c->mismatches++;
+            continue;
+        }
+        if (absent)
+            c->mismatches++;
+        if (!c->check_poses)
+            continue;
+        size_t nb = ps->subject->model->nbones;
+        if (memcmp(ps->poses, c->ss->poses[s] + i * nb, nb * sizeof(solver_pose)) ||
+            memcmp(ps->gaps, c->ss->gaps[s] + i * nb, nb * sizeof(double)))
+            c->mismatches++;
+    }
+}
+
+static void fill(srv_frame *f, const session *ss, size_t i, bool absent_second_every_7th)
+{
+    srv_frame_hdr *h = srv_frame_header(f);
+    h->session_id = 42;
+    h->frame = (uint32_t)(i + 1);
+    h->rate = RATE;
+    snprintf(h->timecode, sizeof h->timecode, "00:00:00:%02zu", i % 120);
+    h->capture_ns = h->recv_ns = srv_now_ns();
+    for (size_t s = 0; s < ss->nsubjects; s++) {
+        if (s == 1 && absent_second_every_7th && i % 7 == 3)
+            continue;
+        size_t nm = 3 * ss->models[s]->nmarkers;
+        memcpy(srv_frame_markers(f, s), ss->xyz[s] + i * nm, nm * sizeof(double));
+        srv_frame_set_present(f, s, true);
+    }
+}
+
+static int closed;
+static void closed_cb(srv_pipeline *p, void *arg)
+{
+    closed++;
+}
+
+static void run_session(size_t workers, bool absent)
+{
+    session ss;
+    session_make(&ss, 2, absent);
+    srv_subject_set *set = make_set(2);
+    srv_pipeline_stats *st = calloc(1, sizeof *st);
+    srv_pipeline_config pc = {.workers = workers, .ring_frames = 64, .slots = 16,
+                              .frame_timeout_ms = 10000};
+    srv_pipeline *p;
+    assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
+    assert_int_equal(srv_pipeline_workers(p), workers < 2 ? workers : 2);
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    capture c = {.ss = &ss, .check_poses = true, .absent_second_every_7th = absent};
+    assert_int_equal(srv_pipeline_start(p, &loop, capture_cb, &c), 0);
+    for (size_t i = 0; i < NFRAMES; i++) {
+        /* Never run out of slots: wait for publications instead. */
+        while (srv_pipeline_in_flight(p) == pc.slots)
+            uv_run(&loop, UV_RUN_ONCE);
+        srv_frame *f = srv_pipeline_acquire(p);
+        assert_non_null(f);
+        fill(f, &ss, i, absent);
+        srv_pipeline_submit(p, f);
+    }
+    while (c.published < NFRAMES)
+        uv_run(&loop, UV_RUN_ONCE);
+    assert_int_equal(c.published, NFRAMES);
+    assert_int_equal(c.mismatches, 0);
+    assert_int_equal(c.unsolved, 0);
+    size_t nabsent = absent ? (NFRAMES + 3) / 7 : 0;
+    assert_int_equal(c.absent, nabsent);
+    assert_int_equal(srv_counter_get(&st->frames_in), NFRAMES);
+    assert_int_equal(srv_counter_get(&st->frames_published), NFRAMES);
+    assert_int_equal(srv_counter_get(&st->frames_solved), NFRAMES);
+    assert_int_equal(srv_counter_get(&st->frames_incomplete), 0);
+    assert_int_equal(srv_counter_get(&st->frames_dropped), 0);
+    assert_int_equal(srv_counter_get(&st->jobs_dropped), 0);
+    assert_int_equal(srv_counter_get(&st->subjects_solved), 2 * NFRAMES - nabsent);
+    assert_int_equal(atomic_load(&st->recv_to_publish.count), NFRAMES);
+    assert_int_equal(srv_pipeline_in_flight(p), 0);
+
+    closed = 0;
+    srv_pipeline_close(p, closed_cb, NULL);
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(closed, 1);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    srv_pipeline_free(p);
+    srv_subject_set_free(set);
+    free(st);
+    session_free(&ss);
+}
+
+static void test_two_subjects_on_two_workers_publish_every_frame_once_in_order_bit_identical(
+    void **state)
+{
+    run_session(2, false);
+}
+
+static void test_one_worker_serving_two_subjects_gives_the_same_bits(void **state)
+{
+    run_session(1, false);
+}
+
+static void test_absent_subjects_publish_unsolved_without_stalling_the_frame(void **state)
+{
+    run_session(2, true);
+}
+
+static void test_tiny_rings_and_slots_drop_and_count_and_never_block(void **state)
+{
+    session ss;
+    session_make(&ss, 2, false);
+    srv_subject_set *set = make_set(2);
+    srv_pipeline_stats *st = calloc(1, sizeof *st);
+    srv_pipeline_config pc = {.workers = 1, .ring_frames = 2, .slots = 4,
+                              .frame_timeout_ms = 10000};
+    srv_pipeline *p;
+    assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    capture c = {.ss = &ss};
+    assert_int_equal(srv_pipeline_start(p, &loop, capture_cb, &c), 0);
+    /* Offer every frame without letting the loop run: slots run out. */
+    size_t acquired = 0, refused = 0;
+    for (size_t i = 0; i < NFRAMES; i++) {
+        srv_frame *f = srv_pipeline_acquire(p);
+        if (!f) {
+            refused++;
+            continue;
+        }
+        acquired++;
+        fill(f, &ss, i, false);
+        srv_pipeline_submit(p, f);
+    }
+    assert_int_equal(acquired, 4);
+    assert_int_equal(refused, NFRAMES - 4);
+    assert_int_equal(srv_counter_get(&st->frames_dropped), NFRAMES - 4);
+    /* One worker's ring holds 2 jobs; 4 frames x 2 subjects were offered. */
+    uint64_t jd = srv_counter_get(&st->jobs_dropped);
+    assert_true(jd >= 4 && jd <= 6);
+    while (c.published < acquired)
+        uv_run(&loop, UV_RUN_ONCE);
+    assert_int_equal(c.published, 4);
+    assert_int_equal(c.mismatches, 0);
+    assert_int_equal(c.unsolved, jd);
+    assert_int_equal(srv_counter_get(&st->subjects_solved), 8 - jd);
+    assert_int_equal(srv_counter_get(&st->frames_solved) + srv_counter_get(&st->frames_incomplete),
+                     4);
+    assert_true(srv_counter_get(&st->frames_incomplete) >= 2);
+    closed = 0;
+    srv_pipeline_close(p, closed_cb, NULL);
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(closed, 1);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    srv_pipeline_free(p);
+    srv_subject_set_free(set);
+    free(st);
+    session_free(&ss);
+}
+
+static void test_close_with_frames_in_flight_drops_them_and_closes_cleanly(void **state)
+{
+    session ss;
+    session_make(&ss, 2, false);
+    srv_subject_set *set = make_set(2);
+    srv_pipeline_stats *st = calloc(1, sizeof *st);
+    srv_pipeline_config pc = {.workers = 2, .ring_frames = 64, .slots = 32,
+                              .frame_timeout_ms = 10000};
+    srv_pipeline *p;
+    assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    capture c = {.ss = &ss};
+    assert_int_equal(srv_pipeline_start(p, &loop, capture_cb, &c), 0);
+    for (size_t i = 0; i < 32; i++) {
+        srv_frame *f = srv_pipeline_acquire(p);
+        assert_non_null(f);
+        fill(f, &ss, i, false);
+        srv_pipeline_submit(p, f);
+    }
+    closed = 0;
+    srv_pipeline_close(p, closed_cb, NULL);
+    assert_null(srv_pipeline_acquire(p));
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(closed, 1);
+    assert_int_equal(c.published, 0);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    srv_pipeline_free(p);
+    srv_subject_set_free(set);
+    free(st);
+    session_free(&ss);
+}
+
+static void test_subject_sets_reject_duplicate_names_and_free_what_they_took(void **state)
+{
+    solver_subject *m[2] = {load_model("A"), load_model("A")};
+    srv_subject_set *set = NULL;
+    assert_int_equal(srv_subject_set_new(m, 2, 1, &set), SRV_EINVAL);
+    assert_null(set);
+    assert_int_equal(srv_subject_set_new(m, 0, 1, &set), SRV_EINVAL);
+}
+
+/* ---- the daemon with the demo feed and a capturing output ---- */
+
+typedef struct test_output {
+    srv_output base;
+    size_t skeletons, frames, closes, order_errors, cache_clears;
+    uint32_t last_seq, generation;
+    size_t frames_after_reload;
+    srv_daemon *d;
+    bool reload_requested;
+} test_output;
+
+static int cache_token;
+
+static void to_skeleton(srv_output *o, const srv_skeleton *sk)
+{
+    test_output *t = (test_output *)o;
+    t->skeletons++;
+    t->generation = sk->generation;
+}
+
+static void to_frame(srv_output *o, const srv_pub *pub)
+{
+    test_output *t = (test_output *)o;
+    if (pub->seq != t->last_seq + 1 && t->last_seq != 0 && t->generation == 1)
+        t->order_errors++;
+    if (pub->cache != &cache_token || pub->nsubjects != 1 || !pub->subjects[0].subject ||
+        pub->subjects[0].subject->generation != t->generation || pub->rate != 250)
+        t->order_errors++;
+    t->last_seq = pub->seq;
+    t->frames++;
+    if (t->generation == 2)
+        t->frames_after_reload++;
+    if (t->frames == 20 && !t->reload_requested) {
+        t->reload_requested = true;
+        assert_int_equal(srv_daemon_reload(t->d), 0);
+    }
+    if (t->frames_after_reload == 20)
+        srv_daemon_close(t->d);
+}
+
+static void to_health(srv_output *o, json_t *subs)
+{
+    json_array_append_new(subs, json_pack("{s:s}", "kind", "test"));
+}
+
+static void to_metrics(srv_output *o, srv_text *out)
+{
+    srv_text_printf(out, "bonecap_test_output 1\n");
+}
+
+static void to_close(srv_output *o, void (*done)(srv_output *o))
+{
+    test_output *t = (test_output *)o;
+    t->closes++;
+    done(o);
+}
+
+static const srv_output_ops to_ops = {
+    .kind = "test",
+    .skeleton = to_skeleton,
+    .frame = to_frame,
+    .health = to_health,
+    .metrics = to_metrics,
+    .close = to_close,
+};
+
+static void clear_cache(void *cache)
+{
+    (*(int *)cache)++;
+}
+
+static void test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly(
+    void **state)
+{
+    srv_log_set_level(SRV_LOG_WARN);
+    srv_config cfg;
+    srv_config_init(&cfg);
+    cfg.demo_rate = 250;
+    cfg.log_level = SRV_LOG_WARN;
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    srv_daemon_opts opts = {.demo = true, .no_signals = true};
+    srv_daemon *d;
+    assert_int_equal(srv_daemon_new(&loop, &cfg, &opts, &d), 0);
+    test_output t = {.base.ops = &to_ops, .d = d};
+    assert_int_equal(srv_daemon_add_output(d, &t.base), 0);
+    cache_token = 0;
+    srv_daemon_set_pub_cache(d, &cache_token, clear_cache);
+    assert_int_equal(srv_daemon_start(d), 0);
+    assert_int_equal(t.skeletons, 1);
+    assert_int_equal(srv_daemon_skeleton(d)->generation, 1);
+
+    json_t *h = srv_health_json(d);
+    assert_non_null(h);
+    assert_string_equal(json_string_value(json_object_get(h, "status")), "ok");
+    assert_int_equal(json_array_size(json_object_get(h, "subjects")), 1);
+    assert_int_equal(json_array_size(json_object_get(h, "subscribers")), 1);
+    assert_string_equal(json_string_value(json_object_get(
+                            json_array_get(json_object_get(h, "sources"), 0), "kind")),
+                        "demo");
+    json_decref(h);
+
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(t.closes, 1);
+    assert_int_equal(t.skeletons, 2);
+    assert_int_equal(t.generation, 2);
+    assert_int_equal(t.order_errors, 0);
+    assert_int_equal(t.frames_after_reload, 20);
+    assert_int_equal(cache_token, (int)t.frames);   /* cleared once per frame */
+    const srv_pipeline_stats *st = srv_daemon_stats(d);
+    assert_int_equal(srv_counter_get(&st->frames_published), t.frames);
+
+    srv_text txt;
+    srv_text_init(&txt);
+    assert_int_equal(srv_metrics_text(d, &txt), 0);
+    char want[96];
+    snprintf(want, sizeof want, "\nbonecap_frames_published_total %zu\n", t.frames);
+    assert_non_null(strstr(txt.buf, want));
+    assert_non_null(strstr(txt.buf, "bonecap_receive_to_publish_seconds_bucket{le=\"+Inf\"}"));
+    assert_null(strstr(txt.buf, "bonecap_test_output"));   /* closed outputs are gone */
+    srv_text_fini(&txt);
+    srv_daemon_free(d);
+    assert_int_equal(uv_loop_close(&loop), 0);
+}
+
+/* ---- the binary ---- */
+
+static void test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm(void **state)
+{
+    if (access("build/bonecapd", X_OK) != 0)
+        skip();
+    char cfgpath[] = "/tmp/bonecapd_test_XXXXXX";
+    int fd = mkstemp(cfgpath);
+    assert_true(fd >= 0);
+    int base = 20000 + (int)(getpid() % 20000);
+    char txt[512];
+    int n = snprintf(txt, sizeof txt,
+                     "{\"ingest\":{\"port\":%d},\"http\":{\"port\":%d},"
+                     "\"udp_out\":{\"port\":%d},\"demo\":{\"rate\":250},"
+                     "\"log\":{\"level\":\"warn\"}}",
+                     base, base + 1, base + 2);
+    assert_int_equal(write(fd, txt, (size_t)n), n);
+    close(fd);
+    pid_t pid = fork();
+    assert_true(pid >= 0);
+    if (pid == 0) {
+        execl("build/bonecapd", "bonecapd", "--config", cfgpath, "--demo", (char *)NULL);
+        _exit(127);
+    }
+    usleep(400000);
+    assert_int_equal(kill(pid, SIGHUP), 0);
+    usleep(400000);
+    assert_int_equal(kill(pid, SIGTERM), 0);
+    int status;
+    assert_int_equal(waitpid(pid, &status, 0), pid);
+    unlink(cfgpath);
+    assert_true(WIFEXITED(status));
+    assert_int_equal(WEXITSTATUS(status), 0);
+}
+
+static void test_bonecapd_misuse_exits_2_and_a_bad_config_exits_1(void **state)
+{
+    if (access("build/bonecapd", X_OK) != 0)
+        skip();
+    assert_int_equal(WEXITSTATUS(system("build/bonecapd --bogus 2>/dev/null")), 2);
+    assert_int_equal(WEXITSTATUS(system("build/bonecapd --config 2>/dev/null")), 2);
+    assert_int_equal(WEXITSTATUS(system("build/bonecapd --config /nonexistent 2>/dev/null")), 1);
+    assert_int_equal(WEXITSTATUS(system("build/bonecapd --version >/dev/null")), 0);
+    assert_int_equal(WEXITSTATUS(system("build/bonecapd --help >/dev/null")), 0);
+}
+
+int main(void)
+{
+    const struct CMUnitTest tests[] = {
+        cmocka_unit_test(
+            test_two_subjects_on_two_workers_publish_every_frame_once_in_order_bit_identical),
+        cmocka_unit_test(test_one_worker_serving_two_subjects_gives_the_same_bits),
+        cmocka_unit_test(test_absent_subjects_publish_unsolved_without_stalling_the_frame),
+        cmocka_unit_test(test_tiny_rings_and_slots_drop_and_count_and_never_block),
+        cmocka_unit_test(test_close_with_frames_in_flight_drops_them_and_closes_cleanly),
+        cmocka_unit_test(test_subject_sets_reject_duplicate_names_and_free_what_they_took),
+        cmocka_unit_test(
+            test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly),
+        cmocka_unit_test(test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm),
+        cmocka_unit_test(test_bonecapd_misuse_exits_2_and_a_bad_config_exits_1),
+    };
+    return cmocka_run_group_tests_name("pipeline", tests, NULL, NULL);
+}
