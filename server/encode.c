@@ -1,0 +1,567 @@
+/* encode.c - buffer pool, subscriber formats and the per-frame encoding
+ * cache (encode.h has the design). */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "server/config.h"
+#include "server/encode.h"
+
+#define ENC_MAGIC 0x42434e45u /* "ENCB" */
+#define SKEL_CACHE_MAX 16
+
+typedef struct cache_entry {
+    uint64_t hash;
+    int kind;                   /* 0 message, 1 UDP datagram set */
+    size_t key_len;
+    char key[SRV_KEY_MAX];
+    srv_buf *buf;               /* one reference */
+} cache_entry;
+
+typedef struct skel_entry {
+    uint32_t gen;
+    proto_units units;
+    proto_axes axes;
+    srv_buf *buf;
+} skel_entry;
+
+struct srv_enc {
+    uint32_t magic;
+    size_t refs;                /* creator + buffers out */
+    bool released;
+    size_t nbufs, buf_size;
+    uint8_t *slab;
+    srv_buf *hdrs;
+    srv_buf *free_list;
+    size_t nfree;
+    srv_enc_stats stats;
+
+    /* per-frame cache */
+    bool frame_valid;
+    uint32_t frame_seq;
+    uint64_t frame_ns;
+    size_t ncache;
+    cache_entry cache[SRV_ENC_CACHE_MAX];
+
+    /* the whole frame as proto_ structures, built once per frame */
+    bool full_built;
+    proto_frame full;
+    proto_live live;
+
+    /* scratch, grown when a larger skeleton appears (not per frame) */
+    size_t cap_subjects, cap_bones;
+    proto_subject_frame *full_subjects;
+    proto_bone_frame *full_bones;
+    const char **full_gap_names;
+    double *full_gaps;
+    bool *subj_tmp;
+    proto_frame_store store;
+
+    size_t nskel;
+    skel_entry skel[SKEL_CACHE_MAX];
+};
+
+static void enc_free(srv_enc *e)
+{
+    free(e->slab);
+    free(e->hdrs);
+    free(e->full_subjects);
+    free(e->full_bones);
+    free(e->full_gap_names);
+    free(e->full_gaps);
+    free(e->subj_tmp);
+    free(e->store.subjects);
+    free(e->store.subject_index);
+    free(e->store.bones);
+    free(e->store.bone_index);
+    free(e->store.gap_names);
+    free(e->store.gaps);
+    e->magic = 0;
+    free(e);
+}
+
+static void enc_unref(srv_enc *e)
+{
+    if (--e->refs == 0)
+        enc_free(e);
+}
+
+int srv_enc_new(const srv_enc_config *cfg, srv_enc **out)
+{
+    if (!cfg || !out || cfg->nbufs == 0 || cfg->buf_size < SRV_BUF_DGRAM_STRIDE ||
+        cfg->nbufs > ((size_t)1 << 20) || cfg->buf_size > ((size_t)1 << 30))
+        return SRV_EINVAL;
+    srv_enc *e = calloc(1, sizeof *e);
+    if (!e)
+        return SRV_ENOMEM;
+    e->magic = ENC_MAGIC;
+    e->refs = 1;
+    e->nbufs = cfg->nbufs;
+    e->buf_size = cfg->buf_size;
+    e->slab = malloc(cfg->nbufs * cfg->buf_size);
+    e->hdrs = calloc(cfg->nbufs, sizeof *e->hdrs);
+    if (!e->slab || !e->hdrs) {
+        enc_free(e);
+        return SRV_ENOMEM;
+    }
+    /* the free list is LIFO so a steady state touches the same few pages */
+    for (size_t i = cfg->nbufs; i-- > 0;) {
+        srv_buf *b = &e->hdrs[i];
+        b->enc = e;
+        b->cap = cfg->buf_size;
+        b->data = e->slab + i * cfg->buf_size;
+        b->next_free = e->free_list;
+        e->free_list = b;
+    }
+    e->nfree = cfg->nbufs;
+    *out = e;
+    return 0;
+}
+
+static void skel_cache_drop(srv_enc *e)
+{
+    for (size_t i = 0; i < e->nskel; i++)
+        srv_buf_release(e->skel[i].buf);
+    e->nskel = 0;
+}
+
+void srv_enc_release(srv_enc *e)
+{
+    if (!e)
+        return;
+    srv_enc_cache_clear(e);
+    skel_cache_drop(e);
+    e->released = true;
+    enc_unref(e);
+}
+
+const srv_enc_stats *srv_enc_stats_get(const srv_enc *e)
+{
+    return &e->stats;
+}
+size_t srv_enc_nbufs(const srv_enc *e)
+{
+    return e->nbufs;
+}
+size_t srv_enc_free_count(const srv_enc *e)
+{
+    return e->nfree;
+}
+
+srv_buf *srv_enc_buf_get(srv_enc *e)
+{
+    srv_buf *b = e->free_list;
+    if (!b) {
+        e->stats.pool_empty++;
+        return NULL;
+    }
+    e->free_list = b->next_free;
+    e->nfree--;
+    b->next_free = NULL;
+    b->refs = 1;
+    b->len = 0;
+    b->ndgrams = 0;
+    b->binary = b->skeleton = false;
+    e->refs++;
+    e->stats.in_use = e->nbufs - e->nfree;
+    if (e->stats.in_use > e->stats.in_use_max)
+        e->stats.in_use_max = e->stats.in_use;
+    return b;
+}
+
+void srv_buf_hold(srv_buf *b)
+{
+    b->refs++;
+}
+
+void srv_buf_release(srv_buf *b)
+{
+    if (!b)
+        return;
+    if (--b->refs)
+        return;
+    srv_enc *e = b->enc;
+    if (!e) {
+        free(b);
+        return;
+    }
+    b->next_free = e->free_list;
+    e->free_list = b;
+    e->nfree++;
+    e->stats.in_use = e->nbufs - e->nfree;
+    enc_unref(e);
+}
+
+/* A heap buffer of size bytes (skeleton messages). */
+static srv_buf *heap_buf(size_t size)
+{
+    srv_buf *b = calloc(1, sizeof *b + size);
+    if (!b)
+        return NULL;
+    b->refs = 1;
+    b->cap = size;
+    b->data = (uint8_t *)(b + 1);
+    return b;
+}
+
+/* ---- formats ---- */
+
+static uint64_t fnv1a(const char *s, size_t n)
+{
+    uint64_t h = 1469598103934665603ull;
+    for (size_t i = 0; i < n; i++) {
+        h ^= (unsigned char)s[i];
+        h *= 1099511628211ull;
+    }
+    return h;
+}
+
+int srv_fmt_init(srv_fmt *f, const srv_subopts *opts)
+{
+    memset(f, 0, sizeof *f);
+    srv_subopts_copy(&f->opts, opts);
+    int n = srv_subopts_key(&f->opts, f->key, sizeof f->key);
+    if (n < 0)
+        return SRV_EINVAL;
+    f->key_len = (size_t)n;
+    f->hash = fnv1a(f->key, f->key_len);
+    return 0;
+}
+
+static bool in_list(const char *name, const char *const *list, size_t n)
+{
+    for (size_t i = 0; i < n; i++)
+        if (strcmp(name, list[i]) == 0)
+            return true;
+    return false;
+}
+
+void srv_fmt_skeleton(srv_fmt *f, const srv_skeleton *sk)
+{
+    f->skel_gen = sk ? sk->generation : 0;
+    f->nsubjects = sk ? sk->nsubjects : 0;
+    if (f->nsubjects > SRV_FMT_SUBJECTS_MAX)
+        f->nsubjects = SRV_FMT_SUBJECTS_MAX;
+    for (size_t i = 0; i < f->nsubjects; i++) {
+        const solver_subject *m = sk->subjects[i].model;
+        f->subj_mask[i] = f->opts.nsubjects == 0 ||
+                          in_list(sk->subjects[i].name, f->opts.subjects, f->opts.nsubjects);
+        if (f->opts.nbones == 0) {
+            f->bone_ptr[i] = NULL;
+            continue;
+        }
+        for (size_t b = 0; b < SRV_FMT_BONES_MAX; b++)
+            f->bone_mask[i][b] = b < m->nbones && in_list(m->bones[b].name, f->opts.bones, f->opts.nbones);
+        f->bone_ptr[i] = f->bone_mask[i];
+    }
+}
+
+/* ---- per-frame cache ---- */
+
+void srv_enc_cache_clear(void *arg)
+{
+    srv_enc *e = arg;
+    if (!e)
+        return;
+    for (size_t i = 0; i < e->ncache; i++)
+        srv_buf_release(e->cache[i].buf);
+    e->ncache = 0;
+    e->frame_valid = false;
+    e->full_built = false;
+}
+
+srv_enc *srv_enc_for_pub(srv_enc *own, const srv_pub *pub)
+{
+    srv_enc *c = pub ? pub->cache : NULL;
+    if (c && c->magic == ENC_MAGIC && !c->released)
+        return c;
+    return own;
+}
+
+static void frame_begin(srv_enc *e, const srv_pub *pub)
+{
+    if (e->frame_valid && e->frame_seq == pub->seq && e->frame_ns == pub->publish_ns)
+        return;
+    srv_enc_cache_clear(e);
+    e->frame_valid = true;
+    e->frame_seq = pub->seq;
+    e->frame_ns = pub->publish_ns;
+}
+
+static int grow(void **p, size_t n, size_t size)
+{
+    void *q = realloc(*p, n * size);
+    if (!q)
+        return -1;
+    *p = q;
+    return 0;
+}
+
+static int ensure_scratch(srv_enc *e, size_t ns, size_t nb)
+{
+    if (ns <= e->cap_subjects && nb <= e->cap_bones)
+        return 0;
+    if (ns < e->cap_subjects)
+        ns = e->cap_subjects;
+    if (nb < e->cap_bones)
+        nb = e->cap_bones;
+    ns = ns ? ns : 1;
+    nb = nb ? nb : 1;
+    if (grow((void **)&e->full_subjects, ns, sizeof *e->full_subjects) ||
+        grow((void **)&e->subj_tmp, ns, sizeof *e->subj_tmp) ||
+        grow((void **)&e->store.subjects, ns, sizeof *e->store.subjects) ||
+        grow((void **)&e->store.subject_index, ns, sizeof *e->store.subject_index) ||
+        grow((void **)&e->full_bones, nb, sizeof *e->full_bones) ||
+        grow((void **)&e->full_gap_names, nb, sizeof *e->full_gap_names) ||
+        grow((void **)&e->full_gaps, nb, sizeof *e->full_gaps) ||
+        grow((void **)&e->store.bones, nb, sizeof *e->store.bones) ||
+        grow((void **)&e->store.bone_index, nb, sizeof *e->store.bone_index) ||
+        grow((void **)&e->store.gap_names, nb, sizeof *e->store.gap_names) ||
+        grow((void **)&e->store.gaps, nb, sizeof *e->store.gaps))
+        return -1;
+    e->cap_subjects = e->store.max_subjects = ns;
+    e->cap_bones = e->store.max_bones = nb;
+    return 0;
+}
+
+/* The whole frame (every subject, unsolved ones with no bones) in proto_
+ * form, in mm and the lab axes. */
+static int build_full(srv_enc *e, const srv_pub *pub)
+{
+    if (e->full_built)
+        return 0;
+    size_t nb = 0;
+    for (size_t i = 0; i < pub->nsubjects; i++)
+        nb += pub->subjects[i].subject->model->nbones;
+    if (ensure_scratch(e, pub->nsubjects, nb) < 0)
+        return -1;
+    nb = 0;
+    for (size_t i = 0; i < pub->nsubjects; i++) {
+        const srv_pub_subject *ps = &pub->subjects[i];
+        const solver_subject *m = ps->subject->model;
+        proto_subject_frame *s = &e->full_subjects[i];
+        s->name = ps->subject->name;
+        s->bones = &e->full_bones[nb];
+        s->gap_names = &e->full_gap_names[nb];
+        s->gaps_mm = &e->full_gaps[nb];
+        s->nbones = s->ngaps = 0;
+        if (!ps->solved || !ps->poses)
+            continue;
+        s->nbones = m->nbones;
+        size_t g = 0;
+        for (size_t b = 0; b < m->nbones; b++) {
+            const solver_pose *p = &ps->poses[b];
+            proto_bone_frame *o = &e->full_bones[nb + b];
+            o->name = m->bones[b].name;
+            memcpy(o->p, p->p, sizeof o->p);
+            memcpy(o->q, p->q, sizeof o->q);
+            o->state = solver_state_name(p->state);
+            o->err_mm = p->err_mm;
+            o->markers = p->markers;
+            if (m->bones[b].parent >= 0 && ps->gaps) {
+                e->full_gap_names[nb + g] = m->bones[b].name;
+                e->full_gaps[nb + g] = ps->gaps[b];
+                g++;
+            }
+        }
+        s->ngaps = g;
+        nb += m->nbones;
+    }
+    e->full.frame = (long)pub->frame;
+    e->full.rate = pub->rate;
+    e->full.timecode = pub->timecode;
+    e->full.nsubjects = pub->nsubjects;
+    e->full.subjects = e->full_subjects;
+    e->live.session = pub->session_id;
+    e->live.seq = pub->seq;
+    e->live.capture_ns = pub->capture_ns;
+    e->live.recv_ns = pub->recv_ns;
+    e->live.solved_ns = pub->solved_ns;
+    e->live.publish_ns = pub->publish_ns;
+    e->full_built = true;
+    return 0;
+}
+
+static cache_entry *cache_find(srv_enc *e, const srv_fmt *f, int kind)
+{
+    for (size_t i = 0; i < e->ncache; i++) {
+        cache_entry *c = &e->cache[i];
+        if (c->hash == f->hash && c->kind == kind && c->key_len == f->key_len &&
+            memcmp(c->key, f->key, f->key_len) == 0)
+            return c;
+    }
+    return NULL;
+}
+
+/* Stores b (taking the caller's reference for the cache) and returns b
+ * with one more reference for the caller. */
+static srv_buf *cache_put(srv_enc *e, const srv_fmt *f, int kind, srv_buf *b)
+{
+    if (e->ncache < SRV_ENC_CACHE_MAX) {
+        cache_entry *c = &e->cache[e->ncache++];
+        c->hash = f->hash;
+        c->kind = kind;
+        c->key_len = f->key_len;
+        memcpy(c->key, f->key, f->key_len);
+        c->buf = b;
+        srv_buf_hold(b);
+    }
+    /* a full cache only costs a re-encode for the next subscriber */
+    return b;
+}
+
+srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
+{
+    frame_begin(e, pub);
+    cache_entry *c = cache_find(e, f, 0);
+    if (c) {
+        e->stats.hits++;
+        srv_buf_hold(c->buf);
+        return c->buf;
+    }
+    if (build_full(e, pub) < 0)
+        return NULL;
+    /* the subscriber's subset, minus the subjects this frame did not solve */
+    for (size_t i = 0; i < pub->nsubjects; i++)
+        e->subj_tmp[i] = pub->subjects[i].solved &&
+                         (i >= f->nsubjects || f->skel_gen == 0 || f->subj_mask[i]);
+    const bool *bones[SRV_FMT_SUBJECTS_MAX];
+    size_t nmask = pub->nsubjects < SRV_FMT_SUBJECTS_MAX ? pub->nsubjects : SRV_FMT_SUBJECTS_MAX;
+    for (size_t i = 0; i < nmask; i++)
+        bones[i] = i < f->nsubjects ? f->bone_ptr[i] : NULL;
+    /* subjects past SRV_FMT_SUBJECTS_MAX cannot be addressed by a subset */
+    for (size_t i = nmask; i < pub->nsubjects; i++)
+        e->subj_tmp[i] = e->subj_tmp[i] && f->opts.nsubjects == 0 && f->opts.nbones == 0;
+    proto_view v = {f->opts.axes, e->subj_tmp, pub->nsubjects <= SRV_FMT_SUBJECTS_MAX ? bones : NULL};
+    proto_frame sel;
+    proto_frame_extra x = {&e->live, NULL, NULL};
+    e->live.axes = f->opts.axes;
+    e->live.skeleton = f->skel_gen;
+    if (proto_frame_select(&e->full, &v, &e->store, &sel, &x) < 0)
+        return NULL;
+    srv_buf *b = srv_enc_buf_get(e);
+    if (!b)
+        return NULL;
+    int n;
+    if (f->opts.format == SRV_FORMAT_BINARY) {
+        n = proto_frame_bin_encode(&sel, &x, f->opts.units, b->data, b->cap);
+        b->binary = true;
+    } else {
+        n = proto_frame_json_ex(&sel, &x, f->opts.units, (char *)b->data, b->cap);
+        if (n > 0 && b->data[n - 1] == '\n')
+            n--; /* one message per WebSocket frame: no line terminator */
+    }
+    if (n < 0) {
+        e->stats.too_big++;
+        srv_buf_release(b);
+        return NULL;
+    }
+    b->len = (size_t)n;
+    e->stats.encodes++;
+    return cache_put(e, f, 0, b);
+}
+
+srv_buf *srv_enc_frame_udp(srv_enc *e, const srv_pub *pub, const srv_fmt *f, srv_enc_frag_cb frag,
+                           void *arg)
+{
+    frame_begin(e, pub);
+    cache_entry *c = cache_find(e, f, 1);
+    if (c) {
+        e->stats.hits++;
+        srv_buf_hold(c->buf);
+        return c->buf;
+    }
+    srv_buf *msg = srv_enc_frame(e, pub, f);
+    if (!msg)
+        return NULL;
+    srv_buf *d = srv_enc_buf_get(e);
+    if (!d) {
+        srv_buf_release(msg);
+        return NULL;
+    }
+    d->binary = msg->binary;
+    int r = frag(msg, d, arg);
+    srv_buf_release(msg);
+    if (r < 0) {
+        e->stats.too_big++;
+        srv_buf_release(d);
+        return NULL;
+    }
+    e->stats.encodes++;
+    return cache_put(e, f, 1, d);
+}
+
+/* ---- skeleton ---- */
+
+srv_buf *srv_enc_skeleton(srv_enc *e, const srv_skeleton *sk, const srv_fmt *f)
+{
+    proto_units u = f->opts.units;
+    proto_axes a = f->opts.axes;
+    for (size_t i = 0; i < e->nskel; i++) {
+        skel_entry *s = &e->skel[i];
+        if (s->gen == sk->generation && s->units == u && s->axes == a) {
+            srv_buf_hold(s->buf);
+            return s->buf;
+        }
+    }
+    /* a new generation makes the old entries useless */
+    size_t keep = 0;
+    for (size_t i = 0; i < e->nskel; i++) {
+        if (e->skel[i].gen == sk->generation)
+            e->skel[keep++] = e->skel[i];
+        else
+            srv_buf_release(e->skel[i].buf);
+    }
+    e->nskel = keep;
+
+    size_t nb = 0;
+    for (size_t i = 0; i < sk->nsubjects; i++)
+        nb += sk->subjects[i].model->nbones;
+    proto_skel_subject *ss = calloc(sk->nsubjects ? sk->nsubjects : 1, sizeof *ss);
+    proto_skel_bone *bs = calloc(nb ? nb : 1, sizeof *bs);
+    srv_buf *b = NULL;
+    if (!ss || !bs)
+        goto done;
+    nb = 0;
+    for (size_t i = 0; i < sk->nsubjects; i++) {
+        const solver_subject *m = sk->subjects[i].model;
+        ss[i].name = sk->subjects[i].name;
+        ss[i].generation = sk->subjects[i].generation;
+        ss[i].nbones = m->nbones;
+        ss[i].bones = &bs[nb];
+        for (size_t k = 0; k < m->nbones; k++) {
+            const solver_bone *sb = &m->bones[k];
+            proto_skel_bone *o = &bs[nb + k];
+            o->name = sb->name;
+            o->parent = sb->parent;
+            memcpy(o->rest_p, sb->rest_p, sizeof o->rest_p);
+            memcpy(o->rest_q, sb->rest_q, sizeof o->rest_q);
+            memcpy(o->distal, sb->distal, sizeof o->distal);
+            o->length = sb->length;
+            o->unity = sb->unity;
+        }
+        nb += m->nbones;
+    }
+    proto_skeleton psk = {sk->generation, sk->nsubjects, ss};
+    for (size_t size = 1024 + 512 * nb; size <= ((size_t)64 << 20); size *= 2) {
+        b = heap_buf(size);
+        if (!b)
+            break;
+        int n = proto_skeleton_json(&psk, u, a, (char *)b->data, size);
+        if (n > 0) {
+            b->len = (size_t)n - 1; /* without the '\n' */
+            b->skeleton = true;
+            break;
+        }
+        srv_buf_release(b);
+        b = NULL;
+    }
+    if (b && e->nskel < SKEL_CACHE_MAX) {
+        e->skel[e->nskel++] = (skel_entry){sk->generation, u, a, b};
+        srv_buf_hold(b);
+    }
+done:
+    free(ss);
+    free(bs);
+    return b;
+}

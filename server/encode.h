@@ -1,0 +1,148 @@
+/* encode.h - the outputs' shared encoding machinery: a refcounted buffer
+ * pool sized at startup, per-subscriber formats (srv_fmt), and the
+ * per-frame encoding cache that makes each frame encoded once per distinct
+ * format key and shared by every subscriber (and every output) using it.
+ *
+ * DESIGN. An srv_enc owns one slab of nbufs buffers of buf_size bytes,
+ * allocated by srv_enc_new and never grown; a free list hands them out.
+ * A buffer is immutable once published and refcounted: the cache holds one
+ * reference for the frame, every queued write holds one, and the last
+ * srv_buf_release puts it back on the free list. Nothing on the frame path
+ * allocates: when the pool is empty or a message does not fit buf_size, the
+ * encode fails and is counted (srv_enc_stats), and the subscribers lose
+ * that frame like any other drop. Skeleton messages (rare: on connect and
+ * on reload) are heap buffers with the same refcount rules.
+ *
+ * The cache is keyed by the canonical option string (srv_subopts_key) plus
+ * a kind (a stream message, or the UDP datagram set built from it); the
+ * subscriber's decimation and its peer are not part of the key. It is valid
+ * for one srv_pub: the daemon's clear hook (srv_enc_cache_clear) drops it
+ * after every output saw the frame, and a lookup for a different frame
+ * clears it first.
+ *
+ * Lifetime. The pool is referenced by its creator (srv_enc_new ->
+ * srv_enc_release) and by every buffer taken from it, so buffers still
+ * queued on a closing socket keep it alive; the last reference frees it.
+ *
+ * Threads: loop thread only.
+ */
+#ifndef BONECAP_SERVER_ENCODE_H
+#define BONECAP_SERVER_ENCODE_H
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include "protocol/stream.h"
+#include "server/output.h"
+#include "server/subopts.h"
+
+#define SRV_ENC_CACHE_MAX    64     /* distinct (key, kind) encodings per frame */
+#define SRV_KEY_MAX          1200   /* canonical option string */
+#define SRV_FMT_SUBJECTS_MAX 64     /* subjects a subset can address */
+#define SRV_FMT_BONES_MAX    256    /* bones per subject a subset can address */
+#define SRV_BUF_DGRAMS_MAX   64     /* datagrams in a UDP datagram set */
+
+typedef struct srv_enc srv_enc;
+
+/* An encoded message or UDP datagram set. Read-only for holders. */
+typedef struct srv_buf {
+    srv_enc *enc;                 /* pool it returns to; NULL for a heap buffer */
+    uint32_t refs;
+    bool binary;                  /* WebSocket opcode: binary (else text) */
+    bool skeleton;                /* a skeleton message (never dropped from a queue) */
+    size_t len;                   /* bytes used in data */
+    size_t cap;
+    uint8_t *data;
+    /* UDP datagram sets: datagram i starts at data + i * SRV_BUF_DGRAM_STRIDE */
+    uint16_t ndgrams;
+    uint16_t dgram_len[SRV_BUF_DGRAMS_MAX];
+    struct srv_buf *next_free;    /* pool's */
+} srv_buf;
+
+#define SRV_BUF_DGRAM_STRIDE 1200
+
+/* Takes one more reference. */
+void srv_buf_hold(srv_buf *b);
+/* Drops one; the last returns it to its pool (or frees a heap buffer).
+ * Accepts NULL. */
+void srv_buf_release(srv_buf *b);
+
+typedef struct srv_enc_config {
+    size_t nbufs;       /* buffers in the pool, >= 1 */
+    size_t buf_size;    /* bytes each, >= 1200 */
+} srv_enc_config;
+
+typedef struct srv_enc_stats {
+    uint64_t encodes;       /* messages encoded (cache misses) */
+    uint64_t hits;          /* lookups served from the cache */
+    uint64_t pool_empty;    /* encodes failed: no free buffer */
+    uint64_t too_big;       /* encodes failed: message over buf_size */
+    uint64_t in_use;        /* buffers out of the free list now */
+    uint64_t in_use_max;
+} srv_enc_stats;
+
+/* Allocates the pool (the only allocation until the skeleton grows the
+ * scratch arrays). Returns 0 and *out, SRV_EINVAL or SRV_ENOMEM. */
+int srv_enc_new(const srv_enc_config *cfg, srv_enc **out);
+/* Drops the creator's reference (the pool lives while buffers are out).
+ * Clears the cache. Accepts NULL. */
+void srv_enc_release(srv_enc *e);
+const srv_enc_stats *srv_enc_stats_get(const srv_enc *e);
+size_t srv_enc_nbufs(const srv_enc *e);
+size_t srv_enc_free_count(const srv_enc *e);
+
+/* A subscriber's format: its options, canonical key and the subset masks
+ * resolved against the current skeleton. Caller storage, no allocation. */
+typedef struct srv_fmt {
+    srv_subopts opts;
+    char key[SRV_KEY_MAX];
+    size_t key_len;
+    uint64_t hash;
+    /* resolved by srv_fmt_skeleton */
+    uint32_t skel_gen;
+    size_t nsubjects;
+    bool subj_mask[SRV_FMT_SUBJECTS_MAX];
+    bool bone_mask[SRV_FMT_SUBJECTS_MAX][SRV_FMT_BONES_MAX];
+    const bool *bone_ptr[SRV_FMT_SUBJECTS_MAX];
+} srv_fmt;
+
+/* Sets f from opts (copied). Returns 0 or SRV_EINVAL (key too long). */
+int srv_fmt_init(srv_fmt *f, const srv_subopts *opts);
+/* Resolves the subset names against sk (borrowed for the call). Names
+ * matching nothing select nothing. */
+void srv_fmt_skeleton(srv_fmt *f, const srv_skeleton *sk);
+
+/* The srv_enc to encode pub's frame with: pub->cache when it is an srv_enc
+ * (shared across outputs; the daemon clears it), else own (the caller then
+ * calls srv_enc_cache_clear(own) after its frame()). */
+srv_enc *srv_enc_for_pub(srv_enc *own, const srv_pub *pub);
+
+/* The frame message for f: from the cache, or encoded now (JSON or binary,
+ * subset, units, axes, live fields). Returns a new reference the caller
+ * releases, or NULL (pool empty, too big: counted). */
+srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f);
+
+/* Emits one UDP datagram set for msg (borrowed for the call) with the
+ * given header fields into a pool buffer. The fragmenter is the caller's
+ * (out_udp.c over protocol/ingest.h): it gets dst and fills data,
+ * dgram_len and ndgrams and returns 0 or < 0. */
+typedef int (*srv_enc_frag_cb)(const srv_buf *msg, srv_buf *dst, void *arg);
+/* The UDP datagram set of f's frame, cached like srv_enc_frame (kind udp):
+ * built by frag(msg, dst, arg) on a miss. New reference or NULL. */
+srv_buf *srv_enc_frame_udp(srv_enc *e, const srv_pub *pub, const srv_fmt *f, srv_enc_frag_cb frag,
+                           void *arg);
+
+/* The skeleton message in f's units and axes (always JSON text), cached per
+ * skeleton generation. New reference (a heap buffer) or NULL on ENOMEM. */
+srv_buf *srv_enc_skeleton(srv_enc *e, const srv_skeleton *sk, const srv_fmt *f);
+
+/* Drops the per-frame cache (the daemon's pub-cache clear hook; takes the
+ * srv_enc as void *). */
+void srv_enc_cache_clear(void *enc);
+
+/* A pool buffer for the caller to fill (UDP control messages...), or NULL.
+ * refs = 1. */
+srv_buf *srv_enc_buf_get(srv_enc *e);
+
+#endif

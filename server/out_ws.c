@@ -1,0 +1,141 @@
+/* out_ws.c - the WebSocket output: srv_output_ops over the HTTP server
+ * (server/http.h) and a buffer pool (server/encode.h). */
+#include <stddef.h>
+#include <stdlib.h>
+
+#include "server/daemon.h"
+#include "server/http.h"
+#include "server/log.h"
+
+#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+
+#define WS_BUF_SIZE ((size_t)64 << 10)
+
+typedef struct out_ws {
+    srv_output base;
+    srv_http *http;
+    srv_enc *enc;           /* borrowed: the http server holds it */
+    srv_daemon *d;          /* NULL without a daemon */
+    void (*done)(srv_output *o);
+} out_ws;
+
+static void ws_skeleton(srv_output *o, const srv_skeleton *sk)
+{
+    out_ws *w = container_of(o, out_ws, base);
+    srv_http_skeleton(w->http, sk);
+}
+
+static void ws_frame(srv_output *o, const srv_pub *pub)
+{
+    out_ws *w = container_of(o, out_ws, base);
+    srv_http_publish(w->http, pub);
+}
+
+static void ws_health(srv_output *o, json_t *subs)
+{
+    out_ws *w = container_of(o, out_ws, base);
+    srv_http_health(w->http, subs);
+}
+
+static void ws_metrics(srv_output *o, srv_text *out)
+{
+    out_ws *w = container_of(o, out_ws, base);
+    srv_http_metrics(w->http, out);
+    const srv_enc_stats *s = srv_enc_stats_get(w->enc);
+    srv_text_printf(out,
+                    "# HELP bonecap_encode_total Frame encodings made (once per format key).\n"
+                    "# TYPE bonecap_encode_total counter\nbonecap_encode_total{output=\"websocket\"} %llu\n"
+                    "# HELP bonecap_encode_cache_hits_total Encodings shared from the per-frame cache.\n"
+                    "# TYPE bonecap_encode_cache_hits_total counter\n"
+                    "bonecap_encode_cache_hits_total{output=\"websocket\"} %llu\n"
+                    "# HELP bonecap_encode_buffers_in_use Pool buffers referenced now.\n"
+                    "# TYPE bonecap_encode_buffers_in_use gauge\n"
+                    "bonecap_encode_buffers_in_use{output=\"websocket\"} %llu\n"
+                    "# HELP bonecap_encode_pool_empty_total Encodings failed for want of a buffer.\n"
+                    "# TYPE bonecap_encode_pool_empty_total counter\n"
+                    "bonecap_encode_pool_empty_total{output=\"websocket\"} %llu\n",
+                    (unsigned long long)s->encodes, (unsigned long long)s->hits,
+                    (unsigned long long)s->in_use, (unsigned long long)s->pool_empty);
+}
+
+static void http_done(void *arg)
+{
+    out_ws *w = arg;
+    if (w->done)
+        w->done(&w->base);
+    free(w);
+}
+
+static void ws_close(srv_output *o, void (*done)(srv_output *o))
+{
+    out_ws *w = container_of(o, out_ws, base);
+    w->done = done;
+    if (w->d)
+        srv_daemon_set_pub_cache(w->d, NULL, NULL); /* our encoder goes with us */
+    srv_http_close(w->http, http_done, w);
+}
+
+static const srv_output_ops ws_ops = {
+    "websocket", ws_skeleton, ws_frame, ws_health, ws_metrics, NULL, ws_close,
+};
+
+int srv_ws_output_open(uv_loop_t *loop, const srv_http_config *hc, const srv_http_hooks *hooks,
+                       const srv_enc_config *ec, srv_output **out)
+{
+    srv_enc_config def = {hc->max_ws * (hc->queue_depth + 4) + SRV_ENC_CACHE_MAX, WS_BUF_SIZE};
+    srv_enc *enc = NULL;
+    int r = srv_enc_new(ec ? ec : &def, &enc);
+    if (r < 0)
+        return r;
+    out_ws *w = calloc(1, sizeof *w);
+    if (!w) {
+        srv_enc_release(enc);
+        return SRV_ENOMEM;
+    }
+    r = srv_http_new(loop, hc, hooks, enc, &w->http);
+    if (r < 0) {
+        srv_enc_release(enc);
+        free(w);
+        return r;
+    }
+    w->enc = enc;
+    w->base.ops = &ws_ops;
+    *out = &w->base;
+    return 0;
+}
+
+srv_http *srv_ws_output_http(srv_output *o)
+{
+    return container_of(o, out_ws, base)->http;
+}
+
+srv_enc *srv_ws_output_enc(srv_output *o)
+{
+    return container_of(o, out_ws, base)->enc;
+}
+
+static json_t *daemon_health(void *arg)
+{
+    return srv_health_json(arg);
+}
+
+static int daemon_metrics(void *arg, srv_text *out)
+{
+    return srv_metrics_text(arg, out);
+}
+
+int srv_http_output_new(srv_daemon *d, srv_output **out)
+{
+    srv_http_config hc;
+    srv_http_config_init(&hc, srv_daemon_config(d));
+    srv_http_hooks hooks = {daemon_health, daemon_metrics, d};
+    srv_output *o = NULL;
+    int r = srv_ws_output_open(srv_daemon_loop(d), &hc, &hooks, NULL, &o);
+    if (r < 0)
+        return r;
+    out_ws *w = container_of(o, out_ws, base);
+    w->d = d;
+    srv_daemon_set_pub_cache(d, w->enc, srv_enc_cache_clear);
+    *out = o;
+    return 0;
+}

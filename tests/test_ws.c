@@ -1,0 +1,671 @@
+/* test_ws.c - the WebSocket output on a loopback port: RFC 6455 handshake,
+ * skeleton then frames in order, binary frames, slow subscriber drops,
+ * bad client frames (unmasked, oversized, reserved bits, bad opcodes),
+ * ping/pong and the close handshake, all on a uv loop in the test with a
+ * fake frame source calling ops->frame. */
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <cmocka.h>
+
+#include <arpa/inet.h>
+#include <errno.h>
+#include <fcntl.h>
+#include <jansson.h>
+#include <math.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <unistd.h>
+#include <uv.h>
+
+#include "protocol/stream.h"
+#include "server/http.h"
+#include "server/log.h"
+#include "solver/solve.h"
+#include "solver/subject.h"
+
+/* ---- fixture: a subject, a skeleton, a server ---- */
+
+typedef struct fx {
+    uv_loop_t loop;
+    solver_subject *subj;
+    srv_subject_view view;
+    srv_skeleton sk;
+    srv_output *out;
+    srv_http *http;
+    int port;
+    bool closed;
+    uint32_t seq;
+    solver_pose poses[3];
+    double gaps[3];
+} fx;
+
+static json_t *fake_health(void *arg)
+{
+    return json_pack("{s:s}", "status", "ok");
+}
+
+static int fake_metrics(void *arg, srv_text *out)
+{
+    return srv_text_printf(out, "bonecap_frames_received_total 0\n");
+}
+
+static solver_subject *make_subject(void)
+{
+    solver_subject *s = solver_subject_new(3, 0);
+    assert_non_null(s);
+    snprintf(s->name, sizeof s->name, "Pat");
+    static const char *names[3] = {"pelvis", "femur_l", "tibia_l"};
+    static const char *unity[3] = {"Hips", "LeftUpperLeg", "LeftLowerLeg"};
+    s->nbones = 3;
+    for (int i = 0; i < 3; i++) {
+        solver_bone *b = &s->bones[i];
+        snprintf(b->name, sizeof b->name, "%s", names[i]);
+        snprintf(b->unity, sizeof b->unity, "%s", unity[i]);
+        b->parent = i - 1;
+        b->rest_p[0] = 100.0 * i, b->rest_p[1] = 0, b->rest_p[2] = 1000.0 - 400.0 * i;
+        b->rest_q[0] = b->rest_q[1] = b->rest_q[2] = 0, b->rest_q[3] = 1;
+        b->distal[0] = 0, b->distal[1] = -400.0, b->distal[2] = 0;
+    }
+    solver_error err;
+    assert_int_equal(solver_subject_finish(s, &err), 0);
+    return s;
+}
+
+static void fx_open(fx *f, size_t queue_depth)
+{
+    memset(f, 0, sizeof *f);
+    srv_log_set_level(SRV_LOG_ERROR);
+    assert_int_equal(uv_loop_init(&f->loop), 0);
+    f->subj = make_subject();
+    f->view = (srv_subject_view){f->subj->name, f->subj, 1, 0};
+    f->sk = (srv_skeleton){1, 1, &f->view};
+    srv_http_config hc;
+    srv_http_config_init(&hc, NULL);
+    hc.addr.port = 0;
+    hc.queue_depth = queue_depth;
+    hc.max_conns = 16;
+    hc.max_ws = 8;
+    hc.request_timeout_ms = 300;
+    srv_http_hooks hooks = {fake_health, fake_metrics, f};
+    assert_int_equal(srv_ws_output_open(&f->loop, &hc, &hooks, NULL, &f->out), 0);
+    f->http = srv_ws_output_http(f->out);
+    f->port = srv_http_port(f->http);
+    assert_true(f->port > 0);
+    f->out->ops->skeleton(f->out, &f->sk);
+}
+
+static void out_done(srv_output *o)
+{
+    (void)o;
+}
+
+static void fx_close(fx *f)
+{
+    f->out->ops->close(f->out, out_done);
+    assert_int_equal(uv_run(&f->loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(uv_loop_close(&f->loop), 0);
+    solver_subject_free(f->subj);
+}
+
+/* Publishes one frame through ops->frame, the way the daemon does. */
+static void fx_publish(fx *f)
+{
+    f->seq++;
+    for (int i = 0; i < 3; i++) {
+        solver_pose *p = &f->poses[i];
+        memset(p, 0, sizeof *p);
+        p->p[0] = 10.0 * f->seq, p->p[1] = 20.0 * i, p->p[2] = 900.0;
+        p->q[3] = 1;
+        p->state = SOLVER_TRACKED;
+        p->markers = 3;
+        p->err_mm = 0.5;
+        f->gaps[i] = i ? 0.25 * i : NAN;
+    }
+    srv_pub_subject ps = {&f->view, f->poses, f->gaps, true};
+    srv_pub pub;
+    memset(&pub, 0, sizeof pub);
+    pub.session_id = 0xabcdef0123456789ull;
+    pub.seq = f->seq;
+    pub.frame = 100 + f->seq;
+    pub.rate = 250;
+    snprintf(pub.timecode, sizeof pub.timecode, "00:00:01:%02u", f->seq % 100);
+    pub.capture_ns = 1000000000ull * f->seq;
+    pub.recv_ns = pub.capture_ns + 1000;
+    pub.solved_ns = pub.recv_ns + 2000;
+    pub.publish_ns = pub.solved_ns + 500;
+    pub.nsubjects = 1;
+    pub.subjects = &ps;
+    pub.cache = NULL;
+    f->out->ops->frame(f->out, &pub);
+}
+
+static void pump(fx *f, int ms)
+{
+    uint64_t end = uv_hrtime() + (uint64_t)ms * 1000000u;
+    do {
+        uv_run(&f->loop, UV_RUN_NOWAIT);
+        usleep(200);
+    } while (uv_hrtime() < end);
+}
+
+/* ---- raw client ---- */
+
+static int cli_connect(int port, int rcvbuf)
+{
+    int fd = socket(AF_INET, SOCK_STREAM, 0);
+    assert_true(fd >= 0);
+    if (rcvbuf)
+        setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &rcvbuf, sizeof rcvbuf);
+    struct sockaddr_in a = {0};
+    a.sin_family = AF_INET;
+    a.sin_port = htons((uint16_t)port);
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    assert_int_equal(connect(fd, (struct sockaddr *)&a, sizeof a), 0);
+    fcntl(fd, F_SETFL, O_NONBLOCK);
+    return fd;
+}
+
+typedef struct rx {
+    uint8_t *buf;
+    size_t len, cap;
+    bool eof;
+} rx;
+
+static void rx_fill(fx *f, int fd, rx *r, int ms)
+{
+    uint64_t end = uv_hrtime() + (uint64_t)ms * 1000000u;
+    do {
+        uv_run(&f->loop, UV_RUN_NOWAIT);
+        if (r->len == r->cap) {
+            r->cap = r->cap ? r->cap * 2 : 65536;
+            r->buf = realloc(r->buf, r->cap);
+        }
+        ssize_t n = recv(fd, r->buf + r->len, r->cap - r->len, 0);
+        if (n > 0) {
+            r->len += (size_t)n;
+            continue;
+        }
+        if (n == 0) {
+            r->eof = true;
+            return;
+        }
+        usleep(100);
+    } while (uv_hrtime() < end);
+}
+
+static void rx_consume(rx *r, size_t n)
+{
+    memmove(r->buf, r->buf + n, r->len - n);
+    r->len -= n;
+}
+
+/* Parses one server frame at the start of r: returns 1 and fills it, 0 when
+ * incomplete. Server frames must be unmasked and final. */
+static int ws_frame(rx *r, int *opcode, uint8_t **payload, size_t *plen, size_t *total)
+{
+    if (r->len < 2)
+        return 0;
+    uint8_t b0 = r->buf[0], b1 = r->buf[1];
+    assert_int_equal(b0 & 0x80, 0x80);
+    assert_int_equal(b1 & 0x80, 0);
+    size_t off = 2;
+    uint64_t n = b1 & 0x7f;
+    if (n == 126) {
+        if (r->len < 4)
+            return 0;
+        n = (uint64_t)r->buf[2] << 8 | r->buf[3];
+        off = 4;
+    } else if (n == 127) {
+        if (r->len < 10)
+            return 0;
+        n = 0;
+        for (int i = 0; i < 8; i++)
+            n = n << 8 | r->buf[2 + i];
+        off = 10;
+    }
+    if (r->len < off + n)
+        return 0;
+    *opcode = b0 & 0x0f;
+    *payload = r->buf + off;
+    *plen = (size_t)n;
+    *total = off + (size_t)n;
+    return 1;
+}
+
+/* Reads the next whole message (waiting up to ms). Returns the opcode, -1
+ * on timeout/eof. The payload is copied NUL-terminated into out. */
+static int ws_next(fx *f, int fd, rx *r, char **out, size_t *outlen, int ms)
+{
+    uint64_t end = uv_hrtime() + (uint64_t)ms * 1000000u;
+    for (;;) {
+        int op;
+        uint8_t *p;
+        size_t n, total;
+        if (ws_frame(r, &op, &p, &n, &total)) {
+            *out = malloc(n + 1);
+            memcpy(*out, p, n);
+            (*out)[n] = 0;
+            *outlen = n;
+            rx_consume(r, total);
+            return op;
+        }
+        if (r->eof || uv_hrtime() > end)
+            return -1;
+        rx_fill(f, fd, r, 2);
+    }
+}
+
+static void send_all(int fd, const void *data, size_t len)
+{
+    const uint8_t *p = data;
+    while (len) {
+        ssize_t n = send(fd, p, len, MSG_NOSIGNAL);
+        if (n < 0 && (errno == EAGAIN || errno == EINTR))
+            continue;
+        assert_true(n > 0);
+        p += n;
+        len -= (size_t)n;
+    }
+}
+
+static const char *sample_key = "dGhlIHNhbXBsZSBub25jZQ==";
+
+/* Sends the upgrade for target; returns the status line's code and leaves
+ * whatever follows the response head in r. */
+static int ws_handshake(fx *f, int fd, rx *r, const char *target)
+{
+    char req[1024];
+    int n = snprintf(req, sizeof req,
+                     "GET %s HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                     "Connection: keep-alive, Upgrade\r\nSec-WebSocket-Key: %s\r\n"
+                     "Sec-WebSocket-Version: 13\r\n\r\n",
+                     target, sample_key);
+    send_all(fd, req, (size_t)n);
+    uint64_t end = uv_hrtime() + 2000000000ull;
+    char *head_end = NULL;
+    while (!head_end && uv_hrtime() < end && !r->eof) {
+        rx_fill(f, fd, r, 5);
+        if (r->len) {
+            r->buf = realloc(r->buf, r->cap + 1);
+            r->buf[r->len] = 0;
+            head_end = strstr((char *)r->buf, "\r\n\r\n");
+        }
+    }
+    assert_non_null(head_end);
+    int code = atoi((char *)r->buf + 9);
+    if (code == 101)
+        assert_non_null(strstr((char *)r->buf, "Sec-WebSocket-Accept: s3pPLMBiTxaQ9kYGzzhZRbK+xOo=\r\n"));
+    rx_consume(r, (size_t)(head_end + 4 - (char *)r->buf));
+    return code;
+}
+
+/* A masked client frame. */
+static size_t client_frame(uint8_t *out, int fin, int opcode, const uint8_t *data, size_t n, bool mask)
+{
+    size_t off = 0;
+    out[off++] = (uint8_t)((fin ? 0x80 : 0) | opcode);
+    uint8_t m = mask ? 0x80 : 0;
+    if (n < 126) {
+        out[off++] = (uint8_t)(m | n);
+    } else if (n < 65536) {
+        out[off++] = m | 126;
+        out[off++] = (uint8_t)(n >> 8);
+        out[off++] = (uint8_t)n;
+    } else {
+        out[off++] = m | 127;
+        for (int i = 7; i >= 0; i--)
+            out[off++] = (uint8_t)((uint64_t)n >> (8 * i));
+    }
+    static const uint8_t key[4] = {0x12, 0x34, 0x56, 0x78};
+    if (mask) {
+        memcpy(out + off, key, 4);
+        off += 4;
+    }
+    for (size_t i = 0; i < n; i++)
+        out[off + i] = mask ? data[i] ^ key[i % 4] : data[i];
+    return off + n;
+}
+
+/* ---- tests ---- */
+
+static void test_accept_key_matches_rfc6455_sample(void **state)
+{
+    char out[29];
+    srv_ws_accept_key(sample_key, strlen(sample_key), out);
+    assert_string_equal(out, "s3pPLMBiTxaQ9kYGzzhZRbK+xOo=");
+}
+
+static long json_int(json_t *o, const char *k)
+{
+    return (long)json_integer_value(json_object_get(o, k));
+}
+
+static void test_skeleton_then_every_frame_in_order(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int fd = cli_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream?units=mm"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+    json_error_t e;
+    json_t *j = json_loads(msg, 0, &e);
+    assert_non_null(j);
+    assert_string_equal(json_string_value(json_object_get(j, "type")), "skeleton");
+    json_t *s0 = json_array_get(json_object_get(j, "subjects"), 0);
+    assert_string_equal(json_string_value(json_object_get(s0, "name")), "Pat");
+    json_t *b1 = json_array_get(json_object_get(s0, "bones"), 1);
+    assert_string_equal(json_string_value(json_object_get(b1, "unity")), "LeftUpperLeg");
+    assert_int_equal(json_int(b1, "parent"), 0);
+    assert_true(fabs(json_real_value(json_object_get(b1, "length")) - 400.0) < 1e-9);
+    assert_string_equal(
+        json_string_value(json_object_get(json_object_get(json_object_get(s0, "names"), "unity"), "tibia_l")),
+        "LeftLowerLeg");
+    json_decref(j);
+    free(msg);
+    for (int i = 0; i < 50; i++)
+        fx_publish(&f);
+    for (int i = 1; i <= 50; i++) {
+        assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+        j = json_loads(msg, 0, &e);
+        assert_non_null(j);
+        assert_string_equal(json_string_value(json_object_get(j, "type")), "frame");
+        assert_int_equal(json_int(j, "seq"), i);
+        assert_int_equal(json_int(j, "frame"), 100 + i);
+        assert_string_equal(json_string_value(json_object_get(j, "session")), "abcdef0123456789");
+        assert_int_equal(json_int(j, "recv_ns"), (long)(1000000000ull * (uint64_t)i + 1000));
+        assert_string_equal(json_string_value(json_object_get(j, "units")), "mm");
+        json_t *p = json_object_get(json_array_get(json_object_get(json_array_get(json_object_get(j, "subjects"), 0), "bones"), 0), "p");
+        assert_true(fabs(json_real_value(json_array_get(p, 0)) - 10.0 * i) < 1e-9);
+        json_decref(j);
+        free(msg);
+    }
+    /* the health hook lists the subscriber with nothing dropped */
+    json_t *subs = json_array();
+    f.out->ops->health(f.out, subs);
+    assert_int_equal(json_array_size(subs), 1);
+    assert_int_equal(json_int(json_array_get(subs, 0), "dropped"), 0);
+    assert_int_equal(json_int(json_array_get(subs, 0), "sent"), 52); /* 101 + skeleton + 50 */
+    json_decref(subs);
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
+static void test_binary_frames_decode_and_subset(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int fd = cli_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream?format=binary&bones=femur_l,tibia_l&axes=yup"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1); /* skeleton: text */
+    free(msg);
+    fx_publish(&f);
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 2);
+    proto_bin_subject subj[2];
+    proto_bin_bone bones[8];
+    proto_bin_frame bf = {.max_subjects = 2, .subjects = subj, .max_bones = 8, .bones = bones};
+    assert_int_equal(proto_frame_bin_decode((uint8_t *)msg, len, &bf, NULL), 0);
+    assert_int_equal(len, PROTO_BIN_HDR_LEN + PROTO_BIN_SUBJ_LEN + 2 * PROTO_BIN_BONE_LEN);
+    assert_int_equal(bf.seq, 1);
+    assert_int_equal(bf.axes, PROTO_AXES_YUP);
+    assert_int_equal(bf.units, PROTO_UNITS_M);
+    assert_int_equal(bf.nbones, 2);
+    assert_int_equal(bones[0].index, 1);
+    assert_int_equal(bones[1].index, 2);
+    /* femur_l at (10, 20, 900) mm z-up -> (0.010, 0.900, -0.020) m y-up */
+    assert_true(fabsf(bones[0].p[0] - 0.010f) < 1e-6f);
+    assert_true(fabsf(bones[0].p[1] - 0.900f) < 1e-6f);
+    assert_true(fabsf(bones[0].p[2] + 0.020f) < 1e-6f);
+    assert_true(fabsf(bones[0].gap_mm - 0.25f) < 1e-6f);
+    free(msg);
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
+static void test_slow_subscriber_drops_while_others_get_every_frame(void **state)
+{
+    fx f;
+    fx_open(&f, 8);
+    int fast = cli_connect(f.port, 0);
+    int slow = cli_connect(f.port, 4096);
+    rx rf = {0}, rs = {0};
+    assert_int_equal(ws_handshake(&f, fast, &rf, "/stream"), 101);
+    assert_int_equal(ws_handshake(&f, slow, &rs, "/stream"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fast, &rf, &msg, &len, 2000), 1);
+    free(msg);
+    /* publish until the slow one's socket is full and it has dropped a few
+     * hundred frames (loopback buffers take a few MB first) */
+    int N = 0, next = 1, after = -1;
+    for (int i = 0; i < 200000 && after != 0; i++, N++) {
+        fx_publish(&f);
+        if (after > 0)
+            after--;
+        if (after < 0 && i % 256 == 0) {
+            json_t *subs = json_array();
+            f.out->ops->health(f.out, subs);
+            for (size_t k = 0; k < json_array_size(subs); k++)
+                if (json_int(json_array_get(subs, k), "dropped") > 0)
+                    after = 300;
+            json_decref(subs);
+        }
+        /* the fast client reads what has arrived; the slow one never reads */
+        rx_fill(&f, fast, &rf, 0);
+        int op;
+        uint8_t *p;
+        size_t n, total;
+        while (ws_frame(&rf, &op, &p, &n, &total)) {
+            char *s = strstr((char *)p, "\"seq\":");
+            assert_non_null(s);
+            assert_int_equal(atoi(s + 6), next);
+            next++;
+            rx_consume(&rf, total);
+        }
+    }
+    assert_int_equal(after, 0);
+    while (next <= N) {
+        assert_int_equal(ws_next(&f, fast, &rf, &msg, &len, 2000), 1);
+        char *s = strstr(msg, "\"seq\":");
+        assert_int_equal(atoi(s + 6), next);
+        next++;
+        free(msg);
+    }
+    json_t *subs = json_array();
+    f.out->ops->health(f.out, subs);
+    assert_int_equal(json_array_size(subs), 2);
+    long drops_total = 0, zero = 0;
+    for (size_t i = 0; i < 2; i++) {
+        long d = json_int(json_array_get(subs, i), "dropped");
+        drops_total += d;
+        zero += d == 0;
+    }
+    assert_int_equal(zero, 1);
+    assert_true(drops_total > 0);
+    json_decref(subs);
+    srv_text t;
+    srv_text_init(&t);
+    f.out->ops->metrics(f.out, &t);
+    assert_non_null(strstr(t.buf, "bonecap_ws_subscriber_dropped_total{id="));
+    char want[64];
+    snprintf(want, sizeof want, "bonecap_ws_dropped_total %ld\n", drops_total);
+    assert_non_null(strstr(t.buf, want));
+    srv_text_fini(&t);
+    /* every buffer still referenced is held by the slow queue, bounded */
+    assert_true(srv_enc_nbufs(srv_ws_output_enc(f.out)) - srv_enc_free_count(srv_ws_output_enc(f.out)) <= 8 + 4);
+    close(fast);
+    close(slow);
+    free(rf.buf);
+    free(rs.buf);
+    fx_close(&f);
+}
+
+/* Sends one bad frame and expects a close frame with status, then EOF. */
+static void expect_close_after(fx *f, const uint8_t *frame, size_t n, int status)
+{
+    int fd = cli_connect(f->port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(f, fd, &r, "/stream"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(f, fd, &r, &msg, &len, 2000), 1); /* skeleton */
+    free(msg);
+    send_all(fd, frame, n);
+    int op = ws_next(f, fd, &r, &msg, &len, 2000);
+    assert_int_equal(op, 8);
+    assert_int_equal(len, 2);
+    assert_int_equal(((uint8_t)msg[0] << 8) | (uint8_t)msg[1], status);
+    free(msg);
+    rx_fill(f, fd, &r, 200);
+    assert_true(r.eof);
+    close(fd);
+    free(r.buf);
+}
+
+static void test_bad_client_frames_close_and_count(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    uint8_t fr[70000], big[66000];
+    memset(big, 'x', sizeof big);
+    const uint8_t hi[2] = {'h', 'i'};
+    expect_close_after(&f, fr, client_frame(fr, 1, 1, hi, 2, false), 1002);      /* unmasked */
+    size_t n = client_frame(fr, 1, 1, hi, 2, true);
+    fr[0] |= 0x40; /* RSV1 without an extension */
+    expect_close_after(&f, fr, n, 1002);
+    expect_close_after(&f, fr, client_frame(fr, 1, 3, hi, 2, true), 1002);       /* opcode 3 */
+    expect_close_after(&f, fr, client_frame(fr, 0, 9, hi, 2, true), 1002);       /* fragmented ping */
+    expect_close_after(&f, fr, client_frame(fr, 1, 0, hi, 2, true), 1002);       /* stray continuation */
+    expect_close_after(&f, fr, client_frame(fr, 1, 2, big, sizeof big, true), 1009); /* too big */
+    pump(&f, 20);
+    const srv_http_stats *s = srv_http_stats_get(f.http);
+    assert_int_equal(s->ws_closed, 6);
+    assert_int_equal(s->ws_proto_errors, 6);
+    /* the server still serves a well-behaved subscriber */
+    int fd = cli_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+    free(msg);
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
+static void test_ping_pong_and_close_handshake(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int fd = cli_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+    free(msg);
+    uint8_t fr[256];
+    const uint8_t ping[5] = {'h', 'e', 'l', 'l', 'o'};
+    /* a ping split across two writes, and a text message the server ignores */
+    size_t n = client_frame(fr, 1, 9, ping, 5, true);
+    send_all(fd, fr, 3);
+    pump(&f, 5);
+    send_all(fd, fr + 3, n - 3);
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 10);
+    assert_int_equal(len, 5);
+    assert_memory_equal(msg, "hello", 5);
+    free(msg);
+    send_all(fd, fr, client_frame(fr, 1, 1, ping, 5, true));
+    const uint8_t bye[2] = {0x03, 0xe8};
+    send_all(fd, fr, client_frame(fr, 1, 8, bye, 2, true));
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 8);
+    assert_int_equal(len, 2);
+    assert_memory_equal(msg, bye, 2);
+    free(msg);
+    rx_fill(&f, fd, &r, 200);
+    assert_true(r.eof);
+    assert_int_equal(srv_http_subscribers(f.http), 0);
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
+static void test_bad_options_get_400_naming_the_option(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int fd = cli_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream?decimate=0"), 400);
+    rx_fill(&f, fd, &r, 200);
+    r.buf = realloc(r.buf, r.len + 1);
+    r.buf[r.len] = 0;
+    assert_string_equal((char *)r.buf, "bad option: decimate: '0' is not an integer 1..1000\n");
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
+static void test_decimation_and_skeleton_change(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int fd = cli_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream?decimate=3"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+    free(msg);
+    for (int i = 0; i < 9; i++)
+        fx_publish(&f);
+    f.sk.generation = 2;
+    f.out->ops->skeleton(f.out, &f.sk);
+    fx_publish(&f);
+    int want[] = {1, 4, 7};
+    for (int i = 0; i < 3; i++) {
+        assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+        char *s = strstr(msg, "\"seq\":");
+        assert_int_equal(atoi(s + 6), want[i]);
+        assert_non_null(strstr(msg, "\"skeleton\":1,"));
+        free(msg);
+    }
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+    assert_non_null(strstr(msg, "{\"type\":\"skeleton\",\"skeleton\":2,"));
+    free(msg);
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+    assert_non_null(strstr(msg, "\"seq\":10,\"skeleton\":2,"));
+    free(msg);
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
+int main(void)
+{
+    const struct CMUnitTest tests[] = {
+        cmocka_unit_test(test_accept_key_matches_rfc6455_sample),
+        cmocka_unit_test(test_skeleton_then_every_frame_in_order),
+        cmocka_unit_test(test_binary_frames_decode_and_subset),
+        cmocka_unit_test(test_slow_subscriber_drops_while_others_get_every_frame),
+        cmocka_unit_test(test_bad_client_frames_close_and_count),
+        cmocka_unit_test(test_ping_pong_and_close_handshake),
+        cmocka_unit_test(test_bad_options_get_400_naming_the_option),
+        cmocka_unit_test(test_decimation_and_skeleton_change),
+    };
+    return cmocka_run_group_tests(tests, NULL, NULL);
+}
