@@ -200,8 +200,11 @@ int proto_ingest_hdr_decode(const uint8_t *d, size_t len, proto_ingest_hdr *out,
         if ((uint64_t)h.frag_offset + pl < h.total_len)
             return set_err(err, PROTO_ETRUNC, (long)len, "last fragment ends at %zu, message "
                            "length %u", h.frag_offset + pl, h.total_len);
+        if (h.frag_offset >= h.total_len)
+            return set_err(err, PROTO_EFORMAT, 28, "fragment offset %u is past the message "
+                           "length %u", h.frag_offset, h.total_len);
         if ((uint64_t)h.frag_offset + pl > h.total_len)
-            return set_err(err, PROTO_EFORMAT, (long)(len - (h.frag_offset + pl - h.total_len)),
+            return set_err(err, PROTO_EFORMAT, (long)(h.hdr_len + (h.total_len - h.frag_offset)),
                            "last fragment runs past the message length %u", h.total_len);
         size_t s = frag_size(h.frag_index, h.frag_count, h.frag_offset, pl);
         if (h.frag_offset % (uint32_t)(h.frag_count - 1) != 0 || s == 0 || s > room || pl > s)
@@ -626,6 +629,7 @@ static int frame_parse(cur *c, proto_ingest_frame *f, size_t max_subjects, size_
         return set_err(c->err, PROTO_EFORMAT, (long)rate_at, "frame rate is not in (0, 10000] Hz");
     size_t tc_at = c->off;
     proto_ingest_timecode tc;
+    memset(&tc, 0, sizeof tc); /* padding too: callers may compare with memcmp */
     tc.hours = rd8(c);
     tc.minutes = rd8(c);
     tc.seconds = rd8(c);

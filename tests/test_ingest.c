@@ -139,10 +139,16 @@ static void golden_frame_struct(frame_store *s)
     s->un[0] = (proto_ingest_point){-1.5f, 2.5f, 3.0f};
 }
 
+static bool tc_equal(const proto_ingest_timecode *a, const proto_ingest_timecode *b)
+{
+    return a->hours == b->hours && a->minutes == b->minutes && a->seconds == b->seconds &&
+           a->frames == b->frames && a->subframe == b->subframe && a->standard == b->standard;
+}
+
 static bool frames_equal(const proto_ingest_frame *a, const proto_ingest_frame *b)
 {
     if (a->layout_id != b->layout_id || a->frame_number != b->frame_number ||
-        a->rate != b->rate || memcmp(&a->tc, &b->tc, sizeof a->tc) != 0 ||
+        a->rate != b->rate || !tc_equal(&a->tc, &b->tc) ||
         a->capture_ns != b->capture_ns || a->nstages != b->nstages ||
         a->nsubjects != b->nsubjects || a->nmarkers != b->nmarkers ||
         a->nunlabelled != b->nunlabelled)
@@ -851,6 +857,10 @@ static void test_header_rejects_hostile_values(void **state)
     expect_hdr(dg, 32 + 50, 0, 0);
     expect_hdr(dg, 32 + 49, PROTO_ETRUNC, 81);
     expect_hdr(dg, 32 + 51, PROTO_EFORMAT, 82); /* offset + len > total */
+    /* Found by fuzz_ingest: a last fragment starting past the message
+     * length reported a negative offset. */
+    mkdg(dg, 2, 1, 0, 1, 2, 583, 1178);
+    expect_hdr(dg, 32 + 79, PROTO_EFORMAT, 28);
     mkdg(dg, 2, 1, 0, 2, 3, 251, 201);
     expect_hdr(dg, 32 + 50, PROTO_EFORMAT, 28); /* 201 is not 2*S */
     mkdg(dg, 2, 1, 0, 2, 3, 130, 20); /* S = 10, last holds 110 > S */
