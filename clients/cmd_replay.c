@@ -657,12 +657,14 @@ int cmd_replay(int argc, char **argv)
     handlers = true;
 
     size_t n = i1 - i0 + 1;
-    if (!o.quiet)
-        fprintf(stderr,
-                "bonecap replay: %s: %zu frames (%ld:%ld) at %g Hz x %g, %zu subject%s, %zu markers,"
-                " session %016llx -> %s\n",
-                o.trial, n, first + (long)i0, first + (long)i1, rate, o.speed, rl.nsubjects,
-                rl.nsubjects == 1 ? "" : "s", rl.nmarkers, (unsigned long long)session, o.to);
+    if (!o.quiet) {
+        fprintf(stderr, "bonecap replay: %s: %zu frames (%ld:%ld) at %g Hz x %g, subject%s", o.trial,
+                n, first + (long)i0, first + (long)i1, rate, o.speed, rl.nsubjects == 1 ? "" : "s");
+        for (size_t s = 0; s < rl.nsubjects; s++)
+            fprintf(stderr, "%s %s (%zu)", s ? "," : "", rl.subjects[s].name, rl.subjects[s].n);
+        fprintf(stderr, ", %zu unlabelled, session %016llx -> %s\n", rl.nunlabelled,
+                (unsigned long long)session, o.to);
+    }
 
     replay_tx tx = {fd, 0, 0, 0, 0};
     uint32_t seq = 0;
@@ -708,8 +710,10 @@ int cmd_replay(int argc, char **argv)
                 break;
 
             int64_t now = cli_mono_ns();
-            if (sent == 0)
-                t_start = last_report = now;
+            if (sent == 0) {
+                t_start = deadline; /* the rate is measured from the first deadline */
+                last_report = now;
+            }
             if (now - last_desc >= 1000000000) {
                 int r = proto_ingest_fragment(PROTO_INGEST_T_DESC, session, seq++, dbuf, (size_t)dlen,
                                               o.mtu, emit_cb, &tx);
