@@ -305,17 +305,14 @@ typedef struct tail_ctx {
     const tail_opts *o;
     tail_stats *st;
     json_t *skeleton;       /* last skeleton message, owned */
-#ifdef PROTO_BIN_MAGIC
     proto_bin_frame bin;    /* decode storage for binary frames */
     proto_bin_subject *bin_subjects;
     proto_bin_bone *bin_bones;
-#endif
 } tail_ctx;
 
 #define BIN_MAX_SUBJECTS 256
 #define BIN_MAX_BONES 8192
 
-#ifdef PROTO_BIN_MAGIC
 static const char *skel_subject_name(const tail_ctx *c, size_t si)
 {
     json_t *s = json_array_get(json_object_get(c->skeleton, "subjects"), si);
@@ -331,7 +328,6 @@ static const char *skel_bone_name(const tail_ctx *c, size_t si, size_t bi)
     return n ? n : NULL;
 }
 
-#endif
 
 static const char *or_str(const char *s, const char *dflt)
 {
@@ -444,7 +440,6 @@ static void handle_json(tail_ctx *c, const uint8_t *data, size_t len)
     json_decref(m);
 }
 
-#ifdef PROTO_BIN_MAGIC /* the binary decoder of protocol/stream.h */
 static const char *bin_state(uint8_t s)
 {
     return s == 0 ? "tracked" : s == 1 ? "predicted" : "lost";
@@ -546,16 +541,13 @@ static void handle_binary(tail_ctx *c, const uint8_t *data, size_t len)
     printf(" %s\n", f->units == PROTO_UNITS_M ? "m" : "mm");
 }
 
-#endif
 
 static void handle_message(tail_ctx *c, const uint8_t *data, size_t len)
 {
-#ifdef PROTO_BIN_MAGIC
     if (len >= 4 && !memcmp(data, PROTO_BIN_MAGIC, 4)) {
         handle_binary(c, data, len);
         return;
     }
-#endif
     handle_json(c, data, len);
 }
 
@@ -796,13 +788,9 @@ int cmd_tail(int argc, char **argv)
     memset(&c, 0, sizeof c);
     c.o = &o;
     c.st = st;
-#ifdef PROTO_BIN_MAGIC
     c.bin_subjects = calloc(BIN_MAX_SUBJECTS, sizeof *c.bin_subjects);
     c.bin_bones = calloc(BIN_MAX_BONES, sizeof *c.bin_bones);
     bool ok = c.bin_subjects && c.bin_bones;
-#else
-    bool ok = true;
-#endif
     if (!st || !ok) {
         fprintf(stderr, "bonecap tail: out of memory\n");
         goto out;
@@ -838,10 +826,8 @@ int cmd_tail(int argc, char **argv)
 
 out:
     json_decref(c.skeleton);
-#ifdef PROTO_BIN_MAGIC
     free(c.bin_bones);
     free(c.bin_subjects);
-#endif
     free(st);
     return rc;
 }

@@ -661,7 +661,6 @@ static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
     close(fd);
 }
 
-#ifdef PROTO_BIN_MAGIC
 static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
 {
     int port, lfd = tcp_listen(&port);
@@ -697,7 +696,6 @@ static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
     close(fd);
     close(lfd);
 }
-#endif
 
 int main(void)
 {
@@ -708,9 +706,7 @@ int main(void)
         cmocka_unit_test(test_tail_connection_errors_name_the_url_and_reason),
         cmocka_unit_test(test_tail_stops_after_seconds),
         cmocka_unit_test(test_tail_udp_subscribes_reassembles_and_unsubscribes),
-#ifdef PROTO_BIN_MAGIC
         cmocka_unit_test(test_tail_decodes_binary_frames_with_skeleton_names),
-#endif
     };
     return cmocka_run_group_tests(tests, setup, teardown);
 }
