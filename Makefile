@@ -35,7 +35,7 @@ LIB_CLIENTS := $(B)/libbonecap_clients.a
 LIB_SERVER  := $(B)/libbonecap_server.a
 LIBS        := $(LIB_SERVER) $(LIB_CLIENTS) $(LIB_SOLVER) $(LIB_PROTO)
 
-.PHONY: all test bench run fuzz clean deps check-data
+.PHONY: all test bench run fuzz clean deps check-data asan tsan soak
 all: $(B)/bonecap $(LIB_PROTO) $(LIB_SOLVER) $(if $(wildcard server/main.c),$(B)/bonecapd)
 
 deps:
@@ -92,7 +92,47 @@ $(B)/fuzz/%: tests/%.c $(PROTO_SRC) $(SOLVER_SRC)
 	@mkdir -p $(dir $@)
 	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_SOLVER)
 
+# bonecapd links the shipped outputs once their constructors exist
+# (server/output.h declares them; server/main.c calls those defined).
+$(B)/server/main.o: CPPFLAGS += \
+	$(if $(shell grep -l '^int srv_http_output_new' server/*.c 2>/dev/null),-DSRV_HAVE_HTTP_OUTPUT) \
+	$(if $(shell grep -l '^int srv_udp_output_new' server/*.c 2>/dev/null),-DSRV_HAVE_UDP_OUTPUT)
+
+# The whole suite under AddressSanitizer + UBSan, built into build-asan/.
+SAN_OPT = -O1 -g -fno-omit-frame-pointer
+asan: deps
+	@$(MAKE) --no-print-directory B=build-asan \
+	    OPT="$(SAN_OPT) -fsanitize=address,undefined -fno-sanitize-recover=undefined" \
+	    all $(TEST_SRC:tests/%.c=build-asan/tests/%)
+	@ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1 \
+	    scripts/run-tests.sh $(TEST_SRC:tests/%.c=build-asan/tests/%)
+
+# The ring and pipeline tests (threads, atomics) under ThreadSanitizer.
+TSAN_TESTS = test_ring test_pipeline
+tsan: deps
+	@$(MAKE) --no-print-directory B=build-tsan OPT="$(SAN_OPT) -fsanitize=thread" \
+	    build-tsan/bonecapd $(TSAN_TESTS:%=build-tsan/tests/%)
+	@TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" \
+	    scripts/run-tests.sh $(TSAN_TESTS:%=build-tsan/tests/%)
+
+# RSS of bonecapd --demo at 250 Hz over SOAK_S seconds (default 600),
+# sampled every 10 s; prints BENCH rss_growth_kb (last sample - first after
+# warm-up) and fails when it grew by more than SOAK_MAX_KB.
+SOAK_S ?= 600
+SOAK_MAX_KB ?= 512
+soak: all
+	@cfg=$$(mktemp /tmp/bonecapd_soak.XXXXXX.json); \
+	printf '{"demo":{"rate":250},"http":{"port":18080},"udp_out":{"port":18082},"ingest":{"port":18081},"log":{"level":"warn"}}' > $$cfg; \
+	$(B)/bonecapd --config $$cfg --demo & pid=$$!; sleep 10; \
+	first=$$(awk '/VmRSS/{print $$2}' /proc/$$pid/status); last=$$first; t=10; \
+	echo "soak: $(SOAK_S) s, RSS after warm-up $$first kB"; \
+	while [ $$t -lt $(SOAK_S) ]; do sleep 10; t=$$((t+10)); \
+	    last=$$(awk '/VmRSS/{print $$2}' /proc/$$pid/status) || break; echo "soak: $$t s RSS $$last kB"; done; \
+	kill -TERM $$pid; wait $$pid; rc=$$?; rm -f $$cfg; \
+	echo "BENCH rss_growth_kb $$((last-first)) kB"; \
+	[ $$rc -eq 0 ] && [ $$((last-first)) -le $(SOAK_MAX_KB) ]
+
 clean:
-	rm -rf $(B)
+	rm -rf $(B) build-asan build-tsan
 
 -include $(shell find $(B) -name '*.d' 2>/dev/null)

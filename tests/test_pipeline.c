@@ -30,6 +30,36 @@
 #include "solver/synth.h"
 
 #define MODEL "configs/models/pig_fullbody.json"
+
+/* Allocation counting: this binary's malloc family forwards to glibc's and
+ * counts calls from every thread (libuv, the workers, the solver), so the
+ * steady-state test can assert zero. Sanitizers interpose malloc
+ * themselves, so there the count is not kept and the test is skipped. */
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+#define COUNT_ALLOCS 0
+#else
+#define COUNT_ALLOCS 1
+#include <stdatomic.h>
+extern void *__libc_malloc(size_t);
+extern void *__libc_calloc(size_t, size_t);
+extern void *__libc_realloc(void *, size_t);
+static _Atomic size_t nallocs;
+void *malloc(size_t n)
+{
+    atomic_fetch_add_explicit(&nallocs, 1, memory_order_relaxed);
+    return __libc_malloc(n);
+}
+void *calloc(size_t a, size_t b)
+{
+    atomic_fetch_add_explicit(&nallocs, 1, memory_order_relaxed);
+    return __libc_calloc(a, b);
+}
+void *realloc(void *p, size_t n)
+{
+    atomic_fetch_add_explicit(&nallocs, 1, memory_order_relaxed);
+    return __libc_realloc(p, n);
+}
+#endif
 #define NFRAMES 240
 #define RATE 120.0
 
@@ -340,6 +370,53 @@ static void test_close_with_frames_in_flight_drops_them_and_closes_cleanly(void 
     session_free(&ss);
 }
 
+static void test_steady_state_allocates_nothing_per_frame(void **state)
+{
+#if !COUNT_ALLOCS
+    skip();
+#else
+    session ss;
+    session_make(&ss, 2, false);
+    srv_subject_set *set = make_set(2);
+    srv_pipeline_stats *st = calloc(1, sizeof *st);
+    srv_pipeline_config pc = {.workers = 2, .ring_frames = 64, .slots = 16,
+                              .frame_timeout_ms = 10000};
+    srv_pipeline *p;
+    assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    capture c = {.ss = &ss, .check_poses = true};
+    assert_int_equal(srv_pipeline_start(p, &loop, capture_cb, &c), 0);
+    size_t before = 0;
+    for (size_t i = 0; i < NFRAMES; i++) {
+        if (i == 40) {
+            while (c.published < 40)
+                uv_run(&loop, UV_RUN_ONCE);
+            before = atomic_load(&nallocs);
+        }
+        while (srv_pipeline_in_flight(p) == pc.slots)
+            uv_run(&loop, UV_RUN_ONCE);
+        srv_frame *f = srv_pipeline_acquire(p);
+        assert_non_null(f);
+        fill(f, &ss, i, false);
+        srv_pipeline_submit(p, f);
+    }
+    while (c.published < NFRAMES)
+        uv_run(&loop, UV_RUN_ONCE);
+    assert_true(before > 0);   /* the counter sees the set-up allocations */
+    size_t allocs = atomic_load(&nallocs) - before;
+    assert_int_equal(c.mismatches, 0);
+    assert_int_equal(allocs, 0);
+    srv_pipeline_close(p, closed_cb, NULL);
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    srv_pipeline_free(p);
+    srv_subject_set_free(set);
+    free(st);
+    session_free(&ss);
+#endif
+}
+
 static void test_subject_sets_reject_duplicate_names_and_free_what_they_took(void **state)
 {
     solver_subject *m[2] = {load_model("A"), load_model("A")};
@@ -476,9 +553,12 @@ static void test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_
 
 /* ---- the binary ---- */
 
+/* build/bonecapd next to this build's tests/ (build-asan/, build-tsan/ too). */
+static char bonecapd[512] = "build/bonecapd";
+
 static void test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm(void **state)
 {
-    if (access("build/bonecapd", X_OK) != 0)
+    if (access(bonecapd, X_OK) != 0)
         skip();
     char cfgpath[] = "/tmp/bonecapd_test_XXXXXX";
     int fd = mkstemp(cfgpath);
@@ -495,7 +575,7 @@ static void test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm(void **s
     pid_t pid = fork();
     assert_true(pid >= 0);
     if (pid == 0) {
-        execl("build/bonecapd", "bonecapd", "--config", cfgpath, "--demo", (char *)NULL);
+        execl(bonecapd, "bonecapd", "--config", cfgpath, "--demo", (char *)NULL);
         _exit(127);
     }
     usleep(400000);
@@ -511,17 +591,35 @@ static void test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm(void **s
 
 static void test_bonecapd_misuse_exits_2_and_a_bad_config_exits_1(void **state)
 {
-    if (access("build/bonecapd", X_OK) != 0)
+    if (access(bonecapd, X_OK) != 0)
         skip();
-    assert_int_equal(WEXITSTATUS(system("build/bonecapd --bogus 2>/dev/null")), 2);
-    assert_int_equal(WEXITSTATUS(system("build/bonecapd --config 2>/dev/null")), 2);
-    assert_int_equal(WEXITSTATUS(system("build/bonecapd --config /nonexistent 2>/dev/null")), 1);
-    assert_int_equal(WEXITSTATUS(system("build/bonecapd --version >/dev/null")), 0);
-    assert_int_equal(WEXITSTATUS(system("build/bonecapd --help >/dev/null")), 0);
+    static const struct {
+        const char *args;
+        int status;
+    } runs[] = {
+        {"--bogus 2>/dev/null", 2},
+        {"--config 2>/dev/null", 2},
+        {"--config /nonexistent 2>/dev/null", 1},
+        {"--config configs/models/pig_fullbody.json 2>/dev/null", 1},
+        {"--subject /nonexistent --demo 2>/dev/null", 1},
+        {"--version >/dev/null", 0},
+        {"--help >/dev/null", 0},
+    };
+    for (size_t i = 0; i < sizeof runs / sizeof runs[0]; i++) {
+        char cmd[800];
+        snprintf(cmd, sizeof cmd, "%s %s", bonecapd, runs[i].args);
+        int st = system(cmd);
+        if (!WIFEXITED(st) || WEXITSTATUS(st) != runs[i].status)
+            fail_msg("%s: status %d, want exit %d", cmd, st, runs[i].status);
+    }
 }
 
-int main(void)
+int main(int argc, char **argv)
 {
+    const char *slash = strrchr(argv[0], '/');
+    if (slash && slash - argv[0] > 6 && !strncmp(slash - 6, "/tests", 6))
+        snprintf(bonecapd, sizeof bonecapd, "%.*s/bonecapd", (int)(slash - 6 - argv[0]), argv[0]);
+    (void)argc;
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(
             test_two_subjects_on_two_workers_publish_every_frame_once_in_order_bit_identical),
@@ -529,6 +627,7 @@ int main(void)
         cmocka_unit_test(test_absent_subjects_publish_unsolved_without_stalling_the_frame),
         cmocka_unit_test(test_tiny_rings_and_slots_drop_and_count_and_never_block),
         cmocka_unit_test(test_close_with_frames_in_flight_drops_them_and_closes_cleanly),
+        cmocka_unit_test(test_steady_state_allocates_nothing_per_frame),
         cmocka_unit_test(test_subject_sets_reject_duplicate_names_and_free_what_they_took),
         cmocka_unit_test(
             test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly),
