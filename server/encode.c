@@ -88,7 +88,7 @@ static void enc_unref(srv_enc *e)
 
 int srv_enc_new(const srv_enc_config *cfg, srv_enc **out)
 {
-    if (!cfg || !out || cfg->nbufs == 0 || cfg->buf_size < SRV_BUF_DGRAM_STRIDE ||
+    if (!cfg || !out || cfg->nbufs == 0 || cfg->buf_size < 64 ||
         cfg->nbufs > ((size_t)1 << 20) || cfg->buf_size > ((size_t)1 << 30))
         return SRV_EINVAL;
     srv_enc *e = calloc(1, sizeof *e);

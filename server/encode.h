@@ -70,7 +70,7 @@ void srv_buf_release(srv_buf *b);
 
 typedef struct srv_enc_config {
     size_t nbufs;       /* buffers in the pool, >= 1 */
-    size_t buf_size;    /* bytes each, >= 1200 */
+    size_t buf_size;    /* bytes each, >= 64 (UDP datagram sets need 1200 per datagram) */
 } srv_enc_config;
 
 typedef struct srv_enc_stats {

@@ -613,8 +613,11 @@ static void feed_http(conn *c, const char *data, size_t len)
     if (c->parser.upgrade && !c->complete)
         c->complete = true; /* http-parser stops after an upgrade request's headers */
     if (c->complete) {
-        if (c->body && !c->dispatched) {
-            dispatch(c);
+        if (before + n > h->cfg.max_request) {
+            h->stats.too_large++;
+            h->stats.requests++;
+            respond_text(c, 431, "Request Header Fields Too Large", NULL,
+                         "request line and headers over %zu bytes", h->cfg.max_request);
             return;
         }
         dispatch(c);
@@ -629,7 +632,6 @@ static void feed_http(conn *c, const char *data, size_t len)
                      "request line and headers over %zu bytes", h->cfg.max_request);
         return;
     }
-    (void)before;
 }
 
 static void alloc_cb(uv_handle_t *hd, size_t suggested, uv_buf_t *buf)

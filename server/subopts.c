@@ -78,7 +78,7 @@ static int split_names(char *text, const char **names, size_t *count, const char
         if (c)
             *c = 0;
         if (!*p)
-            return fail(err, errsize, "%s: empty name in '%s'", key, "");
+            return fail(err, errsize, "%s: empty name in the list%s", key, "");
         if (strlen(p) > 63)
             return fail(err, errsize, "%s: name '%.40s...' longer than 63 bytes", key, p);
         if (n == SRV_SUBOPTS_NAMES_MAX) {
@@ -131,7 +131,7 @@ int srv_subopts_parse(const char *q, size_t len, srv_subopts *out, char *err, si
         if (!eq)
             val[0] = 0;
         if (vl == -1)
-            return fail(err, errsize, "%s: bad percent-escape or control character in '%s'", key,
+            return fail(err, errsize, "%s: bad percent-escape or control character%s", key,
                         "");
         if (vl == -2)
             return fail(err, errsize, "%s: value longer than %s bytes", key, "1023");
