@@ -697,7 +697,6 @@ static int run_udp(tail_ctx *c)
     int64_t t0 = cli_mono_ns();
     int64_t end = o->seconds > 0 ? t0 + (int64_t)(o->seconds * 1e9) : 0;
     int64_t next_report = t0 + 1000000000, next_beat = t0 + 1000000000, last_rx = 0;
-    uint64_t refused = 0;
     c->st->w_start = t0;
     status = 0;
     uint8_t dgram[PROTO_INGEST_DGRAM_MAX + 1];
@@ -708,8 +707,8 @@ static int run_udp(tail_ctx *c)
         if (now >= next_report) {
             report(c->st, o, now);
             if (!o->quiet && !last_rx)
-                fprintf(stderr, "bonecap tail: %s: nothing received yet%s\n", o->url,
-                        refused ? " (the port refuses: is bonecapd running?)" : "");
+                fprintf(stderr, "bonecap tail: %s: nothing received yet (is bonecapd running?)\n",
+                        o->url);
             next_report += 1000000000;
             if (next_report <= now)
                 next_report = now + 1000000000;
@@ -730,11 +729,8 @@ static int run_udp(tail_ctx *c)
         if (pr <= 0)
             continue; /* timeout or EINTR: the loop head checks the flags */
         ssize_t n = recv(p.fd, dgram, sizeof dgram, MSG_DONTWAIT);
-        if (n < 0) {
-            if (errno == ECONNREFUSED)
-                refused++;
+        if (n < 0)
             continue;
-        }
         last_rx = cli_mono_ns();
         proto_ingest_msg m;
         proto_error err;

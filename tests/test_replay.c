@@ -408,8 +408,8 @@ static void test_replay_honours_start_end_and_subject(void **state)
     snprintf(to, sizeof to, "127.0.0.1:%d", port);
     rx r;
     rx_init(&r);
-    const char *args[] = {"replay", small_c3d, "--to", to, "--speed", "20", "--start", "20",
-                          "--end", "29", "--subject", "Bob", "--quiet", NULL};
+    const char *args[] = {"replay", small_c3d, "--to", to, "--speed", "10", "--start", "20",
+                          "--end", "29", "--subject", "Bob", "--rate-hz", "200", "--quiet", NULL};
     assert_int_equal(run_replay(fd, args, &r), 0);
     assert_true(r.desc_first);
     assert_int_equal(r.nframes, 10);
@@ -419,6 +419,12 @@ static void test_replay_honours_start_end_and_subject(void **state)
     assert_string_equal(r.layout->subjects[0].name, "Bob");
     assert_int_equal(r.frames[0]->nmarkers, 2);
     assert_int_equal(r.frames[0]->nunlabelled, 0);
+    /* --rate-hz 200: frames say 200 Hz; frame 20 is 9 frames after the
+     * file's first, 1 timecode frame (8 subframes each at 25 fps) + 1 */
+    assert_true(r.frames[0]->rate == 200.0);
+    assert_int_equal(r.frames[0]->tc.standard, PROTO_TC_25);
+    assert_int_equal(r.frames[0]->tc.frames, 1);
+    assert_int_equal(r.frames[0]->tc.subframe, 1);
     /* frame 20 is index 9 of the file; Bob's markers are points 4 and 5 */
     for (size_t i = 0; i < 10; i++)
         for (size_t m = 0; m < 2; m++) {

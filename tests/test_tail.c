@@ -661,12 +661,13 @@ static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
     close(fd);
 }
 
-static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
+/* One binary frame after the skeleton; tail runs with extra_arg (or none). */
+static void run_binary(const char *extra_arg)
 {
     int port, lfd = tcp_listen(&port);
     char url[128];
     snprintf(url, sizeof url, "ws://127.0.0.1:%d/stream?format=binary", port);
-    const char *args[] = {"tail", url, "--count", "1", NULL};
+    const char *args[] = {"tail", url, "--count", "1", extra_arg, NULL};
     pid_t pid = spawn(args);
     int fd = accept_one(lfd);
     char req[4096];
@@ -683,8 +684,8 @@ static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
     live.session = 0xab;
     live.seq = 9;
     live.skeleton = 1;
-    live.capture_ns = real_ns();
-    live.publish_ns = live.capture_ns + 1000;
+    live.capture_ns = 1000000000;
+    live.publish_ns = 1000001000;
     proto_frame_extra x = {&live, NULL, NULL};
     uint8_t buf[1024];
     int n = proto_frame_bin_encode(&fr, &x, PROTO_UNITS_MM, buf, sizeof buf);
@@ -692,9 +693,22 @@ static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
     ws_send(fd, true, 2, buf, (size_t)n);
     assert_int_equal(ws_close_handshake(fd), 1000);
     assert_int_equal(finish(pid, 5000), 0);
-    assert_file_has("out", "frame 7 00:00:00:07 seq 9 | Test 1/2 tracked err 0.50 mm pelvis (1, 2, 3) femur_l (4, 5, 6) mm\n");
     close(fd);
     close(lfd);
+}
+
+static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
+{
+    run_binary(NULL);
+    assert_file_has("out", "frame 7 00:00:00:07 seq 9 | Test 1/2 tracked err 0.50 mm pelvis (1, 2, 3)"
+                           " femur_l (4, 5, 6) mm\n");
+    run_binary("--json");
+    assert_file_has("out", "{\"type\":\"frame\",\"frame\":7,\"rate\":100,\"timecode\":\"00:00:00:07\","
+                           "\"units\":\"mm\",\"axes\":\"zup\",\"session\":\"00000000000000ab\",\"seq\":9,"
+                           "\"skeleton\":1,\"capture_ns\":1000000000,");
+    assert_file_has("out", "\"subjects\":[{\"name\":\"Test\",\"index\":0,\"bones\":[{\"name\":\"pelvis\","
+                           "\"index\":0,\"p\":[1,2,3],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_mm\":0.5,"
+                           "\"markers\":4}");
 }
 
 int main(void)
