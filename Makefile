@@ -97,6 +97,7 @@ $(B)/fuzz/%: tests/%.c $(PROTO_SRC) $(SOLVER_SRC)
 $(B)/server/main.o: CPPFLAGS += \
 	$(if $(shell grep -l '^int srv_http_output_new' server/*.c 2>/dev/null),-DSRV_HAVE_HTTP_OUTPUT) \
 	$(if $(shell grep -l '^int srv_udp_output_new' server/*.c 2>/dev/null),-DSRV_HAVE_UDP_OUTPUT)
+$(B)/server/main.o: $(shell grep -l '^int srv_\(http\|udp\)_output_new' server/*.c 2>/dev/null)
 
 # The whole suite under AddressSanitizer + UBSan, built into build-asan/.
 SAN_OPT = -O1 -g -fno-omit-frame-pointer

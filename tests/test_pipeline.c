@@ -28,6 +28,7 @@
 #include "server/source.h"
 #include "solver/solve.h"
 #include "solver/synth.h"
+#include "protocol/ingest.h"
 
 #define MODEL "configs/models/pig_fullbody.json"
 
@@ -551,6 +552,228 @@ static void test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_
     assert_int_equal(uv_loop_close(&loop), 0);
 }
 
+
+/* ---- UDP ingest over loopback ---- */
+
+typedef struct udp_capture {
+    srv_output base;
+    const session *ss;           /* expected poses: of the float-rounded markers */
+    size_t frames, mismatches, want;
+    srv_daemon *d;
+    uv_timer_t guard;
+} udp_capture;
+
+static void uc_skeleton(srv_output *o, const srv_skeleton *sk) {}
+
+static void uc_frame(srv_output *o, const srv_pub *pub)
+{
+    udp_capture *u = (udp_capture *)o;
+    size_t i = pub->frame - 1001;
+    if (pub->frame != 1001 + u->frames || pub->session_id != 0x1234 || pub->rate != RATE ||
+        pub->capture_ns != 1000000000ull * 5 + i || pub->nsubjects != 2)
+        u->mismatches++;
+    char tc[32];
+    snprintf(tc, sizeof tc, "00:00:%02zu:%02zu", i / 120, i % 120);
+    if (strcmp(pub->timecode, tc))
+        u->mismatches++;
+    for (size_t s = 0; s < 2; s++) {
+        const srv_pub_subject *ps = &pub->subjects[s];
+        size_t nb = ps->subject->model->nbones;
+        if (!ps->solved || memcmp(ps->poses, u->ss->poses[s] + i * nb, nb * sizeof(solver_pose)))
+            u->mismatches++;
+    }
+    if (++u->frames == u->want)
+        srv_daemon_close(u->d);
+}
+
+static void uc_close(srv_output *o, void (*done)(srv_output *o))
+{
+    udp_capture *u = (udp_capture *)o;
+    uv_close((uv_handle_t *)&u->guard, NULL);
+    done(o);
+}
+
+static const srv_output_ops uc_ops = {
+    .kind = "test", .skeleton = uc_skeleton, .frame = uc_frame, .close = uc_close,
+};
+
+static void guard_cb(uv_timer_t *t)
+{
+    udp_capture *u = (udp_capture *)((char *)t - offsetof(udp_capture, guard));
+    srv_daemon_close(u->d);
+}
+
+static char subject_file[2][64];
+
+static void write_subject(const solver_subject *m, size_t k)
+{
+    snprintf(subject_file[k], sizeof subject_file[k], "/tmp/bonecap_subj_%d_%zu.json",
+             (int)getpid(), k);
+    char *txt = solver_subject_dump(m);
+    assert_non_null(txt);
+    FILE *f = fopen(subject_file[k], "w");
+    assert_non_null(f);
+    fputs(txt, f);
+    fclose(f);
+    free(txt);
+}
+
+typedef struct sender {
+    uv_udp_t udp;
+    struct sockaddr_in to;
+    uint32_t seq;
+} sender;
+
+static void send_msg(sender *snd, uint8_t type, const uint8_t *msg, size_t len)
+{
+    static uint8_t bufs[8 * PROTO_INGEST_DGRAM_MAX];
+    size_t lens[8];
+    int n = proto_ingest_fragment_into(type, 0x1234, snd->seq++, msg, len, 0, bufs,
+                                       PROTO_INGEST_DGRAM_MAX, lens, 8);
+    assert_true(n >= 1);
+    for (int k = 0; k < n; k++) {
+        uv_buf_t b = uv_buf_init((char *)bufs + (size_t)k * PROTO_INGEST_DGRAM_MAX,
+                                 (unsigned)lens[k]);
+        assert_int_equal(uv_udp_try_send(&snd->udp, &b, 1, (const struct sockaddr *)&snd->to),
+                         (int)lens[k]);
+    }
+}
+
+static void test_udp_ingest_frames_reach_an_output_solved_like_the_direct_solve(void **state)
+{
+    /* Reference: the markers as the wire carries them (float32), occluded
+     * ones NaN, solved directly. */
+    session ss;
+    session_make(&ss, 2, false);
+    for (size_t s = 0; s < 2; s++) {
+        const solver_subject *m = ss.models[s];
+        size_t nm = 3 * m->nmarkers, nb = m->nbones;
+        solver *sv;
+        assert_int_equal(solver_new(m, &sv), 0);
+        for (size_t i = 0; i < NFRAMES; i++) {
+            double *x = ss.xyz[s] + i * nm;
+            for (size_t k = 0; k < nm; k++)
+                if (!isnan(x[k]))
+                    x[k] = (double)(float)x[k];
+            for (size_t k = 0; k < nm; k += 3)
+                if (isnan(x[k]) || isnan(x[k + 1]) || isnan(x[k + 2]))
+                    x[k] = x[k + 1] = x[k + 2] = NAN;
+            assert_int_equal(solver_solve(sv, x, (double)(1001 + i) / RATE,
+                                          ss.poses[s] + i * nb, ss.gaps[s] + i * nb),
+                             0);
+        }
+        solver_free(sv);
+        write_subject(m, s);
+    }
+
+    srv_config cfg;
+    srv_config_init(&cfg);
+    cfg.log_level = SRV_LOG_WARN;
+    int port = 30000 + (int)(getpid() % 20000);
+    cfg.ingest.port = (uint16_t)port;
+    cfg.slots = 512;
+    cfg.ring_frames = 512;
+    cfg.frame_timeout_ms = 5000;
+    const char *subs[2] = {subject_file[0], subject_file[1]};
+    srv_daemon_opts opts = {.no_signals = true, .nsubjects = 2, .subjects = subs};
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    srv_daemon *d;
+    assert_int_equal(srv_daemon_new(&loop, &cfg, &opts, &d), 0);
+    udp_capture u = {.base.ops = &uc_ops, .ss = &ss, .want = NFRAMES, .d = d};
+    assert_int_equal(uv_timer_init(&loop, &u.guard), 0);
+    assert_int_equal(uv_timer_start(&u.guard, guard_cb, 20000, 0), 0);
+    assert_int_equal(srv_daemon_add_output(d, &u.base), 0);
+    assert_int_equal(srv_daemon_start(d), 0);
+
+    sender snd = {0};
+    assert_int_equal(uv_udp_init(&loop, &snd.udp), 0);
+    assert_int_equal(uv_ip4_addr("127.0.0.1", port, &snd.to), 0);
+
+    /* Description: subject B first (order differs from the daemon's),
+     * then A with a "A:" prefix on its labels and one unknown marker. */
+    static proto_ingest_subject_desc sd[4];
+    static proto_ingest_name names[256];
+    proto_ingest_layout l;
+    proto_ingest_layout_init(&l, sd, 4, names, 256);
+    l.layout_id = 7;
+    const size_t order[2] = {1, 0};
+    for (size_t k = 0; k < 2; k++) {
+        const solver_subject *m = ss.models[order[k]];
+        proto_ingest_subject_desc *d0 = &sd[l.nsubjects++];
+        snprintf(d0->name, sizeof d0->name, "%s", m->name);
+        d0->first_marker = l.nmarkers;
+        for (size_t j = 0; j < m->nmarkers; j++) {
+            if (order[k] == 0)
+                snprintf(names[l.nmarkers++], sizeof names[0], "A:%s", m->markers[j].name);
+            else
+                snprintf(names[l.nmarkers++], sizeof names[0], "%s", m->markers[j].name);
+        }
+        if (order[k] == 0)
+            snprintf(names[l.nmarkers++], sizeof names[0], "EXTRA");
+        d0->nmarkers = l.nmarkers - d0->first_marker;
+    }
+    static uint8_t msg[PROTO_INGEST_MSG_MAX];
+    int len = proto_ingest_desc_encode(&l, msg, sizeof msg, NULL);
+    assert_true(len > 0);
+    send_msg(&snd, PROTO_INGEST_T_DESC, msg, (size_t)len);
+
+    const uint8_t garbage[] = {'B', 'C', 'A', 'P', 9, 9, 9};
+    uv_buf_t gb = uv_buf_init((char *)garbage, sizeof garbage);
+    assert_int_equal(uv_udp_try_send(&snd.udp, &gb, 1, (const struct sockaddr *)&snd.to),
+                     (int)sizeof garbage);
+
+    static proto_ingest_subject_frame sf[4];
+    static proto_ingest_marker mk[256];
+    static proto_ingest_point up[4];
+    proto_ingest_frame fr;
+    for (size_t i = 0; i < NFRAMES; i++) {
+        proto_ingest_frame_init(&fr, sf, 4, mk, 256, up, 4);
+        fr.layout_id = 7;
+        fr.frame_number = (uint32_t)(1001 + i);
+        fr.rate = RATE;
+        fr.capture_ns = 1000000000ull * 5 + i;
+        for (size_t k = 0; k < 2; k++) {
+            size_t s = order[k];
+            const solver_subject *m = ss.models[s];
+            const double *x = ss.xyz[s] + i * 3 * m->nmarkers;
+            proto_ingest_subject_frame *f0 = &sf[fr.nsubjects++];
+            f0->first_marker = fr.nmarkers;
+            for (size_t j = 0; j < m->nmarkers; j++) {
+                proto_ingest_marker *q = &mk[fr.nmarkers++];
+                if (isnan(x[3 * j])) {
+                    *q = (proto_ingest_marker){0, 0, 0, PROTO_MARKER_OCCLUDED};
+                } else {
+                    *q = (proto_ingest_marker){(float)x[3 * j], (float)x[3 * j + 1],
+                                               (float)x[3 * j + 2], 0};
+                }
+            }
+            if (s == 0)
+                mk[fr.nmarkers++] = (proto_ingest_marker){1, 2, 3, 0};   /* EXTRA */
+            f0->nmarkers = fr.nmarkers - f0->first_marker;
+        }
+        len = proto_ingest_frame_encode(&fr, msg, sizeof msg, NULL);
+        assert_true(len > 0);
+        send_msg(&snd, PROTO_INGEST_T_FRAME, msg, (size_t)len);
+        /* Let the daemon keep up with the socket buffer. */
+        if (i % 16 == 15)
+            uv_run(&loop, UV_RUN_NOWAIT);
+    }
+    uv_close((uv_handle_t *)&snd.udp, NULL);
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(u.frames, NFRAMES);
+    assert_int_equal(u.mismatches, 0);
+    srv_source_stats *st = srv_daemon_source_stats(d);
+    assert_int_equal(srv_counter_get(&st->frames_received), NFRAMES);
+    assert_int_equal(srv_counter_get(&st->malformed), 1);
+    assert_int_equal(srv_counter_get(&st->no_layout), 0);
+    srv_daemon_free(d);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    unlink(subject_file[0]);
+    unlink(subject_file[1]);
+    session_free(&ss);
+}
+
 /* ---- the binary ---- */
 
 /* build/bonecapd next to this build's tests/ (build-asan/, build-tsan/ too). */
@@ -631,6 +854,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_subject_sets_reject_duplicate_names_and_free_what_they_took),
         cmocka_unit_test(
             test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly),
+        cmocka_unit_test(test_udp_ingest_frames_reach_an_output_solved_like_the_direct_solve),
         cmocka_unit_test(test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm),
         cmocka_unit_test(test_bonecapd_misuse_exits_2_and_a_bad_config_exits_1),
     };
