@@ -28,7 +28,16 @@
 #include "protocol/trial.h"
 #include "tests/testdata.h"
 
-#define BONECAP "build/bonecap"
+/* build/bonecap, or the one next to this test binary's folder when it runs
+ * from another build tree (make asan: build-asan/tests/ -> build-asan/). */
+static char bonecap[512] = "build/bonecap";
+
+static void find_bonecap(const char *argv0)
+{
+    const char *slash = strrchr(argv0, '/');
+    if (slash && slash - argv0 > 6 && !strncmp(slash - 6, "/tests", 6))
+        snprintf(bonecap, sizeof bonecap, "%.*s/bonecap", (int)(slash - 6 - argv0), argv0);
+}
 
 static char tmpdir[64];
 static char small_c3d[128], big_c3d[128];
@@ -268,7 +277,7 @@ static int run_replay(int fd, const char *const *args, rx *r)
 {
     char *argv[32];
     size_t n = 0;
-    argv[n++] = (char *)BONECAP;
+    argv[n++] = bonecap;
     for (; args[n - 1] && n < 31; n++)
         argv[n] = (char *)args[n - 1];
     argv[n] = NULL;
@@ -441,7 +450,7 @@ static void test_replay_loops_with_the_files_numbers(void **state)
     int port, fd = udp_bind(&port);
     char to[64];
     snprintf(to, sizeof to, "127.0.0.1:%d", port);
-    char *argv[] = {(char *)BONECAP, "replay", small_c3d, "--to", to, "--speed", "20", "--loop",
+    char *argv[] = {bonecap, "replay", small_c3d, "--to", to, "--speed", "20", "--loop",
                     "--start", "11", "--end", "15", NULL};
     pid_t pid = spawn(argv);
     proto_reasm_config cfg = {16, PROTO_INGEST_MSG_MAX, 32};
@@ -504,7 +513,7 @@ static void test_replay_fragments_frames_over_1200_bytes(void **state)
 
 static int run_cmd(const char *cmd)
 {
-    char line[1024];
+    char line[1400];
     snprintf(line, sizeof line, "%s >%s/out 2>%s/err", cmd, tmpdir, tmpdir);
     int rc = system(line);
     assert_true(rc != -1);
@@ -513,47 +522,49 @@ static int run_cmd(const char *cmd)
 
 static void test_replay_bad_arguments_give_one_clear_line(void **state)
 {
-    char cmd[512];
-    assert_int_equal(run_cmd(BONECAP " replay"), 2);
+    char cmd[1200];
+    snprintf(cmd, sizeof cmd, "%s replay", bonecap);
+    assert_int_equal(run_cmd(cmd), 2);
     assert_file_has("err", "bonecap replay: no recording given");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 2);
     assert_file_has("err", "bonecap replay: --to HOST:PORT is required");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to 127.0.0.1:9 --speed 0", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --speed 0", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 2);
     assert_file_has("err", "bonecap replay: --speed: expected a number in (0, 1000], got '0'");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to 127.0.0.1:99999", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:99999", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 2);
     assert_file_has("err", "bonecap replay: --to: expected HOST:PORT, got '127.0.0.1:99999'");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to 127.0.0.1:9 --start 30 --end 20", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --start 30 --end 20", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 2);
     assert_file_has("err", "bonecap replay: --start 30 is after --end 20");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to 127.0.0.1:9 --start 500", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --start 500", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 1);
     assert_file_has("err", "frames 500:70 are outside the file's 11:70");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to 127.0.0.1:9 --subject Carol", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --subject Carol", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 1);
     assert_file_has("err", "no subject 'Carol' (the file has: Alice Bob)");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s/none.c3d --to 127.0.0.1:9", tmpdir);
+    snprintf(cmd, sizeof cmd, "%s replay %s/none.c3d --to 127.0.0.1:9", bonecap, tmpdir);
     assert_int_equal(run_cmd(cmd), 1);
     assert_file_has("err", "none.c3d: No such file or directory");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to no-such-host.invalid:5000", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to no-such-host.invalid:5000", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 1);
     assert_file_has("err", "bonecap replay: --to no-such-host.invalid:5000: ");
 
-    snprintf(cmd, sizeof cmd, BONECAP " replay %s --to 127.0.0.1:9 --bogus 1", small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --bogus 1", bonecap, small_c3d);
     assert_int_equal(run_cmd(cmd), 2);
     assert_file_has("err", "bonecap replay: unknown option --bogus");
 
-    assert_int_equal(run_cmd(BONECAP " replay --help"), 0);
+    snprintf(cmd, sizeof cmd, "%s replay --help", bonecap);
+    assert_int_equal(run_cmd(cmd), 0);
     assert_file_has("out", "usage: bonecap replay");
 }
 
@@ -611,8 +622,10 @@ static void test_replay_real_recording_arrives_complete(void **state)
     close(fd);
 }
 
-int main(void)
+int main(int argc, char **argv)
 {
+    (void)argc;
+    find_bonecap(argv[0]);
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_replay_sends_description_then_every_frame_exactly),
         cmocka_unit_test(test_replay_honours_start_end_and_subject),

@@ -31,7 +31,16 @@
 #include "protocol/ingest.h"
 #include "protocol/stream.h"
 
-#define BONECAP "build/bonecap"
+/* build/bonecap, or the one next to this test binary's folder when it runs
+ * from another build tree (make asan: build-asan/tests/ -> build-asan/). */
+static char bonecap[512] = "build/bonecap";
+
+static void find_bonecap(const char *argv0)
+{
+    const char *slash = strrchr(argv0, '/');
+    if (slash && slash - argv0 > 6 && !strncmp(slash - 6, "/tests", 6))
+        snprintf(bonecap, sizeof bonecap, "%.*s/bonecap", (int)(slash - 6 - argv0), argv0);
+}
 
 static char tmpdir[64];
 
@@ -70,7 +79,7 @@ static pid_t spawn(const char *const *args)
 {
     char *argv[32];
     size_t n = 0;
-    argv[n++] = (char *)BONECAP;
+    argv[n++] = bonecap;
     for (; args[n - 1] && n < 31; n++)
         argv[n] = (char *)args[n - 1];
     argv[n] = NULL;
@@ -711,8 +720,10 @@ static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
                            "\"markers\":4}");
 }
 
-int main(void)
+int main(int argc, char **argv)
 {
+    (void)argc;
+    find_bonecap(argv[0]);
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_ws_accept_key_matches_rfc6455_example),
         cmocka_unit_test(test_tail_prints_frames_rate_drops_and_latency),
