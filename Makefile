@@ -122,7 +122,7 @@ tsan: deps
 SOAK_S ?= 600
 SOAK_MAX_KB ?= 512
 soak: all
-	@cfg=$$(mktemp /tmp/bonecapd_soak.XXXXXX.json); \
+	@cfg=$$(mktemp /tmp/bonecapd_soak.XXXXXX); \
 	printf '{"demo":{"rate":250},"http":{"port":18080},"udp_out":{"port":18082},"ingest":{"port":18081},"log":{"level":"warn"}}' > $$cfg; \
 	$(B)/bonecapd --config $$cfg --demo & pid=$$!; sleep 10; \
 	first=$$(awk '/VmRSS/{print $$2}' /proc/$$pid/status); last=$$first; t=10; \
