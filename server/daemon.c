@@ -255,6 +255,7 @@ int srv_daemon_add_output(srv_daemon *d, srv_output *o)
         return SRV_EINVAL;
     /* Appended, so outputs see frames in the order they were added. */
     o->next = NULL;
+    o->daemon = d;
     srv_output **pp = &d->outputs;
     while (*pp)
         pp = &(*pp)->next;
@@ -333,12 +334,9 @@ static void source_done(srv_source *s)
     close_one(s->daemon);
 }
 
-static srv_daemon *output_done_daemon;   /* see output_done */
-
 static void output_done(srv_output *o)
 {
-    (void)o;
-    close_one(output_done_daemon);
+    close_one(o->daemon);
 }
 
 static void pipeline_done(srv_pipeline *p, void *arg)
@@ -387,9 +385,6 @@ void srv_daemon_close(srv_daemon *d)
         d->pending_close++;
         srv_pipeline_close(d->pipeline, pipeline_done, d);
     }
-    /* A single daemon per process; the output done callback takes only the
-     * output, so the daemon is found through this pointer. */
-    output_done_daemon = d;
     srv_output *o = d->outputs;
     d->outputs = NULL;
     while (o) {

@@ -97,6 +97,7 @@ typedef struct srv_pub {
 } srv_pub;
 
 typedef struct srv_output srv_output;
+typedef struct srv_daemon srv_daemon;   /* server/daemon.h */
 
 typedef struct srv_output_ops {
     const char *kind;   /* "websocket", "udp": used in logs, /health and /metrics */
@@ -134,15 +135,15 @@ typedef struct srv_output_ops {
 } srv_output_ops;
 
 /* Embed this first or anywhere in your output struct and reach yours with
- * container_of. Fill ops; next is the daemon's (leave it NULL). */
+ * container_of. Fill ops; next and daemon are the daemon's (set by
+ * srv_daemon_add_output). */
 struct srv_output {
     const srv_output_ops *ops;
     srv_output *next;
+    srv_daemon *daemon;
 };
 
 /* ---- constructors of the shipped outputs (implemented on the outputs side) ---- */
-
-typedef struct srv_daemon srv_daemon;
 
 /* The HTTP server on srv_daemon_config(d)->http: GET /health
  * (srv_health_json), GET /metrics (srv_metrics_text) and the WebSocket

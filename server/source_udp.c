@@ -348,7 +348,9 @@ static int udp_start(srv_source *s)
                              (v6 ? AF_INET6 : AF_INET) | UV_UDP_RECVMMSG)))
         return rc;
     us->udp_init = true;
-    if ((rc = uv_udp_bind(&us->udp, (const struct sockaddr *)&ss, UV_UDP_REUSEADDR))) {
+    /* No SO_REUSEADDR: a second daemon on the same port must fail, not
+     * share (and split) the stream. */
+    if ((rc = uv_udp_bind(&us->udp, (const struct sockaddr *)&ss, 0))) {
         srv_log_error("ingest", "bind %s:%u: %s", cfg->ingest.host, cfg->ingest.port,
                       uv_strerror(rc));
         return rc;
