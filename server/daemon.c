@@ -72,6 +72,7 @@ struct srv_daemon {
     bool started, closing;
     int pending_close;               /* things still closing */
 
+    uint32_t seq;                    /* frames dispatched */
     uint64_t rate_t, rate_frames;    /* input rate sample */
     double input_rate;
 };
@@ -183,6 +184,7 @@ static void publish_cb(const srv_pub *pub, void *arg)
     srv_daemon *d = arg;
     srv_pub p = *pub;
     p.cache = d->pub_cache;
+    p.seq = ++d->seq;   /* continuous across reloads (each pipeline counts its own) */
     for (srv_output *o = d->outputs; o; o = o->next)
         o->ops->frame(o, &p);
     if (d->pub_cache_clear)
@@ -599,13 +601,11 @@ json_t *srv_health_json(srv_daemon *d)
     json_t *h = json_object();
     if (!h)
         return NULL;
-    char sess[32] = "";
     JSET(h, "status", json_string(d->closing ? "closing" : "ok"));
     JSET(h, "version", json_string(srv_version()));
     JSET(h, "uptime_s", json_real((double)(srv_mono_ns() - d->start_mono) / 1e9));
     JSET(h, "input_rate_hz", json_real(input_rate(d)));
     JSET(h, "generation", json_integer(d->generation));
-    (void)sess;
     json_t *fr = json_object();
     JSET(fr, "received", CNT(d->source_stats.frames_received));
     JSET(fr, "solved", CNT(d->stats.frames_solved));

@@ -450,7 +450,7 @@ static void to_skeleton(srv_output *o, const srv_skeleton *sk)
 static void to_frame(srv_output *o, const srv_pub *pub)
 {
     test_output *t = (test_output *)o;
-    if (pub->seq != t->last_seq + 1 && t->last_seq != 0 && t->generation == 1)
+    if (pub->seq != t->last_seq + 1)
         t->order_errors++;
     if (pub->cache != &cache_token || pub->nsubjects != 1 || !pub->subjects[0].subject ||
         pub->subjects[0].subject->generation != t->generation || pub->rate != 250)
