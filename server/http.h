@@ -117,4 +117,38 @@ int srv_ws_output_open(uv_loop_t *loop, const srv_http_config *hc, const srv_htt
 srv_http *srv_ws_output_http(srv_output *o);
 srv_enc *srv_ws_output_enc(srv_output *o);
 
+/* ---- the UDP output (server/out_udp.c) ----
+ *
+ * Frames go from one UDP socket bound to cfg->addr (the subscription port)
+ * to static targets and to dynamic subscribers: a subscribe datagram
+ * (protocol/ingest.h) with the query options starts a lease that heartbeat
+ * datagrams from the same address and session renew; unsubscribe or expiry
+ * ends it (counted). Each frame is encoded once per format key into a
+ * datagram set (<= 1200-byte datagrams, ingest fragment headers, type
+ * frame-out) shared by reference; each subscriber has a bounded queue of
+ * sets, drop-oldest. Sent with uv_udp_try_send, uv_udp_send when the socket
+ * is full. */
+typedef struct srv_udp_out_config {
+    srv_endpoint addr;            /* port 0: ephemeral (srv_udp_output_port) */
+    double lease_s;               /* default and longest lease */
+    size_t max_subscribers;       /* dynamic ones */
+    size_t queue_depth;           /* datagram sets queued per subscriber */
+    size_t ntargets;
+    srv_udp_target targets[SRV_TARGETS_MAX];
+    uint64_t sweep_ms;            /* lease check period */
+} srv_udp_out_config;
+
+void srv_udp_out_config_init(srv_udp_out_config *uc, const srv_config *cfg);
+int srv_udp_output_open(uv_loop_t *loop, const srv_udp_out_config *uc, srv_output **out);
+int srv_udp_output_port(srv_output *o);
+
+typedef struct srv_udp_out_stats {
+    uint64_t subscribes, renewals, heartbeats, unsubscribes, expired;
+    uint64_t unknown;            /* heartbeats/unsubscribes from no subscriber */
+    uint64_t malformed;          /* datagrams that are not a control message */
+    uint64_t bad_options, full;  /* subscribe refused */
+    uint64_t sent, dropped, send_errors, encode_failed;
+} srv_udp_out_stats;
+const srv_udp_out_stats *srv_udp_output_stats(srv_output *o);
+
 #endif

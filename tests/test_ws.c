@@ -23,6 +23,7 @@
 #include <unistd.h>
 #include <uv.h>
 
+#include "protocol/ingest.h"
 #include "protocol/stream.h"
 #include "server/http.h"
 #include "server/log.h"
@@ -655,6 +656,196 @@ static void test_decimation_and_skeleton_change(void **state)
     fx_close(&f);
 }
 
+/* ---- UDP subscribers ---- */
+
+static int udp_sock(int *port)
+{
+    int fd = socket(AF_INET, SOCK_DGRAM, 0);
+    struct sockaddr_in a = {0};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    assert_int_equal(bind(fd, (struct sockaddr *)&a, sizeof a), 0);
+    socklen_t l = sizeof a;
+    getsockname(fd, (struct sockaddr *)&a, &l);
+    *port = ntohs(a.sin_port);
+    fcntl(fd, F_SETFL, O_NONBLOCK);
+    return fd;
+}
+
+static void udp_control(int fd, int port, uint8_t type, uint64_t session, uint32_t seq, const char *query)
+{
+    uint8_t msg[1200], dg[1200];
+    size_t mlen = 0, dlen;
+    if (type == PROTO_INGEST_T_SUBSCRIBE) {
+        proto_ingest_subscribe s = {0};
+        s.lease_ms = 0;
+        s.query_len = strlen(query);
+        memcpy(s.query, query, s.query_len + 1);
+        mlen = (size_t)proto_ingest_subscribe_encode(&s, msg, sizeof msg);
+    }
+    assert_int_equal(proto_ingest_fragment_into(type, session, seq, msg, mlen, 0, dg, sizeof dg, &dlen, 1), 1);
+    struct sockaddr_in a = {0};
+    a.sin_family = AF_INET;
+    a.sin_port = htons((uint16_t)port);
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    assert_int_equal(sendto(fd, dg, dlen, 0, (struct sockaddr *)&a, sizeof a), (ssize_t)dlen);
+}
+
+/* Collects complete messages for ms; returns how many frame-out messages,
+ * and the last skeleton/frame seen. */
+typedef struct udp_rx {
+    proto_reasm *r;
+    int skeletons, frames, bad;
+    long last_seq;
+    size_t max_dgram;
+} udp_rx;
+
+static void udp_collect(fx *f, int fd, udp_rx *u, int ms)
+{
+    uint64_t end = uv_hrtime() + (uint64_t)ms * 1000000u;
+    uint8_t dg[2048];
+    do {
+        uv_run(&f->loop, UV_RUN_NOWAIT);
+        ssize_t n;
+        while ((n = recv(fd, dg, sizeof dg, 0)) > 0) {
+            if ((size_t)n > u->max_dgram)
+                u->max_dgram = (size_t)n;
+            proto_ingest_msg m;
+            int r = proto_reasm_push(u->r, dg, (size_t)n, &m, NULL);
+            if (r < 0)
+                u->bad++;
+            if (r != 1)
+                continue;
+            if (m.type == PROTO_INGEST_T_SKELETON_OUT) {
+                u->skeletons++;
+                assert_memory_equal(m.payload, "{\"type\":\"skeleton\"", 18);
+            } else if (m.type == PROTO_INGEST_T_FRAME_OUT) {
+                u->frames++;
+                if (m.len >= 4 && memcmp(m.payload, "BCF1", 4) == 0) {
+                    proto_bin_subject bs[4];
+                    proto_bin_bone bb[16];
+                    proto_bin_frame bf = {.max_subjects = 4, .subjects = bs, .max_bones = 16, .bones = bb};
+                    assert_int_equal(proto_frame_bin_decode(m.payload, m.len, &bf, NULL), 0);
+                    assert_true((long)bf.seq > u->last_seq);
+                    u->last_seq = bf.seq;
+                    continue;
+                }
+                char tmp[8192];
+                size_t l = m.len < sizeof tmp - 1 ? m.len : sizeof tmp - 1;
+                memcpy(tmp, m.payload, l);
+                tmp[l] = 0;
+                char *s = strstr(tmp, "\"seq\":");
+                assert_non_null(s);
+                long seq = atol(s + 6);
+                assert_true(seq > u->last_seq);
+                u->last_seq = seq;
+            }
+        }
+        usleep(200);
+    } while (uv_hrtime() < end);
+}
+
+static void test_udp_static_target_subscribe_heartbeat_and_lease_expiry(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int tport, sport;
+    int target = udp_sock(&tport);
+    int dyn = udp_sock(&sport);
+    srv_udp_out_config uc;
+    srv_udp_out_config_init(&uc, NULL);
+    uc.addr.port = 0;
+    uc.lease_s = 0.3;
+    uc.sweep_ms = 20;
+    uc.ntargets = 1;
+    snprintf(uc.targets[0].addr.host, sizeof uc.targets[0].addr.host, "127.0.0.1");
+    uc.targets[0].addr.port = (uint16_t)tport;
+    snprintf(uc.targets[0].options, sizeof uc.targets[0].options, "units=mm");
+    srv_output *uo;
+    assert_int_equal(srv_udp_output_open(&f.loop, &uc, &uo), 0);
+    int uport = srv_udp_output_port(uo);
+    uo->ops->skeleton(uo, &f.sk);
+    proto_reasm_config rc = {8, PROTO_INGEST_MSG_MAX, 16};
+    udp_rx ut = {0}, ud = {0};
+    assert_int_equal(proto_reasm_new(&rc, &ut.r), 0);
+    assert_int_equal(proto_reasm_new(&rc, &ud.r), 0);
+
+    /* bad datagrams are counted, never answered */
+    struct sockaddr_in a = {0};
+    a.sin_family = AF_INET;
+    a.sin_port = htons((uint16_t)uport);
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    sendto(dyn, "garbage", 7, 0, (struct sockaddr *)&a, sizeof a);
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 5, 1, "axes=up");
+    udp_control(dyn, uport, PROTO_INGEST_T_HEARTBEAT, 5, 2, NULL);
+    pump(&f, 20);
+    assert_int_equal(srv_udp_output_stats(uo)->malformed, 1);
+    assert_int_equal(srv_udp_output_stats(uo)->bad_options, 1);
+    assert_int_equal(srv_udp_output_stats(uo)->unknown, 1);
+
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 5, 3, "format=binary");
+    pump(&f, 20);
+    assert_int_equal(srv_udp_output_stats(uo)->subscribes, 1);
+    /* frames for 0.5 s with heartbeats every 100 ms: the lease holds */
+    for (int i = 0; i < 25; i++) {
+        uo->ops->frame(uo, &(srv_pub){.seq = 1 + (uint32_t)i}); /* no subjects: legal */
+        if (i % 5 == 0)
+            udp_control(dyn, uport, PROTO_INGEST_T_HEARTBEAT, 5, 10 + (uint32_t)i, NULL);
+        udp_collect(&f, target, &ut, 10);
+        udp_collect(&f, dyn, &ud, 10);
+    }
+    assert_int_equal(srv_udp_output_stats(uo)->expired, 0);
+    assert_int_equal(ut.skeletons, 1);
+    assert_int_equal(ud.skeletons, 1);
+    assert_int_equal(ud.frames, 25);
+    /* large JSON frames to the static target: fragmented, <= 1200 bytes */
+    for (int i = 0; i < 5; i++) {
+        srv_pub_subject ps = {&f.view, f.poses, f.gaps, true};
+        srv_pub pub = {0};
+        pub.seq = 100 + (uint32_t)i;
+        pub.nsubjects = 1;
+        pub.subjects = &ps;
+        uo->ops->frame(uo, &pub);
+    }
+    udp_collect(&f, target, &ut, 30);
+    udp_collect(&f, dyn, &ud, 10);
+    assert_int_equal(ud.frames, 30);
+    assert_int_equal(ut.frames, 30);
+    assert_int_equal(ut.last_seq, 104);
+    assert_true(ut.max_dgram <= 1200);
+    assert_int_equal(ut.bad, 0);
+    /* no more heartbeats: the lease runs out, the static target stays */
+    pump(&f, 450);
+    assert_int_equal(srv_udp_output_stats(uo)->expired, 1);
+    json_t *subs = json_array();
+    uo->ops->health(uo, subs);
+    assert_int_equal(json_array_size(subs), 1);
+    assert_true(json_is_true(json_object_get(json_array_get(subs, 0), "static")));
+    json_decref(subs);
+    int before = ud.frames;
+    uo->ops->frame(uo, &(srv_pub){.seq = 200});
+    udp_collect(&f, dyn, &ud, 30);
+    assert_int_equal(ud.frames, before);
+    /* subscribe again, then unsubscribe */
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 6, 1, "");
+    pump(&f, 10);
+    udp_control(dyn, uport, PROTO_INGEST_T_UNSUBSCRIBE, 6, 2, NULL);
+    pump(&f, 10);
+    assert_int_equal(srv_udp_output_stats(uo)->subscribes, 2);
+    assert_int_equal(srv_udp_output_stats(uo)->unsubscribes, 1);
+    srv_text t;
+    srv_text_init(&t);
+    uo->ops->metrics(uo, &t);
+    assert_non_null(strstr(t.buf, "bonecap_udp_subscription_events_total{event=\"expired\"} 1\n"));
+    srv_text_fini(&t);
+    uo->ops->close(uo, out_done);
+    proto_reasm_free(ut.r);
+    proto_reasm_free(ud.r);
+    close(target);
+    close(dyn);
+    fx_close(&f);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -666,6 +857,7 @@ int main(void)
         cmocka_unit_test(test_ping_pong_and_close_handshake),
         cmocka_unit_test(test_bad_options_get_400_naming_the_option),
         cmocka_unit_test(test_decimation_and_skeleton_change),
+        cmocka_unit_test(test_udp_static_target_subscribe_heartbeat_and_lease_expiry),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
