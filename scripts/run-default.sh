@@ -1,17 +1,16 @@
 #!/bin/sh
-# The main job on the built-in default, until the live server lands:
-# a synthetic walk of the generic Plug-in Gait subject (skin markers with
-# noise, skid and occlusion), solved frame by frame into bone poses.
+# The main job on the built-in default: bonecapd fed by its built-in demo
+# session (a synthetic walk of the generic Plug-in Gait subject), streaming
+# bone transforms until Ctrl-C.
 set -eu
 cd "$(dirname "$0")/.."
-model=configs/models/pig_fullbody.json
-out=build/demo
-mkdir -p "$out"
-echo "== synthesising 10 s of walking at 120 Hz from $model"
-build/bonecap synth --model "$model" --motion walk --seconds 10 --rate 120 \
-    --noise-mm 0.5 --skid-mm 5 --occlude 0.02 --seed 1 -o "$out"
-echo "== solving $out/walk.c3d"
-build/bonecap solve "$out/walk.c3d" --subject "$model" -o "$out/walk_bones.ndjson"
-echo "== first frame of $out/walk_bones.ndjson (ground truth in $out/walk_truth.ndjson):"
-head -c 600 "$out/walk_bones.ndjson"
-echo " ..."
+cat <<'TXT'
+bonecapd --demo: a synthetic walk of configs/models/pig_fullbody.json at 120 Hz
+  WebSocket stream   ws://127.0.0.1:8080/stream   watch it: build/bonecap tail
+                     options: ?units=mm&axes=yup-left&format=binary&subjects=..&bones=..&decimate=N
+  UDP subscription   udp://127.0.0.1:51002        watch it: build/bonecap tail udp://127.0.0.1:51002
+  health / metrics   http://127.0.0.1:8080/health  http://127.0.0.1:8080/metrics
+  live markers in    UDP 127.0.0.1:51001 (without --demo; try: build/bonecap replay FILE.c3d --to 127.0.0.1:51001)
+Ctrl-C stops it.
+TXT
+exec build/bonecapd --demo
