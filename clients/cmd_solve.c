@@ -220,7 +220,9 @@ int cmd_solve(int argc, char **argv)
             d[2] = s[2];
         }
         long frame = t->first_frame + (long)f;
-        double ts = (double)f / t->rate;
+        /* the live server uses the same clock: the source frame number over
+         * its rate, so both solve a recording identically */
+        double ts = (double)frame / t->rate;
         double t0 = cli_now_s();
         solver_solve(sv, xyz, ts, poses, gaps);
         solve_time += cli_now_s() - t0;
