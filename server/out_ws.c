@@ -9,7 +9,8 @@
 
 #define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
 
-#define WS_BUF_SIZE ((size_t)64 << 10)
+/* a frame must fit one buffer; a larger one is counted in encode_failed */
+#define WS_BUF_SIZE ((size_t)256 << 10)
 
 typedef struct out_ws {
     srv_output base;
