@@ -91,6 +91,11 @@ fuzz: $(FUZZ_SRC:tests/%.c=$(B)/fuzz/%)
 $(B)/fuzz/%: tests/%.c $(PROTO_SRC) $(SOLVER_SRC)
 	@mkdir -p $(dir $@)
 	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_SOLVER)
+# The HTTP/WebSocket harness includes server/http.c and server/ws.c itself
+# (with socket calls replaced), so it takes only their helpers from server/.
+$(B)/fuzz/fuzz_http: tests/fuzz_http.c server/metrics.c server/log.c server/config.c $(PROTO_SRC) $(SOLVER_SRC)
+	@mkdir -p $(dir $@)
+	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_SERVER) $(LDLIBS_SOLVER)
 
 # bonecapd links the shipped outputs once their constructors exist
 # (server/output.h declares them; server/main.c calls those defined).
