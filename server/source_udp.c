@@ -200,10 +200,20 @@ static void on_frame(udp_source *us, udp_sender *snd, const proto_ingest_msg *ms
     h->tc_f = fr->tc.frames;
     h->tc_sub = fr->tc.subframe;
     h->tc_std = tc_std(fr->tc.standard);
-    if (fr->tc.standard != PROTO_TC_NONE)
-        snprintf(h->timecode, sizeof h->timecode, "%02u:%02u:%02u:%02u", fr->tc.hours % 100u,
-                 fr->tc.minutes % 100u, fr->tc.seconds % 100u, fr->tc.frames % 100u);
-    else
+    if (fr->tc.standard != PROTO_TC_NONE) {
+        /* The sender's SMPTE timecode; ';' before the frames marks
+         * drop-frame, and ".s" the capture within the timecode frame when
+         * the capture rate is above the timecode rate (docs/stream.md). */
+        char sep = fr->tc.standard == PROTO_TC_2997DF ? ';' : ':';
+        int fps = proto_ingest_tc_fps(fr->tc.standard);
+        if (fps > 0 && fr->rate > fps + 0.5)
+            snprintf(h->timecode, sizeof h->timecode, "%02u:%02u:%02u%c%02u.%u",
+                     fr->tc.hours % 100u, fr->tc.minutes % 100u, fr->tc.seconds % 100u, sep,
+                     fr->tc.frames % 100u, fr->tc.subframe % 1000u);
+        else
+            snprintf(h->timecode, sizeof h->timecode, "%02u:%02u:%02u%c%02u", fr->tc.hours % 100u,
+                     fr->tc.minutes % 100u, fr->tc.seconds % 100u, sep, fr->tc.frames % 100u);
+    } else
         proto_timecode((long)fr->frame_number, (long)snd->first_frame, fr->rate, h->timecode);
     h->capture_ns = fr->capture_ns ? fr->capture_ns : now;
     h->recv_ns = now;
