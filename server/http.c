@@ -824,8 +824,13 @@ void srv_http_close(srv_http *h, void (*done)(void *), void *arg)
     h->done_arg = arg;
     for (size_t i = 0; i < h->nslots; i++) {
         conn *c = &h->slots[i];
-        if (c->handles > 0 && !c->closing)
+        if (c->handles > 0 && !c->closing) {
+            /* subscribers hear why: 1001 going away (written now if the
+             * socket takes it; the connection closes either way) */
+            if (c->mode == C_WS)
+                srv_ws_close(&c->ws, 1001);
             conn_close(c);
+        }
     }
     uv_close((uv_handle_t *)&h->listener, listener_closed);
 }
