@@ -8,6 +8,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "clients/cli_args.h"
 #include "clients/cmd.h"
 
 typedef struct c3d_cfg {
@@ -17,67 +18,56 @@ typedef struct c3d_cfg {
     const char *subject;  /* NULL = all */
 } c3d_cfg;
 
-static void usage(int err)
+/* The checks that involve more than one argument; rc is cli_parse's. */
+static int check_args(int rc, const c3d_cfg *cfg)
 {
-    FILE *f = err ? stderr : stdout;
-    fprintf(f,
-            "usage: bonecap c3d info FILE\n"
-            "       bonecap c3d dump FILE [--frames A:B] [--subject NAME]\n"
-            "\n"
-            "FILE is a C3D (any processor, float or integer) or OpenSim TRC file.\n"
-            "  info               summary: format, rate, frames, units, points by kind,\n"
-            "                     marker labels, subjects, analog, events, model outputs\n"
-            "  dump               one JSON line per frame:\n"
-            "                     {\"frame\":N,\"markers\":{\"LASI\":[x,y,z] or null,...}}\n"
-            "                     N is the file's frame number, coordinates in mm; only\n"
-            "                     labelled markers (no model outputs, no unlabelled *NN)\n"
-            "  --frames A:B       file frame numbers, either side may be empty\n"
-            "  --subject NAME     only that subject's markers (prefix NAME: or SUBJECTS:NAMES)\n");
-}
-
-static int parse_args(int argc, char **argv, c3d_cfg *cfg)
-{
-    memset(cfg, 0, sizeof *cfg);
-    for (int i = 1; i < argc; i++) {
-        const char *a = argv[i];
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-            usage(0);
-            return 1;
-        }
-        if (!strcmp(a, "--frames") || !strcmp(a, "--subject")) {
-            if (i + 1 >= argc) {
-                fprintf(stderr, "bonecap c3d: %s needs a value\n", a);
-                return -1;
-            }
-            if (a[2] == 'f')
-                cfg->frames = argv[++i];
-            else
-                cfg->subject = argv[++i];
-        } else if (a[0] == '-' && a[1]) {
-            fprintf(stderr, "bonecap c3d: unknown option '%s'\n", a);
-            return -1;
-        } else if (!cfg->verb) {
-            cfg->verb = a;
-        } else if (!cfg->path) {
-            cfg->path = a;
-        } else {
-            fprintf(stderr, "bonecap c3d: unexpected argument '%s'\n", a);
-            return -1;
-        }
-    }
+    if (rc != 0)
+        return rc;
     if (!cfg->verb || (strcmp(cfg->verb, "info") && strcmp(cfg->verb, "dump"))) {
         fprintf(stderr, "bonecap c3d: expected 'info' or 'dump'\n");
-        return -1;
+        return CLI_EUSAGE;
     }
     if (!cfg->path) {
         fprintf(stderr, "bonecap c3d: no FILE given\n");
-        return -1;
+        return CLI_EUSAGE;
     }
     if (!strcmp(cfg->verb, "info") && (cfg->frames || cfg->subject)) {
         fprintf(stderr, "bonecap c3d: --frames and --subject apply to dump only\n");
-        return -1;
+        return CLI_EUSAGE;
     }
     return 0;
+}
+
+/* Returns 0 to run, CLI_HELP after --help, or CLI_EUSAGE on misuse (message
+ * and the help printed). */
+static int parse_args(int argc, char **argv, c3d_cfg *cfg)
+{
+    memset(cfg, 0, sizeof *cfg);
+    const cli_opt opts[] = {
+        {"--frames", "A:B", CLI_STRING, &cfg->frames,
+         .help = "file frame numbers, either side may be empty"},
+        {"--subject", "NAME", CLI_STRING, &cfg->subject,
+         .help = "only that subject's markers (prefix NAME: or SUBJECTS:NAMES)"},
+    };
+    const cli_cmd cmd = {
+        .prog = "bonecap c3d",
+        .header = "usage: bonecap c3d info FILE\n"
+                  "       bonecap c3d dump FILE [--frames A:B] [--subject NAME]\n"
+                  "\n"
+                  "FILE is a C3D (any processor, float or integer) or OpenSim TRC file.\n"
+                  "  info               summary: format, rate, frames, units, points by kind,\n"
+                  "                     marker labels, subjects, analog, events, model outputs\n"
+                  "  dump               one JSON line per frame:\n"
+                  "                     {\"frame\":N,\"markers\":{\"LASI\":[x,y,z] or null,...}}\n"
+                  "                     N is the file's frame number, coordinates in mm; only\n"
+                  "                     labelled markers (no model outputs, no unlabelled *NN)\n",
+        CLI_OPTS(opts),
+        .pos = {&cfg->verb, &cfg->path},
+    };
+    int rc = check_args(cli_parse(&cmd, argc, argv), cfg);
+    if (rc < 0)
+        cli_usage(&cmd, stderr);
+    return rc;
 }
 
 /* ---- info ---- */
@@ -369,12 +359,8 @@ int cmd_c3d(int argc, char **argv)
 {
     c3d_cfg cfg;
     int rc = parse_args(argc, argv, &cfg);
-    if (rc > 0)
-        return 0;
-    if (rc < 0) {
-        usage(1);
-        return 2;
-    }
+    if (rc != 0)
+        return rc == CLI_HELP ? 0 : 2;
     proto_trial *t;
     if (cli_load_trial(cfg.path, 0, &t) != 0)
         return 1;

@@ -10,7 +10,6 @@
  * adult (calib_generic_markers) through the same calibration.
  */
 #include <ctype.h>
-#include <errno.h>
 #include <jansson.h>
 #include <math.h>
 #include <stdbool.h>
@@ -19,6 +18,7 @@
 #include <string.h>
 #include <sys/stat.h>
 
+#include "clients/cli_args.h"
 #include "clients/cmd.h"
 #include "clients/static_input.h"
 #include "clients/vsk.h"
@@ -27,127 +27,71 @@
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define MAX_SETS 32
 
-static void usage(FILE *f)
-{
-    fprintf(f,
-            "usage: bonecap calibrate static TRIAL.c3d|TRIAL.trc [options] -o SUBJECT.json\n"
-            "       bonecap calibrate generic [--height MM] [--marker-diameter MM] -o MODEL.json\n"
-            "\n"
-            "static: joint centres by the Plug-in Gait rules from the mean static pose\n"
-            "  --frames A:B          file frame numbers to average (default all)\n"
-            "  --model FILE          generic model (default " DEFAULT_MODEL
-            ",\n"
-            "                        the built-in Plug-in Gait model when that file is absent)\n"
-            "  --vsk FILE            Vicon subject file with the measurements\n"
-            "  --set NAME=VALUE      a measurement by its Vicon name (LeftKneeWidth=105)\n"
-            "  --use-model-outputs   take the joint centres Vicon stored in the trial\n"
-            "  --marker-diameter MM  marker diameter (default PROCESSING:MARKER DIAMETER, else 14)\n"
-            "  --name NAME           subject name (default SUBJECTS:NAMES or the label prefix)\n"
-            "  --quiet               no report on stderr\n"
-            "  -o FILE               subject JSON to write\n"
-            "generic: the generic model of an average adult (default height 1750 mm)\n");
-}
-
 typedef struct cal_opts {
     const char *verb, *trial, *model, *vsk, *out, *name;
-    long a, b;
+    long frames[2];
     double diameter, height;
     bool use_outputs, quiet;
     size_t nsets;
     const char *sets[MAX_SETS];
 } cal_opts;
 
-static int parse_double(const char *s, double *out)
-{
-    char *end;
-    errno = 0;
-    double v = strtod(s, &end);
-    if (end == s || *end || errno || !isfinite(v))
-        return -1;
-    *out = v;
-    return 0;
-}
-
-/* Returns 0, or 2 for misuse (after printing). */
+/* Returns 0 to run, CLI_HELP after --help, or CLI_EUSAGE on misuse (message printed). */
 static int parse_args(int argc, char **argv, cal_opts *o)
 {
     memset(o, 0, sizeof *o);
-    o->a = -(1L << 40);
-    o->b = 1L << 40;
+    o->frames[0] = -(1L << 40);
+    o->frames[1] = 1L << 40;
     o->height = 1750;
-    for (int i = 1; i < argc; i++) {
-        const char *a = argv[i];
-        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-            usage(stdout);
-            exit(0);
-        } else if (!strcmp(a, "--use-model-outputs")) {
-            o->use_outputs = true;
-        } else if (!strcmp(a, "--quiet")) {
-            o->quiet = true;
-        } else if (a[0] == '-' && a[1]) {
-            if (!v) {
-                fprintf(stderr, "bonecap calibrate: %s needs a value\n", a);
-                return 2;
-            }
-            i++;
-            if (!strcmp(a, "-o")) {
-                o->out = v;
-            } else if (!strcmp(a, "--model")) {
-                o->model = v;
-            } else if (!strcmp(a, "--vsk")) {
-                o->vsk = v;
-            } else if (!strcmp(a, "--name")) {
-                o->name = v;
-            } else if (!strcmp(a, "--frames")) {
-                if (cli_parse_range(v, &o->a, &o->b) != 0) {
-                    fprintf(stderr, "bonecap calibrate: --frames: expected A:B, got '%s'\n", v);
-                    return 2;
-                }
-            } else if (!strcmp(a, "--marker-diameter")) {
-                if (parse_double(v, &o->diameter) || !(o->diameter > 0 && o->diameter <= 50)) {
-                    fprintf(stderr, "bonecap calibrate: --marker-diameter: expected a number in "
-                                    "(0, 50] mm, got '%s'\n", v);
-                    return 2;
-                }
-            } else if (!strcmp(a, "--height")) {
-                if (parse_double(v, &o->height) || !(o->height >= 1000 && o->height <= 2500)) {
-                    fprintf(stderr, "bonecap calibrate: --height: expected 1000..2500 mm, got "
-                                    "'%s'\n", v);
-                    return 2;
-                }
-            } else if (!strcmp(a, "--set")) {
-                if (o->nsets == MAX_SETS) {
-                    fprintf(stderr, "bonecap calibrate: at most %d --set options\n", MAX_SETS);
-                    return 2;
-                }
-                o->sets[o->nsets++] = v;
-            } else {
-                fprintf(stderr, "bonecap calibrate: unknown option '%s'\n", a);
-                usage(stderr);
-                return 2;
-            }
-        } else if (!o->verb) {
-            o->verb = a;
-        } else if (!o->trial) {
-            o->trial = a;
-        } else {
-            fprintf(stderr, "bonecap calibrate: unexpected argument '%s'\n", a);
-            return 2;
-        }
-    }
+    const cli_opt opts[] = {
+        {"--frames", "A:B", CLI_FRAMES, o->frames,
+         .help = "file frame numbers to average (default all)"},
+        {"--model", "FILE", CLI_STRING, &o->model,
+         .help = "generic model (default " DEFAULT_MODEL ",\n"
+                 "the built-in Plug-in Gait model when that file is absent)"},
+        {"--vsk", "FILE", CLI_STRING, &o->vsk, .help = "Vicon subject file with the measurements"},
+        {"--set", "NAME=VALUE", CLI_LIST, o->sets, .count = &o->nsets, .max_count = MAX_SETS,
+         .help = "a measurement by its Vicon name (LeftKneeWidth=105)"},
+        {"--use-model-outputs", NULL, CLI_FLAG, &o->use_outputs,
+         .help = "take the joint centres Vicon stored in the trial"},
+        {"--marker-diameter", "MM", CLI_DOUBLE, &o->diameter, .lo = 0, .lo_open = true, .hi = 50,
+         .bad = "expected a number in (0, 50] mm, got '%s'",
+         .help = "marker diameter (default PROCESSING:MARKER DIAMETER, else 14)"},
+        {"--height", "MM", CLI_DOUBLE, &o->height, .lo = 1000, .hi = 2500,
+         .bad = "expected 1000..2500 mm, got '%s'"}, /* generic only: in the usage line */
+        {"--name", "NAME", CLI_STRING, &o->name,
+         .help = "subject name (default SUBJECTS:NAMES or the label prefix)"},
+        {"--quiet", NULL, CLI_FLAG, &o->quiet, .help = "no report on stderr"},
+        {"-o", "FILE", CLI_STRING, &o->out, .help = "subject JSON to write"},
+    };
+    const cli_cmd cmd = {
+        .prog = "bonecap calibrate",
+        .header = "usage: bonecap calibrate static TRIAL.c3d|TRIAL.trc [options] -o SUBJECT.json\n"
+                  "       bonecap calibrate generic [--height MM] [--marker-diameter MM] -o MODEL.json\n"
+                  "\n"
+                  "static: joint centres by the Plug-in Gait rules from the mean static pose\n",
+        .footer = "generic: the generic model of an average adult (default height 1750 mm)\n",
+        .col = 24,
+        CLI_OPTS(opts),
+        .pos = {&o->verb, &o->trial},
+    };
+    int rc = cli_parse(&cmd, argc, argv);
+    if (rc == CLI_EUNKNOWN)
+        cli_usage(&cmd, stderr);
+    if (rc != 0)
+        return rc;
     if (!o->verb || (strcmp(o->verb, "static") && strcmp(o->verb, "generic"))) {
         fprintf(stderr, "bonecap calibrate: expected 'static' or 'generic'\n");
-        usage(stderr);
-        return 2;
+        cli_usage(&cmd, stderr);
+        return CLI_EUSAGE;
     }
     if (!strcmp(o->verb, "static") && !o->trial) {
         fprintf(stderr, "bonecap calibrate static: no trial given\n");
-        return 2;
+        return CLI_EUSAGE;
     }
     if (!o->out) {
         fprintf(stderr, "bonecap calibrate: -o FILE is required\n");
-        return 2;
+        return CLI_EUSAGE;
     }
     return 0;
 }
@@ -196,7 +140,7 @@ static int meas_from_sets(const cal_opts *o, calib_meas *m)
             name[n] = 0;
             id = calib_meas_find(name);
         }
-        if (id < 0 || parse_double(eq + 1, &v) || !(v > 0)) {
+        if (id < 0 || cli_parse_double(eq + 1, &v) || !(v > 0)) {
             fprintf(stderr, "bonecap calibrate: --set '%s': expected NAME=VALUE with a Vicon "
                             "measurement name (e.g. LeftKneeWidth=105) and a positive value\n",
                     o->sets[i]);
@@ -306,7 +250,7 @@ static int run_static(const cal_opts *o)
     if (load_model(o, &model) != 0)
         goto done;
     size_t i0, i1;
-    if (cli_frame_indices(t, o->a, o->b, &i0, &i1) != 0)
+    if (cli_frame_indices(t, o->frames[0], o->frames[1], &i0, &i1) != 0)
         goto done;
     long fa = t->first_frame + (long)i0, fb = t->first_frame + (long)i1;
 
@@ -446,7 +390,7 @@ int cmd_calibrate(int argc, char **argv)
 {
     cal_opts o;
     int rc = parse_args(argc, argv, &o);
-    if (rc)
-        return rc;
+    if (rc != 0)
+        return rc == CLI_HELP ? 0 : 2;
     return !strcmp(o.verb, "generic") ? run_generic(&o) : run_static(&o);
 }

@@ -22,25 +22,10 @@
 #include <sys/types.h>
 #include <unistd.h>
 
+#include "clients/cli_args.h"
 #include "clients/cmd.h"
 #include "clients/pacer.h"
 #include "protocol/ingest.h"
-
-static void usage(FILE *f)
-{
-    fprintf(f,
-            "usage: bonecap replay TRIAL.c3d|TRIAL.trc --to HOST:PORT [options]\n"
-            "  --to HOST:PORT     where bonecapd ingests (default port 51001)\n"
-            "  --speed X          playback speed factor (default 1; 0 < X <= 1000)\n"
-            "  --loop             start again after the last frame until Ctrl-C\n"
-            "  --subject NAME     only this subject (repeatable; default every subject)\n"
-            "  --start F          first file frame number to send (default the file's first)\n"
-            "  --end F            last file frame number to send (default the file's last)\n"
-            "  --rate-hz R        override the recorded frame rate (Hz)\n"
-            "  --session ID       session id (decimal or 0x hex, nonzero; default random)\n"
-            "  --mtu N            largest datagram, 64..1200 bytes (default 1200)\n"
-            "  --quiet            no progress lines (the summary is still printed)\n");
-}
 
 #define MAX_SEL 16
 
@@ -53,7 +38,7 @@ typedef struct replay_opts {
     size_t nsel;
     long start, end;
     uint64_t session;
-    size_t mtu;
+    long mtu;
 } replay_opts;
 
 static volatile sig_atomic_t stop_flag;
@@ -100,28 +85,25 @@ static int split_hostport(const char *s, char *host, size_t hsize, char *port, s
     return 0;
 }
 
-static int parse_double(const char *s, double *out)
+static int parse_to(const char *v, void *dst)
+{
+    replay_opts *o = dst;
+    o->to = v;
+    return split_hostport(v, o->host, sizeof o->host, o->port, sizeof o->port, "51001");
+}
+
+static int parse_session(const char *v, void *dst)
 {
     char *end;
     errno = 0;
-    double v = strtod(s, &end);
-    if (!*s || *end || errno || !isfinite(v))
+    unsigned long long s = strtoull(v, &end, 0);
+    if (!*v || *end || errno || s == 0 || v[0] == '-')
         return -1;
-    *out = v;
+    *(uint64_t *)dst = (uint64_t)s;
     return 0;
 }
 
-static int parse_long(const char *s, long *out)
-{
-    char *end;
-    errno = 0;
-    long v = strtol(s, &end, 10);
-    if (!*s || *end || errno)
-        return -1;
-    *out = v;
-    return 0;
-}
-
+/* Returns 0 to run, CLI_HELP after --help, or CLI_EUSAGE on misuse (message printed). */
 static int parse_args(int argc, char **argv, replay_opts *o)
 {
     memset(o, 0, sizeof *o);
@@ -129,91 +111,55 @@ static int parse_args(int argc, char **argv, replay_opts *o)
     o->start = -(1L << 40);
     o->end = 1L << 40;
     o->mtu = PROTO_INGEST_DGRAM_MAX;
-    for (int i = 1; i < argc; i++) {
-        const char *a = argv[i];
-        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-            usage(stdout);
-            exit(0);
-        } else if (!strcmp(a, "--loop")) {
-            o->loop = true;
-        } else if (!strcmp(a, "--quiet")) {
-            o->quiet = true;
-        } else if (a[0] == '-' && a[1]) {
-            if (!v) {
-                fprintf(stderr, "bonecap replay: %s needs a value\n", a);
-                return -1;
-            }
-            i++;
-            if (!strcmp(a, "--to")) {
-                o->to = v;
-                if (split_hostport(v, o->host, sizeof o->host, o->port, sizeof o->port, "51001")) {
-                    fprintf(stderr, "bonecap replay: --to: expected HOST:PORT, got '%s'\n", v);
-                    return -1;
-                }
-            } else if (!strcmp(a, "--speed")) {
-                if (parse_double(v, &o->speed) || o->speed <= 0 || o->speed > 1000) {
-                    fprintf(stderr, "bonecap replay: --speed: expected a number in (0, 1000], got '%s'\n", v);
-                    return -1;
-                }
-            } else if (!strcmp(a, "--rate-hz")) {
-                if (parse_double(v, &o->rate) || o->rate <= 0 || o->rate > PROTO_INGEST_RATE_MAX) {
-                    fprintf(stderr, "bonecap replay: --rate-hz: expected a rate in (0, %.0f] Hz, got '%s'\n",
-                            PROTO_INGEST_RATE_MAX, v);
-                    return -1;
-                }
-            } else if (!strcmp(a, "--start") || !strcmp(a, "--end")) {
-                long f;
-                if (parse_long(v, &f) || f < 0 || f > (long)UINT32_MAX) {
-                    fprintf(stderr, "bonecap replay: %s: expected a frame number, got '%s'\n", a, v);
-                    return -1;
-                }
-                *(a[2] == 's' ? &o->start : &o->end) = f;
-            } else if (!strcmp(a, "--subject")) {
-                if (o->nsel == MAX_SEL) {
-                    fprintf(stderr, "bonecap replay: --subject: at most %d\n", MAX_SEL);
-                    return -1;
-                }
-                o->subjects[o->nsel++] = v;
-            } else if (!strcmp(a, "--session")) {
-                char *end;
-                errno = 0;
-                unsigned long long s = strtoull(v, &end, 0);
-                if (!*v || *end || errno || s == 0 || v[0] == '-') {
-                    fprintf(stderr, "bonecap replay: --session: expected a nonzero 64-bit number, got '%s'\n", v);
-                    return -1;
-                }
-                o->session = (uint64_t)s;
-            } else if (!strcmp(a, "--mtu")) {
-                long m;
-                if (parse_long(v, &m) || m < 64 || m > PROTO_INGEST_DGRAM_MAX) {
-                    fprintf(stderr, "bonecap replay: --mtu: expected 64..%d, got '%s'\n",
-                            PROTO_INGEST_DGRAM_MAX, v);
-                    return -1;
-                }
-                o->mtu = (size_t)m;
-            } else {
-                fprintf(stderr, "bonecap replay: unknown option %s\n", a);
-                return -1;
-            }
-        } else if (!o->trial) {
-            o->trial = a;
-        } else {
-            fprintf(stderr, "bonecap replay: unexpected argument '%s'\n", a);
-            return -1;
-        }
-    }
+    char bad_rate[64], bad_mtu[64];
+    snprintf(bad_rate, sizeof bad_rate, "expected a rate in (0, %.0f] Hz, got '%%s'",
+             PROTO_INGEST_RATE_MAX);
+    snprintf(bad_mtu, sizeof bad_mtu, "expected 64..%d, got '%%s'", PROTO_INGEST_DGRAM_MAX);
+    const char *bad_frame = "expected a frame number, got '%s'";
+    const cli_opt opts[] = {
+        {"--to", "HOST:PORT", CLI_CUSTOM, o, .parse = parse_to, .bad = "expected HOST:PORT, got '%s'",
+         .help = "where bonecapd ingests (default port 51001)"},
+        {"--speed", "X", CLI_DOUBLE, &o->speed, .lo = 0, .lo_open = true, .hi = 1000,
+         .bad = "expected a number in (0, 1000], got '%s'",
+         .help = "playback speed factor (default 1; 0 < X <= 1000)"},
+        {"--loop", NULL, CLI_FLAG, &o->loop, .help = "start again after the last frame until Ctrl-C"},
+        {"--subject", "NAME", CLI_LIST, o->subjects, .count = &o->nsel, .max_count = MAX_SEL,
+         .help = "only this subject (repeatable; default every subject)"},
+        {"--start", "F", CLI_LONG, &o->start, .min = 0, .max = (long)UINT32_MAX, .bad = bad_frame,
+         .help = "first file frame number to send (default the file's first)"},
+        {"--end", "F", CLI_LONG, &o->end, .min = 0, .max = (long)UINT32_MAX, .bad = bad_frame,
+         .help = "last file frame number to send (default the file's last)"},
+        {"--rate-hz", "R", CLI_DOUBLE, &o->rate, .lo = 0, .lo_open = true,
+         .hi = PROTO_INGEST_RATE_MAX, .bad = bad_rate,
+         .help = "override the recorded frame rate (Hz)"},
+        {"--session", "ID", CLI_CUSTOM, &o->session, .parse = parse_session,
+         .bad = "expected a nonzero 64-bit number, got '%s'",
+         .help = "session id (decimal or 0x hex, nonzero; default random)"},
+        {"--mtu", "N", CLI_LONG, &o->mtu, .min = 64, .max = PROTO_INGEST_DGRAM_MAX, .bad = bad_mtu,
+         .help = "largest datagram, 64..1200 bytes (default 1200)"},
+        {"--quiet", NULL, CLI_FLAG, &o->quiet,
+         .help = "no progress lines (the summary is still printed)"},
+    };
+    const cli_cmd cmd = {
+        .prog = "bonecap replay",
+        .header = "usage: bonecap replay TRIAL.c3d|TRIAL.trc --to HOST:PORT [options]\n",
+        CLI_OPTS(opts),
+        .pos = {&o->trial},
+    };
+    int rc = cli_parse(&cmd, argc, argv);
+    if (rc != 0)
+        return rc;
     if (!o->trial || !o->to) {
         if (!o->trial)
             fprintf(stderr, "bonecap replay: no recording given\n");
         else
             fprintf(stderr, "bonecap replay: --to HOST:PORT is required\n");
-        usage(stderr);
-        return -1;
+        cli_usage(&cmd, stderr);
+        return CLI_EUSAGE;
     }
     if (o->start > o->end) {
         fprintf(stderr, "bonecap replay: --start %ld is after --end %ld\n", o->start, o->end);
-        return -1;
+        return CLI_EUSAGE;
     }
     return 0;
 }
@@ -526,8 +472,9 @@ static uint64_t random_session(void)
 int cmd_replay(int argc, char **argv)
 {
     replay_opts o;
-    if (parse_args(argc, argv, &o) != 0)
-        return 2;
+    int pa = parse_args(argc, argv, &o);
+    if (pa != 0)
+        return pa == CLI_HELP ? 0 : 2;
 
     int rc = 1, fd = -1;
     proto_trial *t = NULL;
@@ -716,7 +663,7 @@ int cmd_replay(int argc, char **argv)
             }
             if (now - last_desc >= 1000000000) {
                 int r = proto_ingest_fragment(PROTO_INGEST_T_DESC, session, seq++, dbuf, (size_t)dlen,
-                                              o.mtu, emit_cb, &tx);
+                                              (size_t)o.mtu, emit_cb, &tx);
                 if (r < 0) {
                     fprintf(stderr, "bonecap replay: cannot fragment the description: %s\n",
                             proto_strerror(r));
@@ -736,7 +683,7 @@ int cmd_replay(int argc, char **argv)
             }
             int64_t t_send = cli_mono_ns();
             int r = proto_ingest_fragment(PROTO_INGEST_T_FRAME, session, seq++, fbuf, (size_t)len,
-                                          o.mtu, emit_cb, &tx);
+                                          (size_t)o.mtu, emit_cb, &tx);
             if (r < 0) {
                 fprintf(stderr, "bonecap replay: frame %ld: cannot fragment: %s\n", num,
                         proto_strerror(r));

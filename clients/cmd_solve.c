@@ -4,89 +4,52 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "clients/cli_args.h"
 #include "clients/cmd.h"
 #include "protocol/stream.h"
 #include "solver/solve.h"
 
-static void usage(FILE *f)
-{
-    fprintf(f,
-            "usage: bonecap solve TRIAL.c3d|TRIAL.trc --subject S.json [options]\n"
-            "  --subject FILE     calibrated subject (bonecap calibrate) or a model\n"
-            "  --frames A:B       file frame numbers to solve (default all)\n"
-            "  --units mm|m       position units of the output (default mm)\n"
-            "  --format ndjson|csv  one JSON frame object per line (docs/stream.md) or CSV\n"
-            "  -o FILE            output file (default stdout)\n"
-            "  --quiet            no progress or summary on stderr\n");
-}
-
 typedef struct solve_opts {
     const char *trial, *subject, *out;
-    long a, b;
-    proto_units units;
-    bool csv, quiet;
+    long frames[2];
+    int units, format; /* indices into units_names[], format_names[] */
+    bool quiet;
 } solve_opts;
 
+static const char *const units_names[] = {"mm", "m", NULL};
+static const proto_units units_values[] = {PROTO_UNITS_MM, PROTO_UNITS_M};
+static const char *const format_names[] = {"ndjson", "csv", NULL};
+enum { FORMAT_NDJSON, FORMAT_CSV };
+
+/* Returns 0 to run, CLI_HELP after --help, or CLI_EUSAGE on misuse (message printed). */
 static int parse_args(int argc, char **argv, solve_opts *o)
 {
     memset(o, 0, sizeof *o);
-    o->a = -(1L << 40);
-    o->b = 1L << 40;
-    for (int i = 1; i < argc; i++) {
-        const char *a = argv[i];
-        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-            usage(stdout);
-            exit(0);
-        } else if (!strcmp(a, "--quiet")) {
-            o->quiet = true;
-        } else if (a[0] == '-' && a[1]) {
-            if (!v) {
-                fprintf(stderr, "bonecap solve: %s needs a value\n", a);
-                return -1;
-            }
-            i++;
-            if (!strcmp(a, "--subject")) {
-                o->subject = v;
-            } else if (!strcmp(a, "-o")) {
-                o->out = v;
-            } else if (!strcmp(a, "--frames")) {
-                if (cli_parse_range(v, &o->a, &o->b) != 0) {
-                    fprintf(stderr, "bonecap solve: --frames: expected A:B, got '%s'\n", v);
-                    return -1;
-                }
-            } else if (!strcmp(a, "--units")) {
-                if (!strcmp(v, "mm"))
-                    o->units = PROTO_UNITS_MM;
-                else if (!strcmp(v, "m"))
-                    o->units = PROTO_UNITS_M;
-                else {
-                    fprintf(stderr, "bonecap solve: --units: expected mm or m, got '%s'\n", v);
-                    return -1;
-                }
-            } else if (!strcmp(a, "--format")) {
-                if (!strcmp(v, "ndjson"))
-                    o->csv = false;
-                else if (!strcmp(v, "csv"))
-                    o->csv = true;
-                else {
-                    fprintf(stderr, "bonecap solve: --format: expected ndjson or csv, got '%s'\n", v);
-                    return -1;
-                }
-            } else {
-                fprintf(stderr, "bonecap solve: unknown option %s\n", a);
-                return -1;
-            }
-        } else if (!o->trial) {
-            o->trial = a;
-        } else {
-            fprintf(stderr, "bonecap solve: unexpected argument '%s'\n", a);
-            return -1;
-        }
-    }
+    o->frames[0] = -(1L << 40);
+    o->frames[1] = 1L << 40;
+    const cli_opt opts[] = {
+        {"--subject", "FILE", CLI_STRING, &o->subject,
+         .help = "calibrated subject (bonecap calibrate) or a model"},
+        {"--frames", "A:B", CLI_FRAMES, o->frames, .help = "file frame numbers to solve (default all)"},
+        {"--units", "mm|m", CLI_CHOICE, &o->units, .choices = units_names,
+         .help = "position units of the output (default mm)"},
+        {"--format", "ndjson|csv", CLI_CHOICE, &o->format, .choices = format_names,
+         .help = "one JSON frame object per line (docs/stream.md) or CSV"},
+        {"-o", "FILE", CLI_STRING, &o->out, .help = "output file (default stdout)"},
+        {"--quiet", NULL, CLI_FLAG, &o->quiet, .help = "no progress or summary on stderr"},
+    };
+    const cli_cmd cmd = {
+        .prog = "bonecap solve",
+        .header = "usage: bonecap solve TRIAL.c3d|TRIAL.trc --subject S.json [options]\n",
+        CLI_OPTS(opts),
+        .pos = {&o->trial},
+    };
+    int rc = cli_parse(&cmd, argc, argv);
+    if (rc != 0)
+        return rc;
     if (!o->trial || !o->subject) {
-        usage(stderr);
-        return -1;
+        cli_usage(&cmd, stderr);
+        return CLI_EUSAGE;
     }
     return 0;
 }
@@ -130,8 +93,9 @@ static void csv_row(FILE *f, long frame, const char *tc, const solver_subject *s
 int cmd_solve(int argc, char **argv)
 {
     solve_opts o;
-    if (parse_args(argc, argv, &o) != 0)
-        return 2;
+    int pa = parse_args(argc, argv, &o);
+    if (pa != 0)
+        return pa == CLI_HELP ? 0 : 2;
 
     int rc = 1;
     solver_subject *subj = NULL;
@@ -149,7 +113,7 @@ int cmd_solve(int argc, char **argv)
     if (cli_load_subject(o.subject, &subj) != 0 || cli_load_trial(o.trial, 0, &t) != 0)
         goto fail;
     size_t i0, i1;
-    if (cli_frame_indices(t, o.a, o.b, &i0, &i1) != 0)
+    if (cli_frame_indices(t, o.frames[0], o.frames[1], &i0, &i1) != 0)
         goto fail;
 
     size_t nm = subj->nmarkers, nb = subj->nbones;
@@ -201,10 +165,10 @@ int cmd_solve(int argc, char **argv)
         if (subj->bones[b].parent >= 0)
             gap_names[ngaps++] = subj->bones[b].name;
     }
-    if (o.csv)
+    if (o.format == FORMAT_CSV)
         csv_header(out, subj);
 
-    double scale = o.units == PROTO_UNITS_M ? 0.001 : 1.0;
+    double scale = units_values[o.units] == PROTO_UNITS_M ? 0.001 : 1.0;
     double solve_time = 0, last_progress = cli_now_s();
     size_t n = i1 - i0 + 1;
     for (size_t f = i0; f <= i1; f++) {
@@ -232,7 +196,7 @@ int cmd_solve(int argc, char **argv)
         for (size_t b = 0; b < nb; b++)
             if (poses[b].state == SOLVER_TRACKED)
                 tracked[b]++;
-        if (o.csv) {
+        if (o.format == FORMAT_CSV) {
             csv_row(out, frame, tc, subj, poses, scale);
         } else {
             size_t k = 0;
@@ -247,7 +211,7 @@ int cmd_solve(int argc, char **argv)
             }
             proto_subject_frame sf = {subj->name, nb, bf, ngaps, gap_names, gaps_out};
             proto_frame fr = {frame, t->rate, tc, 1, &sf};
-            int len = proto_frame_json(&fr, o.units, line, line_size);
+            int len = proto_frame_json(&fr, units_values[o.units], line, line_size);
             if (len < 0) {
                 fprintf(stderr, "bonecap solve: frame %ld: output line exceeds %zu bytes\n", frame,
                         line_size);

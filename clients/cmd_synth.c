@@ -12,6 +12,7 @@
 #include <string.h>
 #include <sys/stat.h>
 
+#include "clients/cli_args.h"
 #include "clients/cmd.h"
 #include "protocol/stream.h"
 #include "solver/solve.h"
@@ -20,26 +21,6 @@
 /* Largest session held in memory: frames x markers samples (12 bytes each). */
 #define SYNTH_MAX_SAMPLES 50000000.0
 
-static void usage(FILE *f)
-{
-    fprintf(f,
-            "usage: bonecap synth --model FILE --motion walk|twist|rom|run --seconds S --rate HZ\n"
-            "                     [options] -o DIR\n"
-            "  --model FILE       subject or generic model JSON (e.g. configs/models/pig_fullbody.json)\n"
-            "  --motion NAME      walk (1.3 m/s gait), twist (forearm pronation/supination),\n"
-            "                     rom (range of motion), run (3.5 m/s)\n"
-            "  --seconds S        duration, (0, 3600]\n"
-            "  --rate HZ          frame rate, (0, 2000]\n"
-            "  --noise-mm X       Gaussian noise sigma per coordinate (default 0)\n"
-            "  --skid-mm Y        largest soft-tissue marker displacement (default 0)\n"
-            "  --occlude P        probability that a marker sample is missing, [0, 1) (default 0)\n"
-            "  --occlude-run N    mean length of a missing run in frames (default 0: independent)\n"
-            "  --seed N           PRNG seed, 0..2^64-1 (default 1)\n"
-            "  -o DIR             output folder, created when missing: writes DIR/<motion>.c3d\n"
-            "                     and DIR/<motion>_truth.ndjson\n"
-            "  --quiet            no progress or summary on stderr\n");
-}
-
 typedef struct synth_opts {
     const char *model, *dir;
     double seconds;
@@ -47,123 +28,69 @@ typedef struct synth_opts {
     solver_synth_config cfg;
 } synth_opts;
 
-/* Parses a finite number; prints "--opt: expected a number, got 'v'". */
-static int parse_num(const char *opt, const char *v, double *out)
+static int parse_motion(const char *v, void *dst)
+{
+    return solver_synth_motion_parse(v, dst) == 0 ? 0 : -1;
+}
+
+static int parse_seed(const char *v, void *dst)
 {
     char *end;
     errno = 0;
-    double x = strtod(v, &end);
-    if (end == v || *end || errno == ERANGE || !isfinite(x)) {
-        fprintf(stderr, "bonecap synth: %s: expected a number, got '%s'\n", opt, v);
+    unsigned long long s = strtoull(v, &end, 10);
+    if (end == v || *end || errno == ERANGE || v[0] == '-')
         return -1;
-    }
-    *out = x;
+    *(uint64_t *)dst = (uint64_t)s;
     return 0;
 }
 
-/* Returns 0 to run, 1 after --help, -1 on misuse (message printed). */
+/* Returns 0 to run, CLI_HELP after --help, or CLI_EUSAGE on misuse (message printed). */
 static int parse_args(int argc, char **argv, synth_opts *o)
 {
     memset(o, 0, sizeof *o);
     solver_synth_config_init(&o->cfg);
-    for (int i = 1; i < argc; i++) {
-        const char *a = argv[i];
-        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-            usage(stdout);
-            return 1;
-        }
-        if (!strcmp(a, "--quiet")) {
-            o->quiet = true;
-            continue;
-        }
-        if (a[0] != '-') {
-            fprintf(stderr, "bonecap synth: unexpected argument '%s'\n", a);
-            return -1;
-        }
-        if (!v) {
-            fprintf(stderr, "bonecap synth: %s needs a value\n", a);
-            return -1;
-        }
-        i++;
-        double x;
-        if (!strcmp(a, "--model")) {
-            o->model = v;
-        } else if (!strcmp(a, "-o")) {
-            o->dir = v;
-        } else if (!strcmp(a, "--motion")) {
-            if (solver_synth_motion_parse(v, &o->cfg.motion) != 0) {
-                fprintf(stderr, "bonecap synth: --motion: expected walk, twist, rom or run, got '%s'\n",
-                        v);
-                return -1;
-            }
-            o->have_motion = true;
-        } else if (!strcmp(a, "--seconds")) {
-            if (parse_num(a, v, &x) != 0)
-                return -1;
-            if (!(x > 0 && x <= 3600)) {
-                fprintf(stderr, "bonecap synth: --seconds: must be in (0, 3600] s, got %s\n", v);
-                return -1;
-            }
-            o->seconds = x;
-            o->have_seconds = true;
-        } else if (!strcmp(a, "--rate")) {
-            if (parse_num(a, v, &x) != 0)
-                return -1;
-            if (!(x > 0 && x <= 2000)) {
-                fprintf(stderr, "bonecap synth: --rate: must be in (0, 2000] Hz, got %s\n", v);
-                return -1;
-            }
-            o->cfg.rate = x;
-            o->have_rate = true;
-        } else if (!strcmp(a, "--noise-mm")) {
-            if (parse_num(a, v, &x) != 0)
-                return -1;
-            if (!(x >= 0 && x <= 100)) {
-                fprintf(stderr, "bonecap synth: --noise-mm: must be in [0, 100] mm, got %s\n", v);
-                return -1;
-            }
-            o->cfg.noise_mm = x;
-        } else if (!strcmp(a, "--skid-mm")) {
-            if (parse_num(a, v, &x) != 0)
-                return -1;
-            if (!(x >= 0 && x <= 200)) {
-                fprintf(stderr, "bonecap synth: --skid-mm: must be in [0, 200] mm, got %s\n", v);
-                return -1;
-            }
-            o->cfg.skid_mm = x;
-        } else if (!strcmp(a, "--occlude")) {
-            if (parse_num(a, v, &x) != 0)
-                return -1;
-            if (!(x >= 0 && x < 1)) {
-                fprintf(stderr, "bonecap synth: --occlude: must be a probability in [0, 1), got %s\n",
-                        v);
-                return -1;
-            }
-            o->cfg.occlude = x;
-        } else if (!strcmp(a, "--occlude-run")) {
-            if (parse_num(a, v, &x) != 0)
-                return -1;
-            if (!(x >= 0 && x <= 1e6)) {
-                fprintf(stderr, "bonecap synth: --occlude-run: must be in [0, 1e6] frames, got %s\n",
-                        v);
-                return -1;
-            }
-            o->cfg.occlude_run = x;
-        } else if (!strcmp(a, "--seed")) {
-            char *end;
-            errno = 0;
-            unsigned long long s = strtoull(v, &end, 10);
-            if (end == v || *end || errno == ERANGE || v[0] == '-') {
-                fprintf(stderr, "bonecap synth: --seed: expected an integer 0..2^64-1, got '%s'\n", v);
-                return -1;
-            }
-            o->cfg.seed = (uint64_t)s;
-        } else {
-            fprintf(stderr, "bonecap synth: unknown option %s\n", a);
-            return -1;
-        }
-    }
+    const char *nan_msg = "expected a number, got '%s'";
+    const cli_opt opts[] = {
+        {"--model", "FILE", CLI_STRING, &o->model,
+         .help = "subject or generic model JSON (e.g. configs/models/pig_fullbody.json)"},
+        {"--motion", "NAME", CLI_CUSTOM, &o->cfg.motion, .parse = parse_motion,
+         .seen = &o->have_motion, .bad = "expected walk, twist, rom or run, got '%s'",
+         .help = "walk (1.3 m/s gait), twist (forearm pronation/supination),\n"
+                 "rom (range of motion), run (3.5 m/s)"},
+        {"--seconds", "S", CLI_DOUBLE, &o->seconds, .lo = 0, .lo_open = true, .hi = 3600,
+         .seen = &o->have_seconds, .bad = nan_msg,
+         .bad_range = "must be in (0, 3600] s, got %s", .help = "duration, (0, 3600]"},
+        {"--rate", "HZ", CLI_DOUBLE, &o->cfg.rate, .lo = 0, .lo_open = true, .hi = 2000,
+         .seen = &o->have_rate, .bad = nan_msg,
+         .bad_range = "must be in (0, 2000] Hz, got %s", .help = "frame rate, (0, 2000]"},
+        {"--noise-mm", "X", CLI_DOUBLE, &o->cfg.noise_mm, .lo = 0, .hi = 100, .bad = nan_msg,
+         .bad_range = "must be in [0, 100] mm, got %s",
+         .help = "Gaussian noise sigma per coordinate (default 0)"},
+        {"--skid-mm", "Y", CLI_DOUBLE, &o->cfg.skid_mm, .lo = 0, .hi = 200, .bad = nan_msg,
+         .bad_range = "must be in [0, 200] mm, got %s",
+         .help = "largest soft-tissue marker displacement (default 0)"},
+        {"--occlude", "P", CLI_DOUBLE, &o->cfg.occlude, .lo = 0, .hi = 1, .hi_open = true,
+         .bad = nan_msg, .bad_range = "must be a probability in [0, 1), got %s",
+         .help = "probability that a marker sample is missing, [0, 1) (default 0)"},
+        {"--occlude-run", "N", CLI_DOUBLE, &o->cfg.occlude_run, .lo = 0, .hi = 1e6,
+         .bad = nan_msg, .bad_range = "must be in [0, 1e6] frames, got %s",
+         .help = "mean length of a missing run in frames (default 0: independent)"},
+        {"--seed", "N", CLI_CUSTOM, &o->cfg.seed, .parse = parse_seed,
+         .bad = "expected an integer 0..2^64-1, got '%s'", .help = "PRNG seed, 0..2^64-1 (default 1)"},
+        {"-o", "DIR", CLI_STRING, &o->dir,
+         .help = "output folder, created when missing: writes DIR/<motion>.c3d\n"
+                 "and DIR/<motion>_truth.ndjson"},
+        {"--quiet", NULL, CLI_FLAG, &o->quiet, .help = "no progress or summary on stderr"},
+    };
+    const cli_cmd cmd = {
+        .prog = "bonecap synth",
+        .header = "usage: bonecap synth --model FILE --motion walk|twist|rom|run --seconds S --rate HZ\n"
+                  "                     [options] -o DIR\n",
+        CLI_OPTS(opts),
+    };
+    int rc = cli_parse(&cmd, argc, argv);
+    if (rc != 0)
+        return rc;
     const char *missing = !o->model          ? "--model"
                           : !o->have_motion  ? "--motion"
                           : !o->have_seconds ? "--seconds"
@@ -172,8 +99,8 @@ static int parse_args(int argc, char **argv, synth_opts *o)
                                              : NULL;
     if (missing) {
         fprintf(stderr, "bonecap synth: %s is required\n", missing);
-        usage(stderr);
-        return -1;
+        cli_usage(&cmd, stderr);
+        return CLI_EUSAGE;
     }
     return 0;
 }
@@ -224,7 +151,7 @@ int cmd_synth(int argc, char **argv)
     synth_opts o;
     int pa = parse_args(argc, argv, &o);
     if (pa != 0)
-        return pa > 0 ? 0 : 2;
+        return pa == CLI_HELP ? 0 : 2;
 
     int rc = 1;
     solver_subject *subj = NULL;

@@ -13,6 +13,7 @@
  * subscription's decimate=N step into account. */
 #include <errno.h>
 #include <jansson.h>
+#include <limits.h>
 #include <math.h>
 #include <netdb.h>
 #include <poll.h>
@@ -24,25 +25,12 @@
 #include <sys/types.h>
 #include <unistd.h>
 
+#include "clients/cli_args.h"
 #include "clients/cmd.h"
 #include "clients/pacer.h"
 #include "clients/ws_client.h"
 #include "protocol/ingest.h"
 #include "protocol/stream.h"
-
-static void usage(FILE *f)
-{
-    fprintf(f,
-            "usage: bonecap tail [URL] [options]\n"
-            "  URL                ws://HOST:PORT/stream[?options] (default ws://127.0.0.1:8080/stream)\n"
-            "                     or udp://HOST:PORT[?options] (the daemon's subscription port, 51002)\n"
-            "                     options: format=json|binary, units=m|mm, axes=zup|yup|yup-left,\n"
-            "                     subjects=A,B, bones=a,b, decimate=N\n"
-            "  --json             print every message verbatim, one per line\n"
-            "  --count N          stop after N frames\n"
-            "  --seconds S        stop after S seconds\n"
-            "  --quiet            no per-second statistics on stderr\n");
-}
 
 typedef struct tail_opts {
     const char *url;
@@ -153,55 +141,38 @@ static int parse_url(const char *url, tail_opts *o)
     return 0;
 }
 
+/* Returns 0 to run, CLI_HELP after --help, or CLI_EUSAGE on misuse (message printed). */
 static int parse_args(int argc, char **argv, tail_opts *o)
 {
     memset(o, 0, sizeof *o);
     o->count = -1;
     o->seconds = -1;
-    for (int i = 1; i < argc; i++) {
-        const char *a = argv[i];
-        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-            usage(stdout);
-            exit(0);
-        } else if (!strcmp(a, "--json")) {
-            o->json = true;
-        } else if (!strcmp(a, "--quiet")) {
-            o->quiet = true;
-        } else if (a[0] == '-' && a[1]) {
-            if (!v) {
-                fprintf(stderr, "bonecap tail: %s needs a value\n", a);
-                return -1;
-            }
-            i++;
-            char *end;
-            errno = 0;
-            if (!strcmp(a, "--count")) {
-                o->count = strtol(v, &end, 10);
-                if (!*v || *end || errno || o->count < 1) {
-                    fprintf(stderr, "bonecap tail: --count: expected a positive number, got '%s'\n", v);
-                    return -1;
-                }
-            } else if (!strcmp(a, "--seconds")) {
-                o->seconds = strtod(v, &end);
-                if (!*v || *end || errno || !isfinite(o->seconds) || o->seconds <= 0) {
-                    fprintf(stderr, "bonecap tail: --seconds: expected a positive number, got '%s'\n", v);
-                    return -1;
-                }
-            } else {
-                fprintf(stderr, "bonecap tail: unknown option %s\n", a);
-                return -1;
-            }
-        } else if (!o->url) {
-            o->url = a;
-        } else {
-            fprintf(stderr, "bonecap tail: unexpected argument '%s'\n", a);
-            return -1;
-        }
-    }
+    const char *bad_positive = "expected a positive number, got '%s'";
+    const cli_opt opts[] = {
+        {"--json", NULL, CLI_FLAG, &o->json, .help = "print every message verbatim, one per line"},
+        {"--count", "N", CLI_LONG, &o->count, .min = 1, .max = LONG_MAX, .bad = bad_positive,
+         .help = "stop after N frames"},
+        {"--seconds", "S", CLI_DOUBLE, &o->seconds, .lo = 0, .lo_open = true, .hi = HUGE_VAL,
+         .bad = bad_positive, .help = "stop after S seconds"},
+        {"--quiet", NULL, CLI_FLAG, &o->quiet, .help = "no per-second statistics on stderr"},
+    };
+    const cli_cmd cmd = {
+        .prog = "bonecap tail",
+        .header =
+            "usage: bonecap tail [URL] [options]\n"
+            "  URL                ws://HOST:PORT/stream[?options] (default ws://127.0.0.1:8080/stream)\n"
+            "                     or udp://HOST:PORT[?options] (the daemon's subscription port, 51002)\n"
+            "                     options: format=json|binary, units=m|mm, axes=zup|yup|yup-left,\n"
+            "                     subjects=A,B, bones=a,b, decimate=N\n",
+        CLI_OPTS(opts),
+        .pos = {&o->url},
+    };
+    int rc = cli_parse(&cmd, argc, argv);
+    if (rc != 0)
+        return rc;
     if (!o->url)
         o->url = "ws://127.0.0.1:8080/stream";
-    return parse_url(o->url, o);
+    return parse_url(o->url, o) == 0 ? 0 : CLI_EUSAGE;
 }
 
 /* ---- statistics ---- */
@@ -775,8 +746,9 @@ out:
 int cmd_tail(int argc, char **argv)
 {
     tail_opts o;
-    if (parse_args(argc, argv, &o) != 0)
-        return 2;
+    int pa = parse_args(argc, argv, &o);
+    if (pa != 0)
+        return pa == CLI_HELP ? 0 : 2;
 
     int rc = 1;
     tail_stats *st = calloc(1, sizeof *st);
