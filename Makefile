@@ -121,12 +121,15 @@ tsan: deps
 	@TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" \
 	    scripts/run-tests.sh $(TSAN_TESTS:%=build-tsan/tests/%)
 
-# RSS of bonecapd --demo at 250 Hz over SOAK_S seconds (default 600),
-# sampled every 10 s; prints BENCH rss_growth_kb (last sample - first after
+# RSS of bonecapd over SOAK_S seconds (default 600), sampled every 10 s,
+# twice: first bench_e2e's latency phase as a soak (UDP ingest of 4 subjects
+# at 250 Hz, 32 WebSocket + 8 UDP subscribers; docs/performance.md), then
+# bonecapd --demo at 250 Hz. Each prints BENCH rss_growth_kb (end - after
 # warm-up) and fails when it grew by more than SOAK_MAX_KB.
 SOAK_S ?= 600
 SOAK_MAX_KB ?= 512
-soak: all
+soak: all $(B)/bench/bench_e2e
+	@BONECAP_SOAK_S=$(SOAK_S) BONECAP_SOAK_MAX_KB=$(SOAK_MAX_KB) $(B)/bench/bench_e2e
 	@cfg=$$(mktemp /tmp/bonecapd_soak.XXXXXX); \
 	printf '{"demo":{"rate":250},"http":{"port":18080},"udp_out":{"port":18082},"ingest":{"port":18081},"log":{"level":"warn"}}' > $$cfg; \
 	$(B)/bonecapd --config $$cfg --demo & pid=$$!; sleep 10; \
