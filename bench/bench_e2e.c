@@ -390,7 +390,10 @@ static int health_frames_get(int port, health_frames *out)
     out->solved = json_integer_value(json_object_get(fr, "solved"));
     out->incomplete = json_integer_value(json_object_get(fr, "incomplete"));
     out->published = json_integer_value(json_object_get(fr, "published"));
-    out->dropped = json_integer_value(json_object_get(fr, "dropped"));
+    /* frames that never left plus subject solves skipped on a full ring:
+     * either means the subjects were not all served */
+    out->dropped = json_integer_value(json_object_get(fr, "dropped")) +
+                   json_integer_value(json_object_get(fr, "subject_solves_dropped"));
     out->malformed = json_integer_value(json_object_get(fr, "malformed"));
     json_t *subs = json_object_get(h, "subscribers");
     out->nsubs = json_array_size(subs);

@@ -51,7 +51,7 @@ void srv_config_init(srv_config *cfg)
     cfg->workers = 0;
     cfg->ring_frames = 64;
     cfg->slots = 64;
-    cfg->frame_timeout_ms = 20;
+    cfg->frame_timeout_ms = 100;
     cfg->demo_rate = 120;
     snprintf(cfg->demo_motion, sizeof cfg->demo_motion, "walk");
     cfg->demo_noise_mm = 0.5;

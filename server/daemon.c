@@ -611,8 +611,10 @@ json_t *srv_health_json(srv_daemon *d)
     JSET(fr, "solved", CNT(d->stats.frames_solved));
     JSET(fr, "incomplete", CNT(d->stats.frames_incomplete));
     JSET(fr, "published", CNT(d->stats.frames_published));
-    JSET(fr, "dropped", json_integer((json_int_t)(srv_counter_get(&d->stats.frames_dropped) +
-                                                  srv_counter_get(&d->stats.jobs_dropped))));
+    /* frames that never left (no free slot) apart from subject solves
+     * skipped on a full work ring (the frame went out, that subject unsolved) */
+    JSET(fr, "dropped", CNT(d->stats.frames_dropped));
+    JSET(fr, "subject_solves_dropped", CNT(d->stats.jobs_dropped));
     JSET(fr, "malformed", CNT(d->source_stats.malformed));
     JSET(fr, "in_flight", json_integer(d->pipeline ? (json_int_t)srv_pipeline_in_flight(d->pipeline) : 0));
     JSET(h, "frames", fr);

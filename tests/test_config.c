@@ -34,7 +34,7 @@ static void test_defaults_are_the_documented_values(void **state)
     assert_int_equal(c.workers, 0);
     assert_int_equal(c.ring_frames, 64);
     assert_int_equal(c.slots, 64);
-    assert_true(c.frame_timeout_ms == 20);
+    assert_true(c.frame_timeout_ms == 100);
     assert_true(c.demo_rate == 120);
     assert_string_equal(c.demo_motion, "walk");
     assert_true(c.demo_noise_mm == 0.5);
