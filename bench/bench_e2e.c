@@ -451,11 +451,12 @@ static int daemon_start(daemon_run *d, const char *dir, int nsubjects, const all
             " \"http\": {\"host\": \"127.0.0.1\", \"port\": %d, \"max_clients\": 64},\n"
             " \"udp_out\": {\"host\": \"127.0.0.1\", \"port\": %d},\n"
             " \"subscribers\": {\"queue_depth\": 256},\n"
-            " \"pipeline\": {\"workers\": 0, \"ring_frames\": 256, \"slots\": 256, "
+            " \"pipeline\": {\"workers\": %d, \"ring_frames\": 256, \"slots\": 256, "
             "\"frame_timeout_ms\": %g},\n"
             " \"log\": {\"level\": \"warn\"},\n"
             " \"subjects\": [",
-            d->in_port, d->http_port, d->sub_port, frame_timeout_ms);
+            d->in_port, d->http_port, d->sub_port, (int)env_num("BONECAP_E2E_WORKERS", 0),
+            frame_timeout_ms);
     for (int i = 0; i < nsubjects; i++)
         fprintf(f, "%s\"%s/S%02d.json\"", i ? ", " : "", dir, i);
     fprintf(f, "]}\n");
