@@ -15,6 +15,7 @@
 
 #include "protocol/trial.h"
 #include "tests/testdata.h"
+#include "tests/testutil.h"
 
 /* ---- helpers ---- */
 
@@ -26,30 +27,10 @@ static void assert_near(double a, double b, double tol, const char *what)
     }
 }
 
-static uint8_t *slurp(const char *rel, size_t *len)
-{
-    char path[1024];
-    td_path(path, sizeof path, rel);
-    FILE *f = fopen(path, "rb");
-    if (!f) {
-        fprintf(stderr, "cannot open %s\n", path);
-        fail();
-    }
-    fseek(f, 0, SEEK_END);
-    long n = ftell(f);
-    rewind(f);
-    uint8_t *b = malloc((size_t)n + 1);
-    assert_non_null(b);
-    assert_int_equal(fread(b, 1, (size_t)n, f), (size_t)n);
-    fclose(f);
-    *len = (size_t)n;
-    return b;
-}
-
 static proto_trial *load(const char *rel)
 {
     size_t len;
-    uint8_t *b = slurp(rel, &len);
+    uint8_t *b = (uint8_t *)tu_slurp(td_dir(), rel, &len);
     proto_trial *t = NULL;
     proto_error e;
     memset(&e, 0, sizeof e);
@@ -237,7 +218,7 @@ static void test_dec_real_65535_residual_is_missing(void **state)
     double block;
     assert_int_equal(proto_param_double(ds, 0, &block), 0);
     size_t len;
-    uint8_t *b = slurp("c3d/BTKData/FunctionalStatic.c3d", &len);
+    uint8_t *b = (uint8_t *)tu_slurp(td_dir(), "c3d/BTKData/FunctionalStatic.c3d", &len);
     const uint8_t *w = b + ((size_t)block - 1) * 512 + (size_t)lfhd * 16 + 12;
     uint32_t bits = (uint32_t)w[2] | (uint32_t)w[3] << 8 | (uint32_t)w[0] << 16 | (uint32_t)w[1] << 24;
     float f;
@@ -258,7 +239,7 @@ static void test_int_zero_samples_with_zero_residual_are_missing(void **state)
     const char *rel = "c3d/c3d.org/sample03/gait-pig.c3d";
     proto_trial *t = load(rel);
     size_t len;
-    uint8_t *b = slurp(rel, &len);
+    uint8_t *b = (uint8_t *)tu_slurp(td_dir(), rel, &len);
     /* Scan the raw DEC int16 data for (0,0,0,0) quadruples independently. */
     const proto_param *ds = proto_trial_param(t, "POINT", "DATA_START");
     double block;
@@ -410,11 +391,11 @@ static void test_analog_read_on_request(void **state)
     (void)state;
     TD_REQUIRE();
     size_t len;
-    uint8_t *b = slurp("c3d/c3d.org/sample01/Eb015pi.c3d", &len);
+    uint8_t *b = (uint8_t *)tu_slurp(td_dir(), "c3d/c3d.org/sample01/Eb015pi.c3d", &len);
     proto_trial *ti = NULL, *tr = NULL;
     assert_int_equal(proto_c3d_read(b, len, PROTO_READ_ANALOG, &ti, NULL), 0);
     free(b);
-    b = slurp("c3d/c3d.org/sample01/Eb015pr.c3d", &len);
+    b = (uint8_t *)tu_slurp(td_dir(), "c3d/c3d.org/sample01/Eb015pr.c3d", &len);
     assert_int_equal(proto_c3d_read(b, len, PROTO_READ_ANALOG, &tr, NULL), 0);
     free(b);
     assert_int_equal(ti->analog_channels, 16);
@@ -694,7 +675,8 @@ static void test_truncations_of_a_real_file_fail_cleanly(void **state)
     (void)state;
     TD_REQUIRE();
     size_t len;
-    uint8_t *b = slurp("c3d/kineticstoolkit/kinematics_racing_probing_ulnar_styloid_R.c3d", &len);
+    uint8_t *b = (uint8_t *)tu_slurp(
+        td_dir(), "c3d/kineticstoolkit/kinematics_racing_probing_ulnar_styloid_R.c3d", &len);
     size_t data = 0;
     for (size_t n = 0; n < len; n += n < 8192 ? 1 : 509) {
         uint8_t *cut = malloc(n ? n : 1);
@@ -714,7 +696,7 @@ static void test_random_byte_damage_never_crashes(void **state)
     (void)state;
     TD_REQUIRE();
     size_t len;
-    uint8_t *orig = slurp("c3d/c3d.org/sample01/Eb015vi.c3d", &len);
+    uint8_t *orig = (uint8_t *)tu_slurp(td_dir(), "c3d/c3d.org/sample01/Eb015vi.c3d", &len);
     uint8_t *b = malloc(len);
     uint32_t r = 0x9e3779b9u;
     size_t fails = 0;

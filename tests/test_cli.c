@@ -15,48 +15,12 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include "tests/testutil.h"
+
 #define BONECAP "build/bonecap"
 #define MODEL "configs/models/pig_fullbody.json"
 
 static char tmpdir[64];
-
-/* Runs a shell command line; stdout and stderr are captured into files in
- * tmpdir. Returns the exit status. */
-static int run(const char *cmd)
-{
-    char line[2048];
-    snprintf(line, sizeof line, "%s >%s/out 2>%s/err", cmd, tmpdir, tmpdir);
-    int rc = system(line);
-    assert_true(rc != -1);
-    return WIFEXITED(rc) ? WEXITSTATUS(rc) : 128;
-}
-
-static char *slurp(const char *name, size_t *len)
-{
-    char path[128];
-    snprintf(path, sizeof path, "%s/%s", tmpdir, name);
-    FILE *f = fopen(path, "rb");
-    assert_non_null(f);
-    fseek(f, 0, SEEK_END);
-    long n = ftell(f);
-    fseek(f, 0, SEEK_SET);
-    char *b = malloc((size_t)n + 1);
-    assert_non_null(b);
-    assert_int_equal(fread(b, 1, (size_t)n, f), (size_t)n);
-    b[n] = 0;
-    fclose(f);
-    if (len)
-        *len = (size_t)n;
-    return b;
-}
-
-static void assert_stderr_has(const char *needle)
-{
-    char *e = slurp("err", NULL);
-    if (!strstr(e, needle))
-        fail_msg("stderr lacks \"%s\":\n%s", needle, e);
-    free(e);
-}
 
 static int setup(void **state)
 {
@@ -67,23 +31,21 @@ static int setup(void **state)
              BONECAP " synth --model " MODEL " --motion walk --seconds 2 --rate 100"
                      " --noise-mm 0.5 --occlude 0.02 --seed 7 -o %s/s",
              tmpdir);
-    assert_int_equal(run(cmd), 0);
+    assert_int_equal(tu_run(cmd, tmpdir), 0);
     return 0;
 }
 
 static int teardown(void **state)
 {
-    char cmd[128];
-    snprintf(cmd, sizeof cmd, "rm -rf %s", tmpdir);
-    return system(cmd) == 0 ? 0 : -1;
+    return tu_remove_tree(tmpdir);
 }
 
 static void test_dump_lists_every_frame_with_its_number(void **state)
 {
     char cmd[512];
     snprintf(cmd, sizeof cmd, BONECAP " c3d dump %s/s/walk.c3d --frames 11:20", tmpdir);
-    assert_int_equal(run(cmd), 0);
-    char *out = slurp("out", NULL);
+    assert_int_equal(tu_run(cmd, tmpdir), 0);
+    char *out = tu_slurp(tmpdir, "out", NULL);
     int n = 0;
     for (char *l = strtok(out, "\n"); l; l = strtok(NULL, "\n"), n++) {
         json_error_t e;
@@ -106,10 +68,10 @@ static void test_solve_writes_one_frame_object_per_frame(void **state)
     snprintf(cmd, sizeof cmd,
              BONECAP " solve %s/s/walk.c3d --subject " MODEL " --units m -o %s/bones.ndjson",
              tmpdir, tmpdir);
-    assert_int_equal(run(cmd), 0);
-    assert_stderr_has("200 frames");
-    char *out = slurp("bones.ndjson", NULL);
-    char *truth = slurp("s/walk_truth.ndjson", NULL);
+    assert_int_equal(tu_run(cmd, tmpdir), 0);
+    tu_assert_file_has(tmpdir, "err", "200 frames");
+    char *out = tu_slurp(tmpdir, "bones.ndjson", NULL);
+    char *truth = tu_slurp(tmpdir, "s/walk_truth.ndjson", NULL);
     char *save_o, *save_t;
     char *lo = strtok_r(out, "\n", &save_o), *lt = strtok_r(truth, "\n", &save_t);
     int n = 0;
@@ -152,11 +114,11 @@ static void test_truncated_c3d_names_file_and_byte(void **state)
     snprintf(cmd, sizeof cmd, "head -c 3000 %s/s/walk.c3d > %s/cut.c3d", tmpdir, tmpdir);
     assert_int_equal(system(cmd), 0);
     snprintf(cmd, sizeof cmd, BONECAP " c3d info %s/cut.c3d", tmpdir);
-    assert_int_not_equal(run(cmd), 0);
-    assert_stderr_has("cut.c3d: byte ");
+    assert_int_not_equal(tu_run(cmd, tmpdir), 0);
+    tu_assert_file_has(tmpdir, "err", "cut.c3d: byte ");
     snprintf(cmd, sizeof cmd, BONECAP " solve %s/cut.c3d --subject " MODEL, tmpdir);
-    assert_int_not_equal(run(cmd), 0);
-    assert_stderr_has("cut.c3d: byte ");
+    assert_int_not_equal(tu_run(cmd, tmpdir), 0);
+    tu_assert_file_has(tmpdir, "err", "cut.c3d: byte ");
 }
 
 static void test_bad_subject_names_line_column_and_path(void **state)
@@ -168,8 +130,8 @@ static void test_bad_subject_names_line_column_and_path(void **state)
              tmpdir);
     assert_int_equal(system(cmd), 0);
     snprintf(cmd, sizeof cmd, BONECAP " solve %s/s/walk.c3d --subject %s/bad.json", tmpdir, tmpdir);
-    assert_int_not_equal(run(cmd), 0);
-    char *e = slurp("err", NULL);
+    assert_int_not_equal(tu_run(cmd, tmpdir), 0);
+    char *e = tu_slurp(tmpdir, "err", NULL);
     char want[160];
     snprintf(want, sizeof want, "%s/bad.json:", tmpdir);
     assert_non_null(strstr(e, want));
@@ -187,16 +149,16 @@ static void test_bad_options_are_refused(void **state)
     char cmd[512];
     snprintf(cmd, sizeof cmd, BONECAP " synth --model " MODEL " --motion walk --rate 0 -o %s/x",
              tmpdir);
-    assert_int_equal(run(cmd), 2);
-    assert_stderr_has("--rate");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "--rate");
     snprintf(cmd, sizeof cmd, BONECAP " solve %s/s/walk.c3d --subject " MODEL " --units km", tmpdir);
-    assert_int_equal(run(cmd), 2);
-    assert_stderr_has("--units");
-    assert_int_equal(run(BONECAP " frobnicate"), 2);
-    assert_stderr_has("unknown command");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "--units");
+    assert_int_equal(tu_run(BONECAP " frobnicate", tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "unknown command");
     snprintf(cmd, sizeof cmd, BONECAP " c3d info %s/does-not-exist.c3d", tmpdir);
-    assert_int_not_equal(run(cmd), 0);
-    assert_stderr_has("does-not-exist.c3d: No such file");
+    assert_int_not_equal(tu_run(cmd, tmpdir), 0);
+    tu_assert_file_has(tmpdir, "err", "does-not-exist.c3d: No such file");
 }
 
 int main(void)

@@ -16,22 +16,7 @@
 #include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/vecmath.h"
-
-static char *slurp(const char *path, size_t *len)
-{
-    FILE *f = fopen(path, "rb");
-    assert_non_null(f);
-    fseek(f, 0, SEEK_END);
-    long n = ftell(f);
-    fseek(f, 0, SEEK_SET);
-    char *b = malloc((size_t)n + 1);
-    assert_non_null(b);
-    assert_int_equal(fread(b, 1, (size_t)n, f), (size_t)n);
-    b[n] = 0;
-    fclose(f);
-    *len = (size_t)n;
-    return b;
-}
+#include "tests/testutil.h"
 
 static void test_every_model_loads_and_solves_its_rest_pose(void **state)
 {
@@ -46,7 +31,7 @@ static void test_every_model_loads_and_solves_its_rest_pose(void **state)
         char path[512];
         snprintf(path, sizeof path, "configs/models/%s", e->d_name);
         size_t len;
-        char *txt = slurp(path, &len);
+        char *txt = tu_slurp(NULL, path, &len);
         solver_subject *s = NULL;
         solver_error err;
         int rc = solver_subject_parse(txt, len, path, &s, &err);

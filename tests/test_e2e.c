@@ -28,6 +28,7 @@
 
 #include "protocol/ingest.h"
 #include "tests/testdata.h"
+#include "tests/testutil.h"
 
 #define STATIC_TRIAL "c3d/pyCGM/Static_trial.c3d"
 #define MOTION_TRIAL "c3d/pyCGM/Movement_trial.c3d"
@@ -35,62 +36,6 @@
 #define MOTION_FIRST 695
 
 static char dir[64];
-
-static int free_port(int type)
-{
-    int fd = socket(AF_INET, type, 0);
-    assert_true(fd >= 0);
-    struct sockaddr_in a = {.sin_family = AF_INET, .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
-    assert_int_equal(bind(fd, (struct sockaddr *)&a, sizeof a), 0);
-    socklen_t n = sizeof a;
-    assert_int_equal(getsockname(fd, (struct sockaddr *)&a, &n), 0);
-    close(fd);
-    return ntohs(a.sin_port);
-}
-
-/* Starts argv with stdout/stderr into dir/<name>.out / .err. */
-static pid_t spawn(const char *name, char *const argv[])
-{
-    char out[128], err[128];
-    snprintf(out, sizeof out, "%s/%s.out", dir, name);
-    snprintf(err, sizeof err, "%s/%s.err", dir, name);
-    pid_t pid = fork();
-    assert_true(pid >= 0);
-    if (pid == 0) {
-        int o = open(out, O_WRONLY | O_CREAT | O_TRUNC, 0644);
-        int e = open(err, O_WRONLY | O_CREAT | O_TRUNC, 0644);
-        if (o < 0 || e < 0)
-            _exit(127);
-        dup2(o, 1);
-        dup2(e, 2);
-        execv(argv[0], argv);
-        _exit(127);
-    }
-    return pid;
-}
-
-static double now_s(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
-/* Waits for pid up to `seconds`; returns its exit status, or -1 (killed). */
-static int wait_for(pid_t pid, double seconds)
-{
-    double end = now_s() + seconds;
-    int st;
-    while (now_s() < end) {
-        pid_t r = waitpid(pid, &st, WNOHANG);
-        if (r == pid)
-            return WIFEXITED(st) ? WEXITSTATUS(st) : 128 + WTERMSIG(st);
-        usleep(10000);
-    }
-    kill(pid, SIGKILL);
-    waitpid(pid, &st, 0);
-    return -1;
-}
 
 /* One HTTP/1.1 GET on loopback; returns the body (malloc'd) or NULL. */
 static char *http_get(int port, const char *path)
@@ -269,8 +214,8 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
     snprintf(cmd, sizeof cmd, "build/bonecap calibrate static %s -o %s 2>/dev/null", st, subject);
     assert_int_equal(system(cmd), 0);
 
-    int in_port = free_port(SOCK_DGRAM), http_port = free_port(SOCK_STREAM);
-    int sub_port = free_port(SOCK_DGRAM);
+    int in_port = tu_free_port(SOCK_DGRAM), http_port = tu_free_port(SOCK_STREAM);
+    int sub_port = tu_free_port(SOCK_DGRAM);
     snprintf(config, sizeof config, "%s/config.json", dir);
     FILE *c = fopen(config, "w");
     assert_non_null(c);
@@ -284,7 +229,7 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
     fclose(c);
 
     char *dargv[] = {"build/bonecapd", "--config", config, NULL};
-    pid_t d = spawn("bonecapd", dargv);
+    pid_t d = tu_spawn(dargv, dir, "bonecapd.");
     json_t *h = NULL;
     for (int i = 0; i < 200 && !(h = health(http_port)); i++)
         usleep(20000);
@@ -300,7 +245,7 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
                      "--seconds", "60", NULL};
     char *uargv[] = {"build/bonecap", "tail", udp_url, "--json", "--quiet", "--count", count,
                      "--seconds", "60", NULL};
-    pid_t w = spawn("ws", wargv), u = spawn("udp", uargv);
+    pid_t w = tu_spawn(wargv, dir, "ws."), u = tu_spawn(uargv, dir, "udp.");
     for (int i = 0; i < 200 && subscribers(http_port) < 2; i++)
         usleep(20000);
     assert_int_equal(subscribers(http_port), 2);
@@ -309,10 +254,10 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
 
     snprintf(to, sizeof to, "127.0.0.1:%d", in_port);
     char *rargv[] = {"build/bonecap", "replay", mo, "--to", to, "--speed", "4", NULL};
-    pid_t r = spawn("replay", rargv);
-    assert_int_equal(wait_for(r, 60), 0);
-    assert_int_equal(wait_for(w, 30), 0);
-    assert_int_equal(wait_for(u, 30), 0);
+    pid_t r = tu_spawn(rargv, dir, "replay.");
+    assert_int_equal(tu_wait(r, 60000), 0);
+    assert_int_equal(tu_wait(w, 30000), 0);
+    assert_int_equal(tu_wait(u, 30000), 0);
 
     /* the daemon counted the hostile datagrams and kept serving */
     h = health(http_port);
@@ -327,7 +272,7 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
     json_decref(h);
 
     kill(d, SIGTERM);
-    assert_int_equal(wait_for(d, 10), 0);
+    assert_int_equal(tu_wait(d, 10000), 0);
 
     snprintf(cmd, sizeof cmd, "build/bonecap solve %s --subject %s --units mm --quiet -o %s/solve.ndjson",
              mo, subject, dir);
@@ -339,8 +284,7 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
     check_stream("udp.out", offline);
     json_decref(offline);
 
-    snprintf(cmd, sizeof cmd, "rm -rf %s", dir);
-    assert_int_equal(system(cmd), 0);
+    assert_int_equal(tu_remove_tree(dir), 0);
 }
 
 int main(void)

@@ -21,6 +21,7 @@
 
 #include "server/http.h"
 #include "server/log.h"
+#include "tests/testutil.h"
 
 typedef struct fx {
     uv_loop_t loop;
@@ -49,54 +50,18 @@ static void fx_open(fx *f, size_t max_conns)
     assert_int_equal(uv_loop_init(&f->loop), 0);
     srv_http_config hc;
     srv_http_config_init(&hc, NULL);
-    hc.addr.port = 0;
     hc.max_conns = max_conns;
     hc.max_ws = 4;
     hc.max_request = 2048;
     hc.max_headers = 16;
     hc.request_timeout_ms = 200;
     srv_http_hooks hooks = {fake_health, fake_metrics, f};
-    assert_int_equal(srv_ws_output_open(&f->loop, &hc, &hooks, NULL, &f->out), 0);
-    f->http = srv_ws_output_http(f->out);
-    f->port = srv_http_port(f->http);
-}
-
-static void out_done(srv_output *o)
-{
-    (void)o;
+    f->port = tu_ws_open(&f->loop, &hc, &hooks, &f->out, &f->http);
 }
 
 static void fx_close(fx *f)
 {
-    f->out->ops->close(f->out, out_done);
-    assert_int_equal(uv_run(&f->loop, UV_RUN_DEFAULT), 0);
-    assert_int_equal(uv_loop_close(&f->loop), 0);
-}
-
-static int cli_connect(int port)
-{
-    int fd = socket(AF_INET, SOCK_STREAM, 0);
-    struct sockaddr_in a = {0};
-    a.sin_family = AF_INET;
-    a.sin_port = htons((uint16_t)port);
-    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    assert_int_equal(connect(fd, (struct sockaddr *)&a, sizeof a), 0);
-    fcntl(fd, F_SETFL, O_NONBLOCK);
-    return fd;
-}
-
-static void send_all(int fd, const void *data, size_t len)
-{
-    const char *p = data;
-    while (len) {
-        ssize_t n = send(fd, p, len, MSG_NOSIGNAL);
-        if (n < 0 && (errno == EAGAIN || errno == EINTR))
-            continue;
-        if (n < 0)
-            return; /* the server may have answered and closed already */
-        p += n;
-        len -= (size_t)n;
-    }
+    tu_ws_close(&f->loop, f->out);
 }
 
 /* Reads until EOF (the server closes after every answer) or ms. Returns a
@@ -128,8 +93,8 @@ static char *read_all(fx *f, int fd, int ms, bool *eof)
  * the server closing. */
 static char *request(fx *f, const char *req, size_t len)
 {
-    int fd = cli_connect(f->port);
-    send_all(fd, req, len);
+    int fd = tu_tcp_connect(f->port, 0);
+    tu_send_all(fd, req, len);
     bool eof;
     char *r = read_all(f, fd, 2000, &eof);
     assert_true(eof);
@@ -247,8 +212,8 @@ static void test_malformed_requests_are_answered_and_counted(void **state)
     assert_true(status_of(r) == 414 || status_of(r) == 431);
     free(r);
     /* truncated: the client gives up half-way */
-    int fd = cli_connect(f.port);
-    send_all(fd, "GET /hea", 8);
+    int fd = tu_tcp_connect(f.port, 0);
+    tu_send_all(fd, "GET /hea", 8);
     bool eof;
     free(read_all(&f, fd, 20, &eof));
     close(fd);
@@ -264,14 +229,14 @@ static void test_slowloris_is_timed_out(void **state)
 {
     fx f;
     fx_open(&f, 8);
-    int fd = cli_connect(f.port);
+    int fd = tu_tcp_connect(f.port, 0);
     const char *req = "GET /health HTTP/1.1\r\nX-Slow: ";
     uint64_t start = uv_hrtime();
     bool eof = false;
     char *r = NULL;
     /* one byte every 20 ms: the request never completes */
     for (int i = 0; i < 100 && !eof; i++) {
-        send_all(fd, i < 31 ? req + i : "a", 1);
+        tu_send_all(fd, i < 31 ? req + i : "a", 1);
         free(r);
         r = read_all(&f, fd, 20, &eof);
     }
@@ -283,7 +248,7 @@ static void test_slowloris_is_timed_out(void **state)
     free(r);
     close(fd);
     /* an idle connection that sends nothing */
-    fd = cli_connect(f.port);
+    fd = tu_tcp_connect(f.port, 0);
     r = read_all(&f, fd, 1000, &eof);
     assert_true(eof);
     assert_int_equal(status_of(r), 408);
@@ -300,7 +265,7 @@ static void test_connections_over_the_limit_are_refused(void **state)
     fx_open(&f, 3);
     int fds[6];
     for (int i = 0; i < 6; i++)
-        fds[i] = cli_connect(f.port);
+        fds[i] = tu_tcp_connect(f.port, 0);
     bool eof;
     uint64_t end = uv_hrtime() + 500000000ull;
     while (srv_http_stats_get(f.http)->rejected_full < 3 && uv_hrtime() < end)

@@ -27,17 +27,10 @@
 #include "protocol/ingest.h"
 #include "protocol/trial.h"
 #include "tests/testdata.h"
+#include "tests/testutil.h"
 
-/* build/bonecap, or the one next to this test binary's folder when it runs
- * from another build tree (make asan: build-asan/tests/ -> build-asan/). */
-static char bonecap[512] = "build/bonecap";
-
-static void find_bonecap(const char *argv0)
-{
-    const char *slash = strrchr(argv0, '/');
-    if (slash && slash - argv0 > 6 && !strncmp(slash - 6, "/tests", 6))
-        snprintf(bonecap, sizeof bonecap, "%.*s/bonecap", (int)(slash - 6 - argv0), argv0);
-}
+/* build/bonecap, or the one of the build tree this test runs from. */
+static char bonecap[512];
 
 static char tmpdir[64];
 static char small_c3d[128], big_c3d[128];
@@ -106,87 +99,18 @@ static int setup(void **state)
 
 static int teardown(void **state)
 {
-    char cmd[128];
-    snprintf(cmd, sizeof cmd, "rm -rf %s", tmpdir);
-    return system(cmd) == 0 ? 0 : -1;
+    return tu_remove_tree(tmpdir);
 }
 
 /* ---- running bonecap while receiving ---- */
 
-static int64_t mono_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
-}
-
-static int64_t real_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_REALTIME, &ts);
-    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
-}
-
+/* A loopback UDP socket with room for a fast replay's burst. */
 static int udp_bind(int *port)
 {
-    int fd = socket(AF_INET, SOCK_DGRAM, 0);
-    assert_true(fd >= 0);
+    int fd = tu_bind(SOCK_DGRAM, port);
     int big = 8 << 20;
     setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &big, sizeof big);
-    struct sockaddr_in a;
-    memset(&a, 0, sizeof a);
-    a.sin_family = AF_INET;
-    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    assert_int_equal(bind(fd, (struct sockaddr *)&a, sizeof a), 0);
-    socklen_t sl = sizeof a;
-    assert_int_equal(getsockname(fd, (struct sockaddr *)&a, &sl), 0);
-    *port = ntohs(a.sin_port);
     return fd;
-}
-
-static pid_t spawn(char *const argv[])
-{
-    char out[128], err[128];
-    snprintf(out, sizeof out, "%s/out", tmpdir);
-    snprintf(err, sizeof err, "%s/err", tmpdir);
-    pid_t pid = fork();
-    assert_true(pid >= 0);
-    if (pid == 0) {
-        int o = open(out, O_WRONLY | O_CREAT | O_TRUNC, 0644);
-        int e = open(err, O_WRONLY | O_CREAT | O_TRUNC, 0644);
-        if (o < 0 || e < 0)
-            _exit(126);
-        dup2(o, 1);
-        dup2(e, 2);
-        execv(argv[0], argv);
-        _exit(127);
-    }
-    return pid;
-}
-
-static char *slurp(const char *name)
-{
-    char path[128];
-    snprintf(path, sizeof path, "%s/%s", tmpdir, name);
-    FILE *f = fopen(path, "rb");
-    assert_non_null(f);
-    fseek(f, 0, SEEK_END);
-    long n = ftell(f);
-    fseek(f, 0, SEEK_SET);
-    char *b = malloc((size_t)n + 1);
-    assert_non_null(b);
-    assert_int_equal(fread(b, 1, (size_t)n, f), (size_t)n);
-    b[n] = 0;
-    fclose(f);
-    return b;
-}
-
-static void assert_file_has(const char *name, const char *needle)
-{
-    char *e = slurp(name);
-    if (!strstr(e, needle))
-        fail_msg("%s lacks \"%s\":\n%s", name, needle, e);
-    free(e);
 }
 
 /* What the receiver saw. */
@@ -264,7 +188,7 @@ static void rx_message(rx *r, const proto_ingest_msg *m)
         r->cap_max = f->capture_ns;
     assert_true(r->nframes < MAXF);
     r->frame_numbers[r->nframes] = f->frame_number;
-    r->rx_ns[r->nframes] = mono_ns();
+    r->rx_ns[r->nframes] = tu_mono_ns();
     if (r->nframes < 16)
         r->frames[r->nframes] = f;
     r->nframes++;
@@ -284,10 +208,10 @@ static int run_replay(int fd, const char *const *args, rx *r)
     proto_reasm_config cfg = {16, PROTO_INGEST_MSG_MAX, 32};
     proto_reasm *ra;
     assert_int_equal(proto_reasm_new(&cfg, &ra), 0);
-    pid_t pid = spawn(argv);
+    pid_t pid = tu_spawn(argv, tmpdir, "");
     int status = -1;
     bool exited = false;
-    int64_t limit = mono_ns() + 60 * 1000000000LL;
+    int64_t limit = tu_mono_ns() + 60 * 1000000000LL;
     uint8_t d[2048];
     for (;;) {
         struct pollfd p = {fd, POLLIN, 0};
@@ -310,7 +234,7 @@ static int run_replay(int fd, const char *const *args, rx *r)
             break; /* drained: 50 ms without a datagram after the exit */
         if (waitpid(pid, &status, WNOHANG) == pid)
             exited = true;
-        if (mono_ns() > limit) {
+        if (tu_mono_ns() > limit) {
             kill(pid, SIGKILL);
             waitpid(pid, &status, 0);
             fail_msg("bonecap replay did not finish in 60 s");
@@ -334,11 +258,11 @@ static void test_replay_sends_description_then_every_frame_exactly(void **state)
     snprintf(to, sizeof to, "127.0.0.1:%d", port);
     rx r;
     rx_init(&r);
-    int64_t t0 = real_ns();
+    int64_t t0 = tu_real_ns();
     const char *args[] = {"replay", small_c3d, "--to", to, "--speed", "10", "--session", "0x5eed",
                           NULL};
     assert_int_equal(run_replay(fd, args, &r), 0);
-    int64_t t1 = real_ns();
+    int64_t t1 = tu_real_ns();
 
     assert_true(r.desc_first);
     assert_true(r.one_session);
@@ -403,9 +327,9 @@ static void test_replay_sends_description_then_every_frame_exactly(void **state)
     assert_true(span > 0.059 * 0.8);
     assert_true(span < 0.059 + 1.0);
 
-    assert_file_has("out", "BENCH replay_jitter_us_p99 ");
-    assert_file_has("out", "BENCH replay_frames 60 frames");
-    assert_file_has("err", "pacing jitter (send - deadline): mean ");
+    tu_assert_file_has(tmpdir, "out", "BENCH replay_jitter_us_p99 ");
+    tu_assert_file_has(tmpdir, "out", "BENCH replay_frames 60 frames");
+    tu_assert_file_has(tmpdir, "err", "pacing jitter (send - deadline): mean ");
     rx_fini(&r);
     close(fd);
 }
@@ -452,15 +376,15 @@ static void test_replay_loops_with_the_files_numbers(void **state)
     snprintf(to, sizeof to, "127.0.0.1:%d", port);
     char *argv[] = {bonecap, "replay", small_c3d, "--to", to, "--speed", "20", "--loop",
                     "--start", "11", "--end", "15", NULL};
-    pid_t pid = spawn(argv);
+    pid_t pid = tu_spawn(argv, tmpdir, "");
     proto_reasm_config cfg = {16, PROTO_INGEST_MSG_MAX, 32};
     proto_reasm *ra;
     assert_int_equal(proto_reasm_new(&cfg, &ra), 0);
     rx r;
     rx_init(&r);
     uint8_t d[2048];
-    int64_t limit = mono_ns() + 20 * 1000000000LL;
-    while (r.nframes < 12 && mono_ns() < limit) {
+    int64_t limit = tu_mono_ns() + 20 * 1000000000LL;
+    while (r.nframes < 12 && tu_mono_ns() < limit) {
         struct pollfd p = {fd, POLLIN, 0};
         if (poll(&p, 1, 100) <= 0)
             continue;
@@ -478,7 +402,7 @@ static void test_replay_loops_with_the_files_numbers(void **state)
     for (size_t i = 0; i < 12; i++)
         assert_int_equal(r.frame_numbers[i], 11 + i % 5);
     assert_true(r.one_session);
-    assert_file_has("err", "pacing jitter");
+    tu_assert_file_has(tmpdir, "err", "pacing jitter");
     proto_reasm_free(ra);
     rx_fini(&r);
     close(fd);
@@ -511,61 +435,52 @@ static void test_replay_fragments_frames_over_1200_bytes(void **state)
     close(fd);
 }
 
-static int run_cmd(const char *cmd)
-{
-    char line[1400];
-    snprintf(line, sizeof line, "%s >%s/out 2>%s/err", cmd, tmpdir, tmpdir);
-    int rc = system(line);
-    assert_true(rc != -1);
-    return WIFEXITED(rc) ? WEXITSTATUS(rc) : 128;
-}
-
 static void test_replay_bad_arguments_give_one_clear_line(void **state)
 {
     char cmd[1200];
     snprintf(cmd, sizeof cmd, "%s replay", bonecap);
-    assert_int_equal(run_cmd(cmd), 2);
-    assert_file_has("err", "bonecap replay: no recording given");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: no recording given");
 
     snprintf(cmd, sizeof cmd, "%s replay %s", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 2);
-    assert_file_has("err", "bonecap replay: --to HOST:PORT is required");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: --to HOST:PORT is required");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --speed 0", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 2);
-    assert_file_has("err", "bonecap replay: --speed: expected a number in (0, 1000], got '0'");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: --speed: expected a number in (0, 1000], got '0'");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:99999", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 2);
-    assert_file_has("err", "bonecap replay: --to: expected HOST:PORT, got '127.0.0.1:99999'");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: --to: expected HOST:PORT, got '127.0.0.1:99999'");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --start 30 --end 20", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 2);
-    assert_file_has("err", "bonecap replay: --start 30 is after --end 20");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: --start 30 is after --end 20");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --start 500", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 1);
-    assert_file_has("err", "frames 500:70 are outside the file's 11:70");
+    assert_int_equal(tu_run(cmd, tmpdir), 1);
+    tu_assert_file_has(tmpdir, "err", "frames 500:70 are outside the file's 11:70");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --subject Carol", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 1);
-    assert_file_has("err", "no subject 'Carol' (the file has: Alice Bob)");
+    assert_int_equal(tu_run(cmd, tmpdir), 1);
+    tu_assert_file_has(tmpdir, "err", "no subject 'Carol' (the file has: Alice Bob)");
 
     snprintf(cmd, sizeof cmd, "%s replay %s/none.c3d --to 127.0.0.1:9", bonecap, tmpdir);
-    assert_int_equal(run_cmd(cmd), 1);
-    assert_file_has("err", "none.c3d: No such file or directory");
+    assert_int_equal(tu_run(cmd, tmpdir), 1);
+    tu_assert_file_has(tmpdir, "err", "none.c3d: No such file or directory");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to no-such-host.invalid:5000", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 1);
-    assert_file_has("err", "bonecap replay: --to no-such-host.invalid:5000: ");
+    assert_int_equal(tu_run(cmd, tmpdir), 1);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: --to no-such-host.invalid:5000: ");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --bogus 1", bonecap, small_c3d);
-    assert_int_equal(run_cmd(cmd), 2);
-    assert_file_has("err", "bonecap replay: unknown option --bogus");
+    assert_int_equal(tu_run(cmd, tmpdir), 2);
+    tu_assert_file_has(tmpdir, "err", "bonecap replay: unknown option --bogus");
 
     snprintf(cmd, sizeof cmd, "%s replay --help", bonecap);
-    assert_int_equal(run_cmd(cmd), 0);
-    assert_file_has("out", "usage: bonecap replay");
+    assert_int_equal(tu_run(cmd, tmpdir), 0);
+    tu_assert_file_has(tmpdir, "out", "usage: bonecap replay");
 }
 
 static void test_replay_real_recording_arrives_complete(void **state)
@@ -625,7 +540,7 @@ static void test_replay_real_recording_arrives_complete(void **state)
 int main(int argc, char **argv)
 {
     (void)argc;
-    find_bonecap(argv[0]);
+    tu_find_binary(bonecap, sizeof bonecap, argv[0], "bonecap");
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_replay_sends_description_then_every_frame_exactly),
         cmocka_unit_test(test_replay_honours_start_end_and_subject),

@@ -16,6 +16,7 @@
 
 #include "solver/subject.h"
 #include "solver/vecmath.h"
+#include "tests/testutil.h"
 
 #define FIXTURES "tests/data/subjects/"
 
@@ -30,27 +31,10 @@ static void assert_near_(double a, double b, double tol, const char *what, const
     }
 }
 
-static char *slurp(const char *path, size_t *len)
-{
-    FILE *f = fopen(path, "rb");
-    assert_non_null(f);
-    assert_int_equal(fseek(f, 0, SEEK_END), 0);
-    long n = ftell(f);
-    assert_true(n >= 0);
-    rewind(f);
-    char *buf = malloc((size_t)n + 1);
-    assert_non_null(buf);
-    assert_int_equal(fread(buf, 1, (size_t)n, f), (size_t)n);
-    buf[n] = '\0';
-    fclose(f);
-    *len = (size_t)n;
-    return buf;
-}
-
 static solver_subject *load(const char *path)
 {
     size_t len;
-    char *buf = slurp(path, &len);
+    char *buf = tu_slurp(NULL, path, &len);
     solver_subject *s = NULL;
     solver_error e;
     int rc = solver_subject_parse(buf, len, path, &s, &e);
@@ -397,7 +381,7 @@ static void test_bad_fixtures_report_path_and_position(void **state)
         char path[256];
         size_t len;
         snprintf(path, sizeof path, FIXTURES "bad/%s.json", c->file);
-        char *buf = slurp(path, &len);
+        char *buf = tu_slurp(NULL, path, &len);
         solver_subject *s = (solver_subject *)&len;   /* must stay untouched */
         solver_error e;
         int rc = solver_subject_parse(buf, len, path, &s, &e);
@@ -534,7 +518,7 @@ static void test_mutants_never_crash(void **state)
 {
     static const char alphabet[] = "{}[]\":,.-+0123456789eE \n\\tnulfas\x01\xc3\xff";
     size_t len;
-    char *good = slurp(FIXTURES "good.json", &len);
+    char *good = tu_slurp(NULL, FIXTURES "good.json", &len);
     char *buf = malloc(len * 2 + 64);
     uint64_t x = 0x9E3779B97F4A7C15u;
     int ok = 0, parse = 0, schema = 0;
@@ -620,8 +604,8 @@ static void test_mutants_never_crash(void **state)
 static void test_the_documented_example_is_valid_and_is_the_fixture(void **state)
 {
     size_t len, glen;
-    char *doc = slurp("docs/subject.md", &len);
-    char *good = slurp(FIXTURES "good.json", &glen);
+    char *doc = tu_slurp(NULL, "docs/subject.md", &len);
+    char *good = tu_slurp(NULL, FIXTURES "good.json", &glen);
     char *start = strstr(doc, "```json\n");
     assert_non_null(start);
     start += strlen("```json\n");

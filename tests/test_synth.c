@@ -24,6 +24,7 @@
 #include "solver/synth.h"
 #include "solver/vecmath.h"
 #include "tests/testdata.h"
+#include "tests/testutil.h"
 
 #define GENERIC_MODEL "configs/models/pig_fullbody.json"
 
@@ -734,22 +735,6 @@ static int run_cmd(int argc, const char *const *argv)
     return rc;
 }
 
-static uint8_t *slurp(const char *path, size_t *len)
-{
-    FILE *f = fopen(path, "rb");
-    assert_non_null(f);
-    fseek(f, 0, SEEK_END);
-    long n = ftell(f);
-    fseek(f, 0, SEEK_SET);
-    uint8_t *buf = malloc((size_t)n + 1);
-    assert_non_null(buf);
-    assert_int_equal(fread(buf, 1, (size_t)n, f), (size_t)n);
-    buf[n] = 0;
-    fclose(f);
-    *len = (size_t)n;
-    return buf;
-}
-
 static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **state)
 {
     (void)state;
@@ -776,7 +761,7 @@ static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **
 
     /* the C3D holds exactly what the generator gives for the same options */
     size_t len;
-    uint8_t *buf = slurp(c3d, &len);
+    uint8_t *buf = (uint8_t *)tu_slurp(NULL, c3d, &len);
     proto_trial *t = NULL;
     assert_int_equal(proto_c3d_read(buf, len, 0, &t, NULL), 0);
     free(buf);
@@ -811,7 +796,7 @@ static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **
     assert_true(missing > 0);
 
     /* one frame object per line with the exact poses, frame numbers from 1 */
-    buf = slurp(truth_path, &len);
+    buf = (uint8_t *)tu_slurp(NULL, truth_path, &len);
     size_t lines = 0;
     char *save = NULL;
     for (char *line = strtok_r((char *)buf, "\n", &save); line; line = strtok_r(NULL, "\n", &save)) {

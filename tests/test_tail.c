@@ -30,17 +30,10 @@
 #include "clients/ws_client.h"
 #include "protocol/ingest.h"
 #include "protocol/stream.h"
+#include "tests/testutil.h"
 
-/* build/bonecap, or the one next to this test binary's folder when it runs
- * from another build tree (make asan: build-asan/tests/ -> build-asan/). */
-static char bonecap[512] = "build/bonecap";
-
-static void find_bonecap(const char *argv0)
-{
-    const char *slash = strrchr(argv0, '/');
-    if (slash && slash - argv0 > 6 && !strncmp(slash - 6, "/tests", 6))
-        snprintf(bonecap, sizeof bonecap, "%.*s/bonecap", (int)(slash - 6 - argv0), argv0);
-}
+/* build/bonecap, or the one of the build tree this test runs from. */
+static char bonecap[512];
 
 static char tmpdir[64];
 
@@ -54,27 +47,12 @@ static int setup(void **state)
 
 static int teardown(void **state)
 {
-    char cmd[128];
-    snprintf(cmd, sizeof cmd, "rm -rf %s", tmpdir);
-    return system(cmd) == 0 ? 0 : -1;
+    return tu_remove_tree(tmpdir);
 }
 
 /* ---- child process ---- */
 
-static int64_t mono_ms(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (int64_t)ts.tv_sec * 1000 + ts.tv_nsec / 1000000;
-}
-
-static uint64_t real_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_REALTIME, &ts);
-    return (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
-}
-
+/* Starts bonecap with args (NULL-terminated, without the binary). */
 static pid_t spawn(const char *const *args)
 {
     char *argv[32];
@@ -83,62 +61,15 @@ static pid_t spawn(const char *const *args)
     for (; args[n - 1] && n < 31; n++)
         argv[n] = (char *)args[n - 1];
     argv[n] = NULL;
-    char out[128], err[128];
-    snprintf(out, sizeof out, "%s/out", tmpdir);
-    snprintf(err, sizeof err, "%s/err", tmpdir);
-    pid_t pid = fork();
-    assert_true(pid >= 0);
-    if (pid == 0) {
-        int o = open(out, O_WRONLY | O_CREAT | O_TRUNC, 0644);
-        int e = open(err, O_WRONLY | O_CREAT | O_TRUNC, 0644);
-        if (o < 0 || e < 0)
-            _exit(126);
-        dup2(o, 1);
-        dup2(e, 2);
-        execv(argv[0], argv);
-        _exit(127);
-    }
-    return pid;
+    return tu_spawn(argv, tmpdir, "");
 }
 
 static int finish(pid_t pid, int timeout_ms)
 {
-    int64_t end = mono_ms() + timeout_ms;
-    int status;
-    while (waitpid(pid, &status, WNOHANG) != pid) {
-        if (mono_ms() > end) {
-            kill(pid, SIGKILL);
-            waitpid(pid, &status, 0);
-            fail_msg("bonecap tail did not exit within %d ms", timeout_ms);
-        }
-        usleep(5000);
-    }
-    return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-}
-
-static char *slurp(const char *name)
-{
-    char path[128];
-    snprintf(path, sizeof path, "%s/%s", tmpdir, name);
-    FILE *f = fopen(path, "rb");
-    assert_non_null(f);
-    fseek(f, 0, SEEK_END);
-    long n = ftell(f);
-    fseek(f, 0, SEEK_SET);
-    char *b = malloc((size_t)n + 1);
-    assert_non_null(b);
-    assert_int_equal(fread(b, 1, (size_t)n, f), (size_t)n);
-    b[n] = 0;
-    fclose(f);
-    return b;
-}
-
-static void assert_file_has(const char *name, const char *needle)
-{
-    char *e = slurp(name);
-    if (!strstr(e, needle))
-        fail_msg("%s lacks \"%s\":\n%s", name, needle, e);
-    free(e);
+    int rc = tu_wait(pid, timeout_ms);
+    if (rc < 0)
+        fail_msg("bonecap tail did not exit within %d ms", timeout_ms);
+    return rc;
 }
 
 /* ---- WebSocket server double ---- */
@@ -399,7 +330,7 @@ static void test_tail_prints_frames_rate_drops_and_latency(void **state)
     assert_non_null(strcasestr(req, "\r\nSec-WebSocket-Version: 13\r\n"));
     assert_non_null(strcasestr(req, "\r\nHost: 127.0.0.1:"));
 
-    uint64_t now = real_ns();
+    uint64_t now = (uint64_t)tu_real_ns();
     char *f1 = frame_json(101, 1, now - 2000000, 0);
     char *f2 = frame_json(102, 2, now - 2000000, 300);   /* 16-bit length */
     char *f3 = frame_json(103, 3, now - 2000000, 70000); /* 64-bit length */
@@ -418,7 +349,7 @@ static void test_tail_prints_frames_rate_drops_and_latency(void **state)
     assert_memory_equal(b, "hi", 2);
 
     usleep(1100 * 1000); /* one statistics line */
-    now = real_ns();
+    now = (uint64_t)tu_real_ns();
     char *f5 = frame_json(105, 5, now - 1000000, 0); /* seq 4 never comes */
     char *f6 = frame_json(106, 6, now - 1000000, 0);
     ws_text(fd, f5);
@@ -427,7 +358,7 @@ static void test_tail_prints_frames_rate_drops_and_latency(void **state)
     assert_int_equal(ws_close_handshake(fd), 1000);
     assert_int_equal(finish(pid, 5000), 0);
 
-    char *out = slurp("out");
+    char *out = tu_slurp(tmpdir, "out", NULL);
     assert_true(!strncmp(out, "skeleton 1: Test (3 bones)\n", 27));
     expect_frame_line(out, 101, 1);
     expect_frame_line(out, 102, 2);
@@ -435,10 +366,10 @@ static void test_tail_prints_frames_rate_drops_and_latency(void **state)
     expect_frame_line(out, 105, 5);
     expect_frame_line(out, 106, 6);
     free(out);
-    assert_file_has("err", "fr/s, drops 0 (total 0), latency now-capture mean ");
-    assert_file_has("err", "publish-capture mean 0.300 p50 0.300 max 0.300 ms");
-    assert_file_has("err", "bonecap tail: 5 frames in ");
-    assert_file_has("err", "1 skeletons, drops 1,");
+    tu_assert_file_has(tmpdir, "err", "fr/s, drops 0 (total 0), latency now-capture mean ");
+    tu_assert_file_has(tmpdir, "err", "publish-capture mean 0.300 p50 0.300 max 0.300 ms");
+    tu_assert_file_has(tmpdir, "err", "bonecap tail: 5 frames in ");
+    tu_assert_file_has(tmpdir, "err", "1 skeletons, drops 1,");
     free(f1);
     free(f2);
     free(f3);
@@ -464,7 +395,7 @@ static void test_tail_json_prints_messages_verbatim_until_server_closes(void **s
     char *f[4];
     long seqs[4] = {2, 4, 8, 10}; /* decimate=2: 6 is the one lost */
     for (int i = 0; i < 4; i++) {
-        f[i] = frame_json(200 + seqs[i], seqs[i], real_ns(), 0);
+        f[i] = frame_json(200 + seqs[i], seqs[i], (uint64_t)tu_real_ns(), 0);
         if (i == 1)
             f[i][strlen(f[i]) - 1] = 0; /* without the newline: printed with one */
         ws_text(fd, f[i]);
@@ -476,7 +407,7 @@ static void test_tail_json_prints_messages_verbatim_until_server_closes(void **s
     assert_int_equal(ws_read_client(fd, b, sizeof b, &n), 8); /* close answered */
     assert_int_equal(finish(pid, 5000), 0);
 
-    char *out = slurp("out");
+    char *out = tu_slurp(tmpdir, "out", NULL);
     size_t want_len = strlen(skeleton_json);
     for (int i = 0; i < 4; i++)
         want_len += strlen(f[i]) + (i == 1);
@@ -491,9 +422,9 @@ static void test_tail_json_prints_messages_verbatim_until_server_closes(void **s
     assert_string_equal(out, want);
     free(want);
     free(out);
-    assert_file_has("err", "server closed the stream (status 1000)");
-    assert_file_has("err", "4 frames in ");
-    assert_file_has("err", "drops 1,");
+    tu_assert_file_has(tmpdir, "err", "server closed the stream (status 1000)");
+    tu_assert_file_has(tmpdir, "err", "4 frames in ");
+    tu_assert_file_has(tmpdir, "err", "drops 1,");
     for (int i = 0; i < 4; i++)
         free(f[i]);
     close(fd);
@@ -516,7 +447,7 @@ static void test_tail_connection_errors_name_the_url_and_reason(void **state)
     assert_int_equal(finish(pid, 5000), 1);
     char want[256];
     snprintf(want, sizeof want, "bonecap tail: %s: Sec-WebSocket-Accept is \"AAAAAAAAAAAAAAAAAAAAAAAAAAA=\", expected \"", url);
-    assert_file_has("err", want);
+    tu_assert_file_has(tmpdir, "err", want);
     close(fd);
 
     /* not an upgrade */
@@ -529,7 +460,7 @@ static void test_tail_connection_errors_name_the_url_and_reason(void **state)
     snprintf(want, sizeof want,
              "bonecap tail: %s: server answered \"HTTP/1.1 404 Not Found\" instead of 101 Switching Protocols\n",
              url);
-    assert_file_has("err", want);
+    tu_assert_file_has(tmpdir, "err", want);
     close(fd);
     close(lfd);
 
@@ -537,18 +468,18 @@ static void test_tail_connection_errors_name_the_url_and_reason(void **state)
     pid = spawn(a1);
     assert_int_equal(finish(pid, 5000), 1);
     snprintf(want, sizeof want, "bonecap tail: %s: Connection refused\n", url);
-    assert_file_has("err", want);
+    tu_assert_file_has(tmpdir, "err", want);
 
     /* misuse */
     const char *a2[] = {"tail", "http://127.0.0.1:1/", NULL};
     assert_int_equal(finish(spawn(a2), 5000), 2);
-    assert_file_has("err", "bonecap tail: http://127.0.0.1:1/: expected ws://HOST:PORT/PATH or udp://HOST:PORT");
+    tu_assert_file_has(tmpdir, "err", "bonecap tail: http://127.0.0.1:1/: expected ws://HOST:PORT/PATH or udp://HOST:PORT");
     const char *a3[] = {"tail", "ws://127.0.0.1:8080/stream", "--count", "0", NULL};
     assert_int_equal(finish(spawn(a3), 5000), 2);
-    assert_file_has("err", "bonecap tail: --count: expected a positive number, got '0'");
+    tu_assert_file_has(tmpdir, "err", "bonecap tail: --count: expected a positive number, got '0'");
     const char *a4[] = {"tail", "udp://127.0.0.1:51002?decimate=x", NULL};
     assert_int_equal(finish(spawn(a4), 5000), 2);
-    assert_file_has("err", "decimate=x is not a positive count");
+    tu_assert_file_has(tmpdir, "err", "decimate=x is not a positive count");
 }
 
 static void test_tail_stops_after_seconds(void **state)
@@ -557,36 +488,21 @@ static void test_tail_stops_after_seconds(void **state)
     char url[128];
     snprintf(url, sizeof url, "ws://127.0.0.1:%d/stream", port);
     const char *args[] = {"tail", url, "--seconds", "0.3", NULL};
-    int64_t t0 = mono_ms();
+    int64_t t0 = tu_mono_ms();
     pid_t pid = spawn(args);
     int fd = accept_one(lfd);
     char req[4096];
     handshake(fd, req, sizeof req, NULL, skeleton_json);
     assert_int_equal(ws_close_handshake(fd), 1000);
     assert_int_equal(finish(pid, 5000), 0);
-    int64_t dt = mono_ms() - t0;
+    int64_t dt = tu_mono_ms() - t0;
     assert_true(dt >= 300 && dt < 3000);
-    assert_file_has("err", "0 frames in ");
+    tu_assert_file_has(tmpdir, "err", "0 frames in ");
     close(fd);
     close(lfd);
 }
 
 /* ---- UDP ---- */
-
-static int udp_bind(int *port)
-{
-    int fd = socket(AF_INET, SOCK_DGRAM, 0);
-    assert_true(fd >= 0);
-    struct sockaddr_in a;
-    memset(&a, 0, sizeof a);
-    a.sin_family = AF_INET;
-    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    assert_int_equal(bind(fd, (struct sockaddr *)&a, sizeof a), 0);
-    socklen_t sl = sizeof a;
-    assert_int_equal(getsockname(fd, (struct sockaddr *)&a, &sl), 0);
-    *port = ntohs(a.sin_port);
-    return fd;
-}
 
 typedef struct udp_send_ctx {
     int fd;
@@ -624,7 +540,7 @@ static int udp_control_recv(int fd, struct sockaddr_in *from, char *query, size_
 
 static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
 {
-    int port, fd = udp_bind(&port);
+    int port, fd = tu_bind(SOCK_DGRAM, &port);
     char url[128];
     snprintf(url, sizeof url, "udp://127.0.0.1:%d?subjects=Test&decimate=1", port);
     const char *args[] = {"tail", url, "--count", "3", NULL};
@@ -639,9 +555,9 @@ static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
     assert_true(proto_ingest_fragment(PROTO_INGEST_T_SKELETON_OUT, session, seq++,
                                       (const uint8_t *)skeleton_json, strlen(skeleton_json), 0,
                                       udp_emit, &c) == 1);
-    char *f1 = frame_json(301, 1, real_ns(), 0);
-    char *f2 = frame_json(302, 2, real_ns(), 3000); /* four fragments */
-    char *f4 = frame_json(304, 4, real_ns(), 0);
+    char *f1 = frame_json(301, 1, (uint64_t)tu_real_ns(), 0);
+    char *f2 = frame_json(302, 2, (uint64_t)tu_real_ns(), 3000); /* four fragments */
+    char *f4 = frame_json(304, 4, (uint64_t)tu_real_ns(), 0);
     assert_int_equal(proto_ingest_fragment(PROTO_INGEST_T_FRAME_OUT, session, seq++,
                                            (const uint8_t *)f1, strlen(f1), 0, udp_emit, &c), 1);
     assert_int_equal(proto_ingest_fragment(PROTO_INGEST_T_FRAME_OUT, session, seq++,
@@ -655,15 +571,15 @@ static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
     assert_int_equal(t, PROTO_INGEST_T_UNSUBSCRIBE);
     assert_int_equal(finish(pid, 5000), 0);
 
-    char *out = slurp("out");
+    char *out = tu_slurp(tmpdir, "out", NULL);
     assert_true(!strncmp(out, "skeleton 1: Test (3 bones)\n", 27));
     const char *want = "frame 302 00:00:01:02 seq 2 | Test 2/3 tracked err 1.50 mm pelvis (1.5, 2, 302)";
     if (!strstr(out, want))
         fail_msg("stdout lacks \"%s\":\n%s", want, out);
     free(out);
-    assert_file_has("err", "3 frames in ");
-    assert_file_has("err", "drops 1,");
-    assert_file_has("err", "bonecap tail: udp: 7 datagrams, 4 messages, 0 lost");
+    tu_assert_file_has(tmpdir, "err", "3 frames in ");
+    tu_assert_file_has(tmpdir, "err", "drops 1,");
+    tu_assert_file_has(tmpdir, "err", "bonecap tail: udp: 7 datagrams, 4 messages, 0 lost");
     free(f1);
     free(f2);
     free(f4);
@@ -709,13 +625,13 @@ static void run_binary(const char *extra_arg)
 static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
 {
     run_binary(NULL);
-    assert_file_has("out", "frame 7 00:00:00:07 seq 9 | Test 1/2 tracked err 0.50 mm pelvis (1, 2, 3)"
+    tu_assert_file_has(tmpdir, "out", "frame 7 00:00:00:07 seq 9 | Test 1/2 tracked err 0.50 mm pelvis (1, 2, 3)"
                            " femur_l (4, 5, 6) mm\n");
     run_binary("--json");
-    assert_file_has("out", "{\"type\":\"frame\",\"frame\":7,\"rate\":100,\"timecode\":\"00:00:00:07\","
+    tu_assert_file_has(tmpdir, "out", "{\"type\":\"frame\",\"frame\":7,\"rate\":100,\"timecode\":\"00:00:00:07\","
                            "\"units\":\"mm\",\"axes\":\"zup\",\"session\":\"00000000000000ab\",\"seq\":9,"
                            "\"skeleton\":1,\"capture_ns\":1000000000,");
-    assert_file_has("out", "\"subjects\":[{\"name\":\"Test\",\"index\":0,\"bones\":[{\"name\":\"pelvis\","
+    tu_assert_file_has(tmpdir, "out", "\"subjects\":[{\"name\":\"Test\",\"index\":0,\"bones\":[{\"name\":\"pelvis\","
                            "\"index\":0,\"p\":[1,2,3],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_mm\":0.5,"
                            "\"markers\":4}");
 }
@@ -723,7 +639,7 @@ static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
 int main(int argc, char **argv)
 {
     (void)argc;
-    find_bonecap(argv[0]);
+    tu_find_binary(bonecap, sizeof bonecap, argv[0], "bonecap");
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_ws_accept_key_matches_rfc6455_example),
         cmocka_unit_test(test_tail_prints_frames_rate_drops_and_latency),

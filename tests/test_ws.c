@@ -29,6 +29,7 @@
 #include "server/log.h"
 #include "solver/solve.h"
 #include "solver/subject.h"
+#include "tests/testutil.h"
 
 /* ---- fixture: a subject, a skeleton, a server ---- */
 
@@ -88,29 +89,18 @@ static void fx_open(fx *f, size_t queue_depth)
     f->sk = (srv_skeleton){1, 1, &f->view};
     srv_http_config hc;
     srv_http_config_init(&hc, NULL);
-    hc.addr.port = 0;
     hc.queue_depth = queue_depth;
     hc.max_conns = 16;
     hc.max_ws = 8;
     hc.request_timeout_ms = 300;
     srv_http_hooks hooks = {fake_health, fake_metrics, f};
-    assert_int_equal(srv_ws_output_open(&f->loop, &hc, &hooks, NULL, &f->out), 0);
-    f->http = srv_ws_output_http(f->out);
-    f->port = srv_http_port(f->http);
-    assert_true(f->port > 0);
+    f->port = tu_ws_open(&f->loop, &hc, &hooks, &f->out, &f->http);
     f->out->ops->skeleton(f->out, &f->sk);
-}
-
-static void out_done(srv_output *o)
-{
-    (void)o;
 }
 
 static void fx_close(fx *f)
 {
-    f->out->ops->close(f->out, out_done);
-    assert_int_equal(uv_run(&f->loop, UV_RUN_DEFAULT), 0);
-    assert_int_equal(uv_loop_close(&f->loop), 0);
+    tu_ws_close(&f->loop, f->out);
     solver_subject_free(f->subj);
 }
 
@@ -156,21 +146,6 @@ static void pump(fx *f, int ms)
 }
 
 /* ---- raw client ---- */
-
-static int cli_connect(int port, int rcvbuf)
-{
-    int fd = socket(AF_INET, SOCK_STREAM, 0);
-    assert_true(fd >= 0);
-    if (rcvbuf)
-        setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &rcvbuf, sizeof rcvbuf);
-    struct sockaddr_in a = {0};
-    a.sin_family = AF_INET;
-    a.sin_port = htons((uint16_t)port);
-    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    assert_int_equal(connect(fd, (struct sockaddr *)&a, sizeof a), 0);
-    fcntl(fd, F_SETFL, O_NONBLOCK);
-    return fd;
-}
 
 typedef struct rx {
     uint8_t *buf;
@@ -262,19 +237,6 @@ static int ws_next(fx *f, int fd, rx *r, char **out, size_t *outlen, int ms)
     }
 }
 
-static void send_all(int fd, const void *data, size_t len)
-{
-    const uint8_t *p = data;
-    while (len) {
-        ssize_t n = send(fd, p, len, MSG_NOSIGNAL);
-        if (n < 0 && (errno == EAGAIN || errno == EINTR))
-            continue;
-        assert_true(n > 0);
-        p += n;
-        len -= (size_t)n;
-    }
-}
-
 static const char *sample_key = "dGhlIHNhbXBsZSBub25jZQ==";
 
 /* Sends the upgrade for target; returns the status line's code and leaves
@@ -287,7 +249,7 @@ static int ws_handshake(fx *f, int fd, rx *r, const char *target)
                      "Connection: keep-alive, Upgrade\r\nSec-WebSocket-Key: %s\r\n"
                      "Sec-WebSocket-Version: 13\r\n\r\n",
                      target, sample_key);
-    send_all(fd, req, (size_t)n);
+    assert_int_equal(tu_send_all(fd, req, (size_t)n), 0);
     uint64_t end = uv_hrtime() + 2000000000ull;
     char *head_end = NULL;
     while (!head_end && uv_hrtime() < end && !r->eof) {
@@ -351,7 +313,7 @@ static void test_skeleton_then_every_frame_in_order(void **state)
 {
     fx f;
     fx_open(&f, 16);
-    int fd = cli_connect(f.port, 0);
+    int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(&f, fd, &r, "/stream?units=mm"), 101);
     char *msg;
@@ -405,7 +367,7 @@ static void test_binary_frames_decode_and_subset(void **state)
 {
     fx f;
     fx_open(&f, 16);
-    int fd = cli_connect(f.port, 0);
+    int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(&f, fd, &r, "/stream?format=binary&bones=femur_l,tibia_l&axes=yup"), 101);
     char *msg;
@@ -440,8 +402,8 @@ static void test_slow_subscriber_drops_while_others_get_every_frame(void **state
 {
     fx f;
     fx_open(&f, 8);
-    int fast = cli_connect(f.port, 0);
-    int slow = cli_connect(f.port, 4096);
+    int fast = tu_tcp_connect(f.port, 0);
+    int slow = tu_tcp_connect(f.port, 4096);
     rx rf = {0}, rs = {0};
     assert_int_equal(ws_handshake(&f, fast, &rf, "/stream"), 101);
     assert_int_equal(ws_handshake(&f, slow, &rs, "/stream"), 101);
@@ -517,14 +479,14 @@ static void test_slow_subscriber_drops_while_others_get_every_frame(void **state
 /* Sends one bad frame and expects a close frame with status, then EOF. */
 static void expect_close_after(fx *f, const uint8_t *frame, size_t n, int status)
 {
-    int fd = cli_connect(f->port, 0);
+    int fd = tu_tcp_connect(f->port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(f, fd, &r, "/stream"), 101);
     char *msg;
     size_t len;
     assert_int_equal(ws_next(f, fd, &r, &msg, &len, 2000), 1); /* skeleton */
     free(msg);
-    send_all(fd, frame, n);
+    assert_int_equal(tu_send_all(fd, frame, n), 0);
     int op = ws_next(f, fd, &r, &msg, &len, 2000);
     assert_int_equal(op, 8);
     assert_int_equal(len, 2);
@@ -556,7 +518,7 @@ static void test_bad_client_frames_close_and_count(void **state)
     assert_int_equal(s->ws_closed, 6);
     assert_int_equal(s->ws_proto_errors, 6);
     /* the server still serves a well-behaved subscriber */
-    int fd = cli_connect(f.port, 0);
+    int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(&f, fd, &r, "/stream"), 101);
     char *msg;
@@ -572,7 +534,7 @@ static void test_ping_pong_and_close_handshake(void **state)
 {
     fx f;
     fx_open(&f, 16);
-    int fd = cli_connect(f.port, 0);
+    int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(&f, fd, &r, "/stream"), 101);
     char *msg;
@@ -583,16 +545,16 @@ static void test_ping_pong_and_close_handshake(void **state)
     const uint8_t ping[5] = {'h', 'e', 'l', 'l', 'o'};
     /* a ping split across two writes, and a text message the server ignores */
     size_t n = client_frame(fr, 1, 9, ping, 5, true);
-    send_all(fd, fr, 3);
+    assert_int_equal(tu_send_all(fd, fr, 3), 0);
     pump(&f, 5);
-    send_all(fd, fr + 3, n - 3);
+    assert_int_equal(tu_send_all(fd, fr + 3, n - 3), 0);
     assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 10);
     assert_int_equal(len, 5);
     assert_memory_equal(msg, "hello", 5);
     free(msg);
-    send_all(fd, fr, client_frame(fr, 1, 1, ping, 5, true));
+    assert_int_equal(tu_send_all(fd, fr, client_frame(fr, 1, 1, ping, 5, true)), 0);
     const uint8_t bye[2] = {0x03, 0xe8};
-    send_all(fd, fr, client_frame(fr, 1, 8, bye, 2, true));
+    assert_int_equal(tu_send_all(fd, fr, client_frame(fr, 1, 8, bye, 2, true)), 0);
     assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 8);
     assert_int_equal(len, 2);
     assert_memory_equal(msg, bye, 2);
@@ -609,7 +571,7 @@ static void test_bad_options_get_400_naming_the_option(void **state)
 {
     fx f;
     fx_open(&f, 16);
-    int fd = cli_connect(f.port, 0);
+    int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(&f, fd, &r, "/stream?decimate=0"), 400);
     rx_fill(&f, fd, &r, 200);
@@ -625,7 +587,7 @@ static void test_decimation_and_skeleton_change(void **state)
 {
     fx f;
     fx_open(&f, 16);
-    int fd = cli_connect(f.port, 0);
+    int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
     assert_int_equal(ws_handshake(&f, fd, &r, "/stream?decimate=3"), 101);
     char *msg;
@@ -660,14 +622,7 @@ static void test_decimation_and_skeleton_change(void **state)
 
 static int udp_sock(int *port)
 {
-    int fd = socket(AF_INET, SOCK_DGRAM, 0);
-    struct sockaddr_in a = {0};
-    a.sin_family = AF_INET;
-    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    assert_int_equal(bind(fd, (struct sockaddr *)&a, sizeof a), 0);
-    socklen_t l = sizeof a;
-    getsockname(fd, (struct sockaddr *)&a, &l);
-    *port = ntohs(a.sin_port);
+    int fd = tu_bind(SOCK_DGRAM, port);
     fcntl(fd, F_SETFL, O_NONBLOCK);
     return fd;
 }
@@ -838,7 +793,7 @@ static void test_udp_static_target_subscribe_heartbeat_and_lease_expiry(void **s
     uo->ops->metrics(uo, &t);
     assert_non_null(strstr(t.buf, "bonecap_udp_subscription_events_total{event=\"expired\"} 1\n"));
     srv_text_fini(&t);
-    uo->ops->close(uo, out_done);
+    uo->ops->close(uo, tu_output_closed_cb);
     proto_reasm_free(ut.r);
     proto_reasm_free(ud.r);
     close(target);
