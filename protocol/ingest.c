@@ -318,6 +318,61 @@ static int check_end(cur *c)
     return 0;
 }
 
+/* Reads a u16 count of `what` (bounds-checked by the caller): more than the
+ * protocol's limit is PROTO_EFORMAT, more than the receiver's room
+ * PROTO_EUNSUP. */
+static int rd_count(cur *c, const char *what, size_t limit, size_t room, size_t *out)
+{
+    size_t at = c->off;
+    size_t n = rd16(c);
+    if (n > limit)
+        return set_err(c->err, PROTO_EFORMAT, (long)at, "%zu %s (limit %zu)", n, what, limit);
+    if (n > room)
+        return set_err(c->err, PROTO_EUNSUP, (long)at,
+                       "%zu %s, more than the %zu this receiver holds", n, what, room);
+    *out = n;
+    return 0;
+}
+
+/* Reads subject s's u16 marker count, given the total markers before it and
+ * the receiver's max_markers. */
+static int rd_marker_count(cur *c, size_t s, size_t total, size_t max_markers, size_t *out)
+{
+    NEED(c, 2, "a marker count");
+    size_t at = c->off;
+    size_t nm = rd16(c);
+    if (nm > PROTO_INGEST_MARKERS_MAX)
+        return set_err(c->err, PROTO_EFORMAT, (long)at, "subject %zu has %zu markers (limit %d)",
+                       s, nm, PROTO_INGEST_MARKERS_MAX);
+    if (nm > max_markers - total)
+        return set_err(c->err, PROTO_EUNSUP, (long)at,
+                       "more than the %zu markers this receiver holds", max_markers);
+    *out = nm;
+    return 0;
+}
+
+/* A parser reads one message from c and fills out when it is not NULL,
+ * within the capacities of cap (the same object). parse_twice runs it first
+ * check-only, reporting the first error to err, trailing bytes included, then
+ * again to write, which cannot fail: so the output is written only on
+ * success. */
+typedef int (*parse_fn)(cur *c, void *out, const void *cap);
+
+static int parse_twice(parse_fn parse, const uint8_t *buf, size_t len, void *obj,
+                       proto_error *err)
+{
+    cur c = {buf, len, 0, err};
+    int rc = parse(&c, NULL, obj);
+    if (rc == 0)
+        rc = check_end(&c);
+    if (rc)
+        return rc;
+    cur w = {buf, len, 0, NULL};
+    rc = parse(&w, obj, obj);
+    assert(rc == 0);
+    return rc;
+}
+
 /* ---- description ---- */
 
 void proto_ingest_layout_init(proto_ingest_layout *l, proto_ingest_subject_desc *subjects,
@@ -363,27 +418,27 @@ static bool span_eq(const uint8_t *p, size_t a, size_t alen, size_t b, size_t bl
     return alen == blen && memcmp(p + a, p + b, alen) == 0;
 }
 
-/* l NULL: check only, against the capacities given. */
-static int desc_parse(cur *c, proto_ingest_layout *l, size_t max_subjects, size_t max_markers)
+/* A parse_fn: out is the proto_ingest_layout to fill (NULL: check only), cap
+ * the one whose capacities bound it. */
+static int desc_parse(cur *c, void *out, const void *cap)
 {
+    proto_ingest_layout *l = out;
+    size_t max_subjects = ((const proto_ingest_layout *)cap)->max_subjects;
+    size_t max_markers = ((const proto_ingest_layout *)cap)->max_markers;
     uint32_t subj_at[PROTO_INGEST_SUBJECTS_MAX];
     uint8_t subj_len[PROTO_INGEST_SUBJECTS_MAX];
     uint32_t mk_at[PROTO_INGEST_MARKERS_MAX];
     uint8_t mk_len[PROTO_INGEST_MARKERS_MAX];
     NEED(c, 6, "the description header");
     uint32_t layout_id = rd32(c);
-    size_t count_at = c->off;
-    size_t nsubj = rd16(c);
-    if (nsubj > PROTO_INGEST_SUBJECTS_MAX)
-        return set_err(c->err, PROTO_EFORMAT, (long)count_at, "%zu subjects (limit %d)", nsubj,
-                       PROTO_INGEST_SUBJECTS_MAX);
-    if (nsubj > max_subjects)
-        return set_err(c->err, PROTO_EUNSUP, (long)count_at,
-                       "%zu subjects, more than the %zu this receiver holds", nsubj, max_subjects);
+    size_t nsubj;
+    int rc = rd_count(c, "subjects", PROTO_INGEST_SUBJECTS_MAX, max_subjects, &nsubj);
+    if (rc)
+        return rc;
     size_t total = 0;
     for (size_t s = 0; s < nsubj; s++) {
-        size_t at, n;
-        int rc = rd_name(c, &at, &n, "a subject name");
+        size_t at, n, nm;
+        rc = rd_name(c, &at, &n, "a subject name");
         if (rc)
             return rc;
         for (size_t k = 0; k < s; k++)
@@ -392,16 +447,9 @@ static int desc_parse(cur *c, proto_ingest_layout *l, size_t max_subjects, size_
                                "subject %zu", s, k);
         subj_at[s] = (uint32_t)at;
         subj_len[s] = (uint8_t)n;
-        NEED(c, 2, "a marker count");
-        size_t mcount_at = c->off;
-        size_t nm = rd16(c);
-        if (nm > PROTO_INGEST_MARKERS_MAX)
-            return set_err(c->err, PROTO_EFORMAT, (long)mcount_at,
-                           "subject %zu has %zu markers (limit %d)", s, nm,
-                           PROTO_INGEST_MARKERS_MAX);
-        if (nm > max_markers - total)
-            return set_err(c->err, PROTO_EUNSUP, (long)mcount_at,
-                           "more than the %zu markers this receiver holds", max_markers);
+        rc = rd_marker_count(c, s, total, max_markers, &nm);
+        if (rc)
+            return rc;
         if (l) {
             copy_name(l->subjects[s].name, c->p + at, n);
             l->subjects[s].nmarkers = nm;
@@ -424,9 +472,6 @@ static int desc_parse(cur *c, proto_ingest_layout *l, size_t max_subjects, size_
         }
         total += nm;
     }
-    int rc = check_end(c);
-    if (rc)
-        return rc;
     if (l) {
         l->layout_id = layout_id;
         l->nsubjects = nsubj;
@@ -440,14 +485,7 @@ int proto_ingest_desc_decode(const uint8_t *buf, size_t len, proto_ingest_layout
 {
     if (!l || (!buf && len))
         return set_err(err, PROTO_EINVAL, -1, "no layout or buffer");
-    cur c = {buf, len, 0, err};
-    int rc = desc_parse(&c, NULL, l->max_subjects, l->max_markers);
-    if (rc)
-        return rc;
-    cur w = {buf, len, 0, NULL};
-    rc = desc_parse(&w, l, l->max_subjects, l->max_markers);
-    assert(rc == 0);
-    return rc;
+    return parse_twice(desc_parse, buf, len, l, err);
 }
 
 /* ---- writing cursor: counts always, writes what fits ---- */
@@ -617,9 +655,12 @@ static int rd_xyz(cur *c, float xyz[3], const char *what)
     return 0;
 }
 
-static int frame_parse(cur *c, proto_ingest_frame *f, size_t max_subjects, size_t max_markers,
-                       size_t max_unlabelled)
+/* A parse_fn: out is the proto_ingest_frame to fill (NULL: check only), cap
+ * the one whose capacities bound it. */
+static int frame_parse(cur *c, void *out, const void *cap)
 {
+    proto_ingest_frame *f = out;
+    const proto_ingest_frame *fc = cap;
     NEED(c, 4 + 4 + 8 + 8 + 8 + 1, "the frame header");
     uint32_t layout_id = rd32(c);
     uint32_t frame_number = rd32(c);
@@ -664,25 +705,16 @@ static int frame_parse(cur *c, proto_ingest_frame *f, size_t max_subjects, size_
         }
     }
     NEED(c, 2, "the subject count");
-    size_t count_at = c->off;
-    size_t nsubj = rd16(c);
-    if (nsubj > PROTO_INGEST_SUBJECTS_MAX)
-        return set_err(c->err, PROTO_EFORMAT, (long)count_at, "%zu subjects (limit %d)", nsubj,
-                       PROTO_INGEST_SUBJECTS_MAX);
-    if (nsubj > max_subjects)
-        return set_err(c->err, PROTO_EUNSUP, (long)count_at,
-                       "%zu subjects, more than the %zu this receiver holds", nsubj, max_subjects);
+    size_t nsubj;
+    int rc = rd_count(c, "subjects", PROTO_INGEST_SUBJECTS_MAX, fc->max_subjects, &nsubj);
+    if (rc)
+        return rc;
     size_t total = 0;
     for (size_t s = 0; s < nsubj; s++) {
-        NEED(c, 2, "a marker count");
-        size_t mat = c->off;
-        size_t nm = rd16(c);
-        if (nm > PROTO_INGEST_MARKERS_MAX)
-            return set_err(c->err, PROTO_EFORMAT, (long)mat, "subject %zu has %zu markers "
-                           "(limit %d)", s, nm, PROTO_INGEST_MARKERS_MAX);
-        if (nm > max_markers - total)
-            return set_err(c->err, PROTO_EUNSUP, (long)mat,
-                           "more than the %zu markers this receiver holds", max_markers);
+        size_t nm;
+        rc = rd_marker_count(c, s, total, fc->max_markers, &nm);
+        if (rc)
+            return rc;
         NEED(c, nm * 13, "a subject's markers");
         if (f) {
             f->subjects[s].nmarkers = nm;
@@ -719,19 +751,14 @@ static int frame_parse(cur *c, proto_ingest_frame *f, size_t max_subjects, size_
         total += nm;
     }
     NEED(c, 2, "the unlabelled count");
-    size_t uat = c->off;
-    size_t nu = rd16(c);
-    if (nu > PROTO_INGEST_UNLABELLED_MAX)
-        return set_err(c->err, PROTO_EFORMAT, (long)uat, "%zu unlabelled markers (limit %d)", nu,
-                       PROTO_INGEST_UNLABELLED_MAX);
-    if (nu > max_unlabelled)
-        return set_err(c->err, PROTO_EUNSUP, (long)uat,
-                       "%zu unlabelled markers, more than the %zu this receiver holds", nu,
-                       max_unlabelled);
+    size_t nu;
+    rc = rd_count(c, "unlabelled markers", PROTO_INGEST_UNLABELLED_MAX, fc->max_unlabelled, &nu);
+    if (rc)
+        return rc;
     NEED(c, nu * 12, "the unlabelled markers");
     for (size_t i = 0; i < nu; i++) {
         float xyz[3];
-        int rc = rd_xyz(c, xyz, "unlabelled marker");
+        rc = rd_xyz(c, xyz, "unlabelled marker");
         if (rc)
             return rc;
         if (f) {
@@ -740,9 +767,6 @@ static int frame_parse(cur *c, proto_ingest_frame *f, size_t max_subjects, size_
             f->unlabelled[i].z = xyz[2];
         }
     }
-    int rc = check_end(c);
-    if (rc)
-        return rc;
     if (f) {
         f->layout_id = layout_id;
         f->frame_number = frame_number;
@@ -762,14 +786,7 @@ int proto_ingest_frame_decode(const uint8_t *buf, size_t len, proto_ingest_frame
 {
     if (!f || (!buf && len))
         return set_err(err, PROTO_EINVAL, -1, "no frame or buffer");
-    cur c = {buf, len, 0, err};
-    int rc = frame_parse(&c, NULL, f->max_subjects, f->max_markers, f->max_unlabelled);
-    if (rc)
-        return rc;
-    cur w = {buf, len, 0, NULL};
-    rc = frame_parse(&w, f, f->max_subjects, f->max_markers, f->max_unlabelled);
-    assert(rc == 0);
-    return rc;
+    return parse_twice(frame_parse, buf, len, f, err);
 }
 
 void proto_ingest_frame_init(proto_ingest_frame *f, proto_ingest_subject_frame *subjects,
