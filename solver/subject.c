@@ -731,6 +731,33 @@ static int rd_verbatim(pctx *c, json_t *v, char **out)
     return *out ? 0 : SOLVER_ENOMEM;
 }
 
+/* Checks v as a name rd_string would take and points *out at it (borrowed
+ * from the tree), for names resolved once every bone and marker is read. */
+static int rd_name_ref(pctx *c, json_t *v, const char **out)
+{
+    char tmp[SOLVER_NAME_MAX];
+    TRY(rd_string(c, v, tmp, sizeof tmp));
+    *out = json_string_value(v);
+    return 0;
+}
+
+/* Pushes key onto the path and returns obj's value for it, NULL when absent.
+ * The caller pops the key once the value is read. */
+static json_t *key_get(pctx *c, json_t *obj, const char *key)
+{
+    push_key(c, key);
+    return json_object_get(obj, key);
+}
+
+/* key_get for a required key: a missing one is an error "missing required
+ * key 'KEY'" followed by hint ("" or " (what it holds)"). */
+static int key_need(pctx *c, json_t *obj, const char *key, const char *hint, json_t **v)
+{
+    if (!(*v = key_get(c, obj, key)))
+        return perr(c, AT_VALUE, "missing required key '%s'%s", key, hint);
+    return 0;
+}
+
 /* Unity's HumanBodyBones names (LastBone is a count, not a bone). */
 static const char *const unity_bones[] = {
     "Hips", "LeftUpperLeg", "RightUpperLeg", "LeftLowerLeg", "RightLowerLeg", "LeftFoot",
@@ -771,58 +798,41 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
     TRY(want_type(c, jb, JSON_OBJECT, "a bone object"));
     TRY(check_keys(c, jb, keys));
 
-    push_key(c, "name");
-    if (!(v = json_object_get(jb, "name")))
-        return perr(c, AT_VALUE, "missing required key 'name'");
+    TRY(key_need(c, jb, "name", "", &v));
     TRY(rd_string(c, v, b->name, sizeof b->name));
     pop(c);
 
-    push_key(c, "parent");
-    if (!(v = json_object_get(jb, "parent")))
-        return perr(c, AT_VALUE, "missing required key 'parent' (null for the root)");
-    if (json_is_null(v)) {
+    TRY(key_need(c, jb, "parent", " (null for the root)", &v));
+    if (json_is_null(v))
         pb->parent = NULL;
-    } else {
-        char tmp[SOLVER_NAME_MAX];
-        TRY(rd_string(c, v, tmp, sizeof tmp));
-        pb->parent = json_string_value(v);
-    }
+    else
+        TRY(rd_name_ref(c, v, &pb->parent));
     pop(c);
 
-    push_key(c, "rest");
-    if (!(v = json_object_get(jb, "rest")))
-        return perr(c, AT_VALUE, "missing required key 'rest'");
+    TRY(key_need(c, jb, "rest", "", &v));
     TRY(want_type(c, v, JSON_OBJECT, "an object {\"p\": [x,y,z], \"q\": [x,y,z,w]}"));
     TRY(check_keys(c, v, rest_keys));
     {
         json_t *r = v;
-        push_key(c, "p");
-        if (!(v = json_object_get(r, "p")))
-            return perr(c, AT_VALUE, "missing required key 'p'");
+        TRY(key_need(c, r, "p", "", &v));
         TRY(rd_pos(c, v, b->rest_p));
         pop(c);
-        push_key(c, "q");
-        if (!(v = json_object_get(r, "q")))
-            return perr(c, AT_VALUE, "missing required key 'q'");
+        TRY(key_need(c, r, "q", "", &v));
         TRY(rd_quat(c, v, b->rest_q));
         pop(c);
     }
     pop(c);
 
-    push_key(c, "proximal");
-    if ((v = json_object_get(jb, "proximal")))
+    if ((v = key_get(c, jb, "proximal")))
         TRY(rd_pos(c, v, b->proximal));
     pop(c);
 
-    push_key(c, "distal");
-    if (!(v = json_object_get(jb, "distal")))
-        return perr(c, AT_VALUE, "missing required key 'distal'");
+    TRY(key_need(c, jb, "distal", "", &v));
     TRY(rd_pos(c, v, b->distal));
     pop(c);
     b->length = vm_dist(b->distal, b->proximal);
 
-    push_key(c, "length");
-    if ((v = json_object_get(jb, "length"))) {
+    if ((v = key_get(c, jb, "length"))) {
         double len;
         TRY(rd_number(c, v, &len));
         len *= c->scale;
@@ -833,8 +843,7 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
     }
     pop(c);
 
-    push_key(c, "axes");
-    if ((v = json_object_get(jb, "axes"))) {
+    if ((v = key_get(c, jb, "axes"))) {
         bool ok = json_is_array(v) && json_array_size(v) == 3;
         for (size_t i = 0; ok && i < 3; i++) {
             const char *a = json_string_value(json_array_get(v, i));
@@ -846,8 +855,7 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
     }
     pop(c);
 
-    push_key(c, "unity");
-    if ((v = json_object_get(jb, "unity"))) {
+    if ((v = key_get(c, jb, "unity"))) {
         const char *const *u;
         TRY(rd_string(c, v, b->unity, sizeof b->unity));
         for (u = unity_bones; *u; u++)
@@ -858,34 +866,23 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
     }
     pop(c);
 
-    push_key(c, "mesh");
-    if ((v = json_object_get(jb, "mesh")))
+    if ((v = key_get(c, jb, "mesh")))
         TRY(rd_string(c, v, b->mesh, sizeof b->mesh));
     pop(c);
 
-    push_key(c, "roll_ref");
-    if ((v = json_object_get(jb, "roll_ref"))) {
-        char tmp[SOLVER_NAME_MAX];
-        TRY(rd_string(c, v, tmp, sizeof tmp));
-        pb->roll_ref = json_string_value(v);
-    }
+    if ((v = key_get(c, jb, "roll_ref")))
+        TRY(rd_name_ref(c, v, &pb->roll_ref));
     pop(c);
 
-    push_key(c, "anchor_marker");
-    if ((v = json_object_get(jb, "anchor_marker"))) {
-        char tmp[SOLVER_NAME_MAX];
-        TRY(rd_string(c, v, tmp, sizeof tmp));
-        pb->anchor_marker = json_string_value(v);
-    }
+    if ((v = key_get(c, jb, "anchor_marker")))
+        TRY(rd_name_ref(c, v, &pb->anchor_marker));
     pop(c);
 
-    push_key(c, "joint_weight");
-    if ((v = json_object_get(jb, "joint_weight")))
+    if ((v = key_get(c, jb, "joint_weight")))
         TRY(rd_positive(c, v, &b->joint_weight));
     pop(c);
 
-    push_key(c, "models");
-    if ((v = json_object_get(jb, "models")))
+    if ((v = key_get(c, jb, "models")))
         TRY(rd_verbatim(c, v, &b->models_json));
     pop(c);
     return 0;
@@ -895,32 +892,23 @@ static int parse_marker(pctx *c, json_t *jm, solver_marker *m, const char **bone
 {
     static const char *const keys[] = {"name", "bone", "pos", "weight", NULL};
     json_t *v;
-    char tmp[SOLVER_NAME_MAX];
 
     TRY(want_type(c, jm, JSON_OBJECT, "a marker object"));
     TRY(check_keys(c, jm, keys));
 
-    push_key(c, "name");
-    if (!(v = json_object_get(jm, "name")))
-        return perr(c, AT_VALUE, "missing required key 'name'");
+    TRY(key_need(c, jm, "name", "", &v));
     TRY(rd_string(c, v, m->name, sizeof m->name));
     pop(c);
 
-    push_key(c, "bone");
-    if (!(v = json_object_get(jm, "bone")))
-        return perr(c, AT_VALUE, "missing required key 'bone'");
-    TRY(rd_string(c, v, tmp, sizeof tmp));
-    *bone = json_string_value(v);
+    TRY(key_need(c, jm, "bone", "", &v));
+    TRY(rd_name_ref(c, v, bone));
     pop(c);
 
-    push_key(c, "pos");
-    if (!(v = json_object_get(jm, "pos")))
-        return perr(c, AT_VALUE, "missing required key 'pos'");
+    TRY(key_need(c, jm, "pos", "", &v));
     TRY(rd_pos(c, v, m->pos));
     pop(c);
 
-    push_key(c, "weight");
-    if ((v = json_object_get(jm, "weight")))
+    if ((v = key_get(c, jm, "weight")))
         TRY(rd_positive(c, v, &m->weight));
     pop(c);
     return 0;
@@ -1022,16 +1010,12 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
         return perr(c, AT_VALUE, "expected the subject object, got %s", type_name(root));
     TRY(check_keys(c, root, keys));
 
-    push_key(c, "bonecap_subject");
-    if (!(v = json_object_get(root, "bonecap_subject")))
-        return perr(c, AT_VALUE, "missing required key 'bonecap_subject' (format version, 1)");
+    TRY(key_need(c, root, "bonecap_subject", " (format version, 1)", &v));
     if (!json_is_integer(v) || json_integer_value(v) != 1)
         return perr(c, AT_VALUE, "unsupported format version (this build reads 1)");
     pop(c);
 
-    push_key(c, "units");
-    if (!(v = json_object_get(root, "units")))
-        return perr(c, AT_VALUE, "missing required key 'units' (\"mm\" or \"m\")");
+    TRY(key_need(c, root, "units", " (\"mm\" or \"m\")", &v));
     if (json_is_string(v) && strcmp(json_string_value(v), "mm") == 0)
         c->scale = 1.0;
     else if (json_is_string(v) && strcmp(json_string_value(v), "m") == 0)
@@ -1040,18 +1024,14 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
         return perr(c, AT_VALUE, "unsupported units (allowed: \"mm\", \"m\")");
     pop(c);
 
-    push_key(c, "bones");
-    if (!(jbones = json_object_get(root, "bones")))
-        return perr(c, AT_VALUE, "missing required key 'bones'");
+    TRY(key_need(c, root, "bones", "", &jbones));
     TRY(want_type(c, jbones, JSON_ARRAY, "an array of bones"));
     nb = json_array_size(jbones);
     if (nb == 0 || nb > SUBJECT_MAX_BONES)
         return perr(c, AT_VALUE, "needs 1 to %d bones, got %zu", SUBJECT_MAX_BONES, nb);
     pop(c);
 
-    push_key(c, "markers");
-    if (!(jmarkers = json_object_get(root, "markers")))
-        return perr(c, AT_VALUE, "missing required key 'markers'");
+    TRY(key_need(c, root, "markers", "", &jmarkers));
     TRY(want_type(c, jmarkers, JSON_ARRAY, "an array of markers"));
     nm = json_array_size(jmarkers);
     if (nm > SUBJECT_MAX_MARKERS)
@@ -1068,11 +1048,7 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     if (!s || !fb || !pb || !mbone || !order || !newidx)
         goto fail;
 
-    push_key(c, "name");
-    if (!(v = json_object_get(root, "name"))) {
-        rc = perr(c, AT_VALUE, "missing required key 'name'");
-        goto fail;
-    }
+    CHECK(key_need(c, root, "name", "", &v));
     /* May be empty: a subject built in code without a name still dumps to
      * a file that parses back. */
     if (json_is_string(v) && json_string_length(v) == 0)
@@ -1081,13 +1057,11 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
         CHECK(rd_string(c, v, s->name, sizeof s->name));
     pop(c);
 
-    push_key(c, "model");
-    if ((v = json_object_get(root, "model")))
+    if ((v = key_get(c, root, "model")))
         CHECK(rd_string(c, v, s->model, sizeof s->model));
     pop(c);
 
-    push_key(c, "mode");
-    if ((v = json_object_get(root, "mode"))) {
+    if ((v = key_get(c, root, "mode"))) {
         if (!json_is_string(v) || strcmp(json_string_value(v), "local") != 0) {
             rc = perr(c, AT_VALUE, "unsupported mode (allowed: \"local\")");
             goto fail;
@@ -1095,8 +1069,7 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     }
     pop(c);
 
-    push_key(c, "marker_diameter");
-    if ((v = json_object_get(root, "marker_diameter"))) {
+    if ((v = key_get(c, root, "marker_diameter"))) {
         double d;
         CHECK(rd_number(c, v, &d));
         d *= c->scale;
@@ -1108,8 +1081,7 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     }
     pop(c);
 
-    push_key(c, "predict_max_s");
-    if ((v = json_object_get(root, "predict_max_s")))
+    if ((v = key_get(c, root, "predict_max_s")))
         CHECK(rd_range(c, v, &s->predict_max_s, 0, false, 10, " s"));
     pop(c);
 
@@ -1201,8 +1173,7 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     for (size_t i = 0; i < nm; i++)
         s->markers[i].bone = newidx[s->markers[i].bone];
 
-    push_key(c, "assign");
-    if ((v = json_object_get(root, "assign"))) {
+    if ((v = key_get(c, root, "assign"))) {
         const char *key;
         json_t *jv;
         CHECK(want_type(c, v, JSON_OBJECT, "an object {\"marker\": \"bone\"}"));
@@ -1240,8 +1211,7 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     }
     pop(c);
 
-    push_key(c, "calibration");
-    if ((v = json_object_get(root, "calibration")))
+    if ((v = key_get(c, root, "calibration")))
         CHECK(rd_verbatim(c, v, &s->calibration_json));
     pop(c);
 
