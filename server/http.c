@@ -302,6 +302,16 @@ static void ws_done_cb(srv_ws *w, void *arg)
     conn_close(arg);
 }
 
+/* A subscriber whose close frame is queued (it sent a bad frame, or its
+ * queue is stuck) but not yet written: cut it after close_timeout_ms, so a
+ * peer that stops reading cannot hold its slot for ever. */
+static void arm_close_timer(conn *c)
+{
+    if (c->mode == C_WS && c->ws.close_sent && !c->closing &&
+        !uv_is_active((uv_handle_t *)&c->timer))
+        uv_timer_start(&c->timer, timer_cb, c->h->cfg.close_timeout_ms, 0);
+}
+
 /* ---- routes ---- */
 
 static srv_buf *raw_buf(const char *s, size_t n)
@@ -325,11 +335,13 @@ static void send_skeleton(conn *c)
     srv_buf *b = srv_enc_skeleton(h->enc, h->sk, &c->fmt);
     if (!b) {
         srv_ws_close(&c->ws, 1011);
+        arm_close_timer(c);
         return;
     }
     if (srv_ws_send(&c->ws, b, false) < 0)
         srv_ws_close(&c->ws, 1008);
     srv_buf_release(b);
+    arm_close_timer(c);
 }
 
 static void route_stream(conn *c, const char *query, size_t qlen)
@@ -621,8 +633,10 @@ static void feed_http(conn *c, const char *data, size_t len)
             return;
         }
         dispatch(c);
-        if (c->mode == C_WS && n < len)
+        if (c->mode == C_WS && n < len) {
             srv_ws_on_read(&c->ws, (const uint8_t *)data + n, len - n);
+            arm_close_timer(c);
+        }
         return;
     }
     if (c->req_bytes > h->cfg.max_request) {
@@ -651,8 +665,10 @@ static void read_cb(uv_stream_t *s, ssize_t nread, const uv_buf_t *buf)
         return;
     if (c->mode == C_HTTP)
         feed_http(c, buf->base, (size_t)nread);
-    else if (c->mode == C_WS)
+    else if (c->mode == C_WS) {
         srv_ws_on_read(&c->ws, (const uint8_t *)buf->base, (size_t)nread);
+        arm_close_timer(c);
+    }
 }
 
 /* ---- accept ---- */
@@ -872,8 +888,10 @@ void srv_http_publish(srv_http *h, const srv_pub *pub)
             h->stats.encode_failed++;
             continue;
         }
-        if (srv_ws_send(&c->ws, b, true) < 0 && !c->ws.close_sent)
+        if (srv_ws_send(&c->ws, b, true) < 0 && !c->ws.close_sent) {
             srv_ws_close(&c->ws, 1008); /* its queue is full of what cannot be dropped */
+            arm_close_timer(c);
+        }
         srv_buf_release(b);
     }
     if (e == h->enc && pub->cache != (void *)h->enc)

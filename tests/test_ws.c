@@ -530,6 +530,39 @@ static void test_bad_client_frames_close_and_count(void **state)
     fx_close(&f);
 }
 
+/* A subscriber that stops reading and then sends a bad frame: the close
+ * frame cannot be written behind the stuck queue, so the connection is cut
+ * after close_timeout_ms (2000 by default) instead of holding its slot. */
+static void test_closing_subscriber_that_never_reads_is_cut(void **state)
+{
+    fx f;
+    fx_open(&f, 8);
+    int slow = tu_tcp_connect(f.port, 4096);
+    rx rs = {0};
+    assert_int_equal(ws_handshake(&f, slow, &rs, "/stream"), 101);
+    bool dropped = false;
+    for (int i = 0; i < 200000 && !dropped; i++) {
+        fx_publish(&f);
+        if (i % 256 == 0) {
+            uv_run(&f.loop, UV_RUN_NOWAIT);
+            json_t *subs = json_array();
+            f.out->ops->health(f.out, subs);
+            dropped = json_array_size(subs) == 1 && json_int(json_array_get(subs, 0), "dropped") > 0;
+            json_decref(subs);
+        }
+    }
+    assert_true(dropped);
+    uint8_t fr[64];
+    const uint8_t hi[2] = {'h', 'i'};
+    assert_int_equal(tu_send_all(slow, fr, client_frame(fr, 1, 1, hi, 2, false)), 0); /* unmasked */
+    pump(&f, 2600);
+    assert_int_equal(srv_http_subscribers(f.http), 0);
+    assert_int_equal(srv_http_stats_get(f.http)->ws_proto_errors, 1);
+    close(slow);
+    free(rs.buf);
+    fx_close(&f);
+}
+
 static void test_ping_pong_and_close_handshake(void **state)
 {
     fx f;
@@ -809,6 +842,7 @@ int main(void)
         cmocka_unit_test(test_binary_frames_decode_and_subset),
         cmocka_unit_test(test_slow_subscriber_drops_while_others_get_every_frame),
         cmocka_unit_test(test_bad_client_frames_close_and_count),
+        cmocka_unit_test(test_closing_subscriber_that_never_reads_is_cut),
         cmocka_unit_test(test_ping_pong_and_close_handshake),
         cmocka_unit_test(test_bad_options_get_400_naming_the_option),
         cmocka_unit_test(test_decimation_and_skeleton_change),
