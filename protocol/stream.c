@@ -36,19 +36,38 @@ static void jw_printf(jw *w, const char *fmt, ...)
         w->len += (size_t)n;
 }
 
-/* JSON string: names here are labels from files, so escape what JSON needs. */
+/* Appends n bytes as jw_printf would (room kept for the NUL). */
+static void jw_raw(jw *w, const char *s, size_t n)
+{
+    if (w->full)
+        return;
+    if (n >= w->size - w->len) {
+        w->full = true;
+        return;
+    }
+    memcpy(w->buf + w->len, s, n);
+    w->len += n;
+    w->buf[w->len] = '\0';
+}
+
+/* JSON string: names here are labels from files, so escape what JSON needs.
+ * Runs of plain bytes are copied, not formatted: this is per bone per frame. */
 static void jw_string(jw *w, const char *s)
 {
-    jw_printf(w, "\"");
-    for (const unsigned char *p = (const unsigned char *)s; *p && !w->full; p++) {
+    jw_raw(w, "\"", 1);
+    const unsigned char *p = (const unsigned char *)s, *run = p;
+    for (; *p && !w->full; p++) {
+        if (*p != '"' && *p != '\\' && *p >= 0x20)
+            continue;
+        jw_raw(w, (const char *)run, (size_t)(p - run));
         if (*p == '"' || *p == '\\')
             jw_printf(w, "\\%c", *p);
-        else if (*p < 0x20)
-            jw_printf(w, "\\u%04x", *p);
         else
-            jw_printf(w, "%c", *p);
+            jw_printf(w, "\\u%04x", *p);
+        run = p + 1;
     }
-    jw_printf(w, "\"");
+    jw_raw(w, (const char *)run, (size_t)(p - run));
+    jw_raw(w, "\"", 1);
 }
 
 static void jw_number(jw *w, const char *fmt, double v)

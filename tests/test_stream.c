@@ -84,6 +84,21 @@ static void test_timecode(void **state)
     assert_string_equal(tc, "00:00:00:69");
 }
 
+static void test_names_escaped_exactly_and_truncation_still_refused(void **state)
+{
+    proto_subject_frame s = {"q\"b\\s\x01" "e", 0, bones, 0, NULL, NULL};
+    proto_frame f = {7, 100, "00:00:00:07", 1, &s};
+    char buf[256];
+    int n = proto_frame_json(&f, PROTO_UNITS_MM, buf, sizeof buf);
+    const char *want = "{\"type\":\"frame\",\"frame\":7,\"rate\":100,\"timecode\":\"00:00:00:07\","
+                       "\"units\":\"mm\",\"subjects\":[{\"name\":\"q\\\"b\\\\s\\u0001e\","
+                       "\"bones\":[]}]}\n";
+    assert_string_equal(buf, want);
+    assert_int_equal(n, (int)strlen(want));
+    for (int size = 1; size <= n; size++)
+        assert_int_equal(proto_frame_json(&f, PROTO_UNITS_MM, buf, (size_t)size), PROTO_ETRUNC);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -91,6 +106,7 @@ int main(void)
         cmocka_unit_test(test_metres_and_nan),
         cmocka_unit_test(test_truncation),
         cmocka_unit_test(test_timecode),
+        cmocka_unit_test(test_names_escaped_exactly_and_truncation_still_refused),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
