@@ -14,6 +14,14 @@ const char *proto_axes_name(proto_axes a)
     return (unsigned)a < 3 ? axes_names[a] : "zup";
 }
 
+/* Gap names are the bone names themselves when the daemon or a solver
+ * writes them (the same pointers), so the per-frame merge compares pointers
+ * and falls back to the characters only for callers that copied them. */
+static inline bool same_name(const char *a, const char *b)
+{
+    return a == b || (a && b && strcmp(a, b) == 0);
+}
+
 /* Append-only writer over a fixed buffer; overflow is sticky. */
 typedef struct jw {
     char *buf;
@@ -270,8 +278,7 @@ int proto_frame_select(const proto_frame *in, const proto_view *v, const proto_f
         size_t g = 0; /* gaps are in bone order: merge them by name */
         for (size_t b = 0; b < s->nbones; b++) {
             const proto_bone_frame *ib = &s->bones[b];
-            bool has_gap = g < s->ngaps && s->gap_names[g] && ib->name &&
-                           strcmp(s->gap_names[g], ib->name) == 0;
+            bool has_gap = g < s->ngaps && same_name(s->gap_names[g], ib->name);
             double gap = has_gap ? s->gaps_mm[g] : NAN;
             g += has_gap;
             if (m && !m[b])
@@ -490,7 +497,7 @@ int proto_frame_bin_encode(const proto_frame *f, const proto_frame_extra *x, pro
         for (size_t b = 0; b < s->nbones; b++) {
             const proto_bone_frame *bf = &s->bones[b];
             double gap = NAN;
-            if (g < s->ngaps && s->gap_names[g] && bf->name && strcmp(s->gap_names[g], bf->name) == 0)
+            if (g < s->ngaps && same_name(s->gap_names[g], bf->name))
                 gap = s->gaps_mm[g++];
             put16(p, x->bone_index ? x->bone_index[base + b] : (uint16_t)b);
             p[2] = (uint8_t)state_code(bf->state);
