@@ -1173,7 +1173,7 @@ static int phase_latency(const char *dir, const solver_subject *model, alloc_cou
 {
     memset(res, 0, sizeof *res);
     daemon_run d;
-    if (daemon_start(&d, dir, 4, ac, 0, 100) /* the daemon default */ != 0)
+    if (daemon_start(&d, dir, 4, ac, 0, 100) != 0) /* 100 ms: the daemon default */
         return -1;
     uint32_t warm = (uint32_t)(warm_s * RATE), win = (uint32_t)(steady_s * RATE);
     uint32_t total = warm + win + (uint32_t)(0.5 * RATE);
