@@ -7,7 +7,8 @@
 
 CC      ?= cc
 OPT     ?= -O2 -g
-CFLAGS  += $(OPT) -std=c11 -Wall -Wextra -Wshadow -Wno-unused-parameter -MMD -MP
+CFLAGS  += $(OPT) -std=c11 -Wall -Wextra -Wpedantic -Wstrict-prototypes -Wshadow \
+           -Wno-unused-parameter -MMD -MP
 CPPFLAGS += -I. -D_DEFAULT_SOURCE
 LDLIBS_SOLVER = -ljansson -llapacke -llapack -lblas -lm
 LDLIBS  = -lexpat $(LDLIBS_SOLVER)

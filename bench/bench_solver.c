@@ -173,8 +173,14 @@ static solver_subject *load_subject(const char *path)
  * BLAS in use) single-threaded. Writes what it did into note. */
 static void single_core(char *note, size_t size)
 {
-    void (*set_threads)(int) = (void (*)(int))dlsym(RTLD_DEFAULT, "openblas_set_num_threads");
-    int (*get_threads)(void) = (int (*)(void))dlsym(RTLD_DEFAULT, "openblas_get_num_threads");
+    /* POSIX guarantees dlsym's object pointer converts to a function
+     * pointer; copy it bytewise so ISO C's -Wpedantic agrees. */
+    void (*set_threads)(int) = NULL;
+    int (*get_threads)(void) = NULL;
+    void *sym = dlsym(RTLD_DEFAULT, "openblas_set_num_threads");
+    memcpy(&set_threads, &sym, sizeof sym);
+    sym = dlsym(RTLD_DEFAULT, "openblas_get_num_threads");
+    memcpy(&get_threads, &sym, sizeof sym);
     if (set_threads)
         set_threads(1);
     int cpu = sched_getcpu();

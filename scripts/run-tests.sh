@@ -1,13 +1,13 @@
 #!/bin/sh
-# Runs each test binary given, from the repository root; fails if any fails.
+# Runs each test binary given, from the repository root, each under a time
+# limit (TEST_TIMEOUT seconds, default 300); stops at the first failure.
 set -u
-fail=0
+limit=${TEST_TIMEOUT:-300}
 for t in "$@"; do
     echo "== $t"
-    if ! "$t"; then
+    if ! timeout -k 10 "$limit" "$t"; then
         echo "FAILED: $t" >&2
-        fail=1
+        exit 1
     fi
 done
-[ "$fail" = 0 ] && echo "all test suites passed"
-exit $fail
+echo "all test suites passed"
