@@ -88,6 +88,7 @@ struct srv_frame {
     size_t pending;                  /* jobs not yet back */
     uint64_t submit_mono;
     uint64_t solved_ns;
+    uint64_t solved_mono;           /* the same instant, CLOCK_MONOTONIC */
     bool *present;                   /* [nsubjects] */
     bool *solved;                    /* [nsubjects] */
     double **xyz;                    /* [nsubjects] -> [nmarkers*3] */
@@ -445,9 +446,14 @@ static void publish(srv_pipeline *p, srv_frame *f, bool timed_out)
     }
     pub->publish_ns = srv_now_ns();
     pub->solved_ns = f->solved_ns ? f->solved_ns : pub->publish_ns;
-    srv_hist_observe(&st->recv_to_solved, (int64_t)(pub->solved_ns - h->recv_ns));
-    srv_hist_observe(&st->solved_to_publish, (int64_t)(pub->publish_ns - pub->solved_ns));
-    srv_hist_observe(&st->recv_to_publish, (int64_t)(pub->publish_ns - h->recv_ns));
+    /* The histograms take CLOCK_MONOTONIC stamps: a realtime step (NTP,
+     * settimeofday) between receive and publish must not show as latency. */
+    uint64_t publish_mono = srv_mono_ns();
+    uint64_t recv_mono = h->recv_mono ? h->recv_mono : f->submit_mono;
+    uint64_t solved_mono = f->solved_mono ? f->solved_mono : publish_mono;
+    srv_hist_observe(&st->recv_to_solved, (int64_t)(solved_mono - recv_mono));
+    srv_hist_observe(&st->solved_to_publish, (int64_t)(publish_mono - solved_mono));
+    srv_hist_observe(&st->recv_to_publish, (int64_t)(publish_mono - recv_mono));
     srv_counter_add(complete ? &st->frames_solved : &st->frames_incomplete, 1);
     if (timed_out)
         srv_counter_add(&st->frames_timeout, 1);
@@ -489,15 +495,17 @@ static void try_publish(srv_pipeline *p)
 static void async_cb(uv_async_t *a)
 {
     srv_pipeline *p = container_of(a, srv_pipeline, async);
-    uint64_t now_rt = 0;
+    uint64_t now_rt = 0, now_mono = 0;
     for (size_t i = 0; i < p->nworkers; i++) {
         srv_worker *w = p->workers[i];
         void *item;
         while (srv_ring_pop(&w->results, &item)) {
             srv_job *j = item;
             srv_frame *f = j->frame;
-            if (!now_rt)
+            if (!now_rt) {
                 now_rt = srv_now_ns();
+                now_mono = srv_mono_ns();
+            }
             assert(f->pending > 0 && p->outstanding > 0);
             f->pending--;
             p->outstanding--;
@@ -509,8 +517,10 @@ static void async_cb(uv_async_t *a)
             } else {
                 srv_counter_add(&p->stats->solve_errors, 1);
             }
-            if (f->state == SLOT_QUEUED)
+            if (f->state == SLOT_QUEUED) {
                 f->solved_ns = now_rt;
+                f->solved_mono = now_mono;
+            }
             else if (f->state == SLOT_PUBLISHED && f->pending == 0)
                 slot_free(p, f);
         }
@@ -564,6 +574,7 @@ srv_frame *srv_pipeline_acquire(srv_pipeline *p)
     }
     f->pending = 0;
     f->solved_ns = 0;
+    f->solved_mono = 0;
     return f;
 }
 

@@ -99,7 +99,9 @@ typedef struct srv_frame_hdr {
     uint16_t tc_sub;
     uint8_t tc_std;                 /* SRV_TC_* */
     char timecode[16];
-    uint64_t capture_ns, recv_ns;   /* CLOCK_REALTIME */
+    uint64_t capture_ns, recv_ns;   /* CLOCK_REALTIME (the wire and live fields) */
+    uint64_t recv_mono;             /* CLOCK_MONOTONIC ns of recv_ns, for the latency
+                                       histograms; 0: the submit time is used */
 } srv_frame_hdr;
 
 typedef struct srv_frame srv_frame;   /* one slot; opaque */

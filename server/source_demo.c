@@ -103,6 +103,7 @@ static void emit(demo_source *ds)
     proto_timecode((long)h->frame, 1, ds->rate, h->timecode);
     h->capture_ns = now;
     h->recv_ns = now;
+    h->recv_mono = srv_mono_ns();
     srv_daemon_frame_submit(d, f);
 }
 

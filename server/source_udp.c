@@ -163,7 +163,8 @@ static uint8_t tc_std(uint8_t p)
     }
 }
 
-static void on_frame(udp_source *us, udp_sender *snd, const proto_ingest_msg *msg, uint64_t now)
+static void on_frame(udp_source *us, udp_sender *snd, const proto_ingest_msg *msg, uint64_t now,
+                     uint64_t now_mono)
 {
     srv_daemon *d = us->base.daemon;
     srv_source_stats *st = srv_daemon_source_stats(d);
@@ -217,6 +218,7 @@ static void on_frame(udp_source *us, udp_sender *snd, const proto_ingest_msg *ms
         proto_timecode((long)fr->frame_number, (long)snd->first_frame, fr->rate, h->timecode);
     h->capture_ns = fr->capture_ns ? fr->capture_ns : now;
     h->recv_ns = now;
+    h->recv_mono = now_mono;
     for (size_t ls = 0; ls < fr->nsubjects && ls < UDP_MAX_SUBJECTS; ls++) {
         int32_t s = snd->subject_map[ls];
         if (s < 0)
@@ -271,7 +273,7 @@ static void on_desc(udp_source *us, udp_sender *snd, const proto_ingest_msg *msg
 static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const struct sockaddr *addr)
 {
     srv_source_stats *st = srv_daemon_source_stats(us->base.daemon);
-    uint64_t now = srv_now_ns();
+    uint64_t now = srv_now_ns(), now_mono = srv_mono_ns();
     srv_counter_add(&st->datagrams, 1);
     udp_sender *snd = sender_for(us, addr);
     snd->last_seen = now;
@@ -291,7 +293,7 @@ static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const stru
     if (msg.type == PROTO_INGEST_T_DESC)
         on_desc(us, snd, &msg);
     else if (msg.type == PROTO_INGEST_T_FRAME)
-        on_frame(us, snd, &msg, now);
+        on_frame(us, snd, &msg, now, now_mono);
     else
         srv_counter_add(&st->malformed, 1);   /* not for the ingest port */
 }

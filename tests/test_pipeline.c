@@ -276,6 +276,54 @@ static void test_two_subjects_on_two_workers_publish_every_frame_once_in_order_b
     run_session(2, false);
 }
 
+static void stepped_cb(const srv_pub *pub, void *arg)
+{
+    uint64_t *recv = arg;
+    *recv = pub->recv_ns;
+}
+
+static void test_latency_histograms_use_the_monotonic_clock_across_a_realtime_step(void **state)
+{
+    session ss;
+    session_make(&ss, 1, false);
+    srv_subject_set *set = make_set(1);
+    srv_pipeline_stats *st = calloc(1, sizeof *st);
+    srv_pipeline_config pc = {.workers = 1, .ring_frames = 4, .slots = 4, .frame_timeout_ms = 10000};
+    srv_pipeline *p;
+    assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    uint64_t seen = 0;
+    assert_int_equal(srv_pipeline_start(p, &loop, stepped_cb, &seen), 0);
+    srv_frame *f = srv_pipeline_acquire(p);
+    assert_non_null(f);
+    fill(f, &ss, 0, false);
+    /* The wall clock was stepped back an hour between this receive and the
+     * publish: the live field keeps the realtime stamp, the histograms
+     * measure the monotonic interval. */
+    uint64_t hour = 3600ull * 1000000000ull;
+    srv_frame_hdr *h = srv_frame_header(f);
+    h->recv_ns = h->capture_ns = srv_now_ns() - hour;
+    h->recv_mono = srv_mono_ns();
+    srv_pipeline_submit(p, f);
+    while (srv_counter_get(&st->frames_published) < 1)
+        uv_run(&loop, UV_RUN_ONCE);
+    assert_int_equal(seen, h->recv_ns);
+    assert_int_equal(atomic_load(&st->recv_to_publish.count), 1);
+    assert_true(atomic_load(&st->recv_to_publish.sum_ns) < 10ull * 1000000000ull);
+    assert_true(atomic_load(&st->recv_to_solved.sum_ns) < 10ull * 1000000000ull);
+    assert_true(atomic_load(&st->solved_to_publish.sum_ns) < 10ull * 1000000000ull);
+    closed = 0;
+    srv_pipeline_close(p, closed_cb, NULL);
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    assert_int_equal(closed, 1);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    srv_pipeline_free(p);
+    srv_subject_set_free(set);
+    free(st);
+    session_free(&ss);
+}
+
 static void test_one_worker_serving_two_subjects_gives_the_same_bits(void **state)
 {
     run_session(1, false);
@@ -847,6 +895,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(
             test_two_subjects_on_two_workers_publish_every_frame_once_in_order_bit_identical),
         cmocka_unit_test(test_one_worker_serving_two_subjects_gives_the_same_bits),
+        cmocka_unit_test(test_latency_histograms_use_the_monotonic_clock_across_a_realtime_step),
         cmocka_unit_test(test_absent_subjects_publish_unsolved_without_stalling_the_frame),
         cmocka_unit_test(test_tiny_rings_and_slots_drop_and_count_and_never_block),
         cmocka_unit_test(test_close_with_frames_in_flight_drops_them_and_closes_cleanly),
