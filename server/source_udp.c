@@ -7,12 +7,17 @@
  * no address) to hand the buffer back. Each datagram is decoded at once on
  * the loop thread, so buffers return within the batch.
  *
- * Per sender address (a small table, least recently seen replaced) the
- * source keeps a reassembler, a sequence tracker and the last description,
+ * Per sender address (a small table) the source keeps a reassembler, a sequence tracker and the last description,
  * with index maps from description markers to (subject, marker) of the
  * served skeleton computed when a description or the skeleton changes. A
  * frame then costs one pass over its markers writing into the slot; no
  * names are looked up and nothing is allocated.
+ *
+ * A new address takes a free entry, or the entry of the sender quiet the
+ * longest if that one has been quiet for UDP_SENDER_IDLE_NS. Otherwise its
+ * datagram is dropped and counted (senders_refused): datagrams from many
+ * (possibly spoofed) addresses must not reset the reassembly and layout of
+ * a sender that is still streaming.
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -27,6 +32,7 @@
 
 #define UDP_CHUNK        (64 * 1024)   /* libuv's recvmmsg chunk size */
 #define UDP_SENDERS      4
+#define UDP_SENDER_IDLE_NS 2000000000ull  /* quiet this long before a new address may evict */
 #define UDP_MAX_SUBJECTS 64
 #define UDP_MAX_MARKERS  4096
 #define UDP_MAX_UNLAB    4096
@@ -34,7 +40,7 @@
 typedef struct udp_sender {
     bool used;
     struct sockaddr_storage addr;
-    uint64_t last_seen;
+    uint64_t last_seen;              /* CLOCK_MONOTONIC ns */
     proto_reasm *reasm;
     proto_seqtrack seq;
     proto_ingest_layout *layout;
@@ -60,7 +66,8 @@ typedef struct udp_source {
     proto_ingest_frame *frame;       /* the frame being decoded */
     const srv_skeleton *sk;
     char addr_text[80];
-    uint64_t descriptions, frames, late_log, err_log;
+    uint64_t descriptions, frames, late_log, err_log, refused_log;
+    uint64_t senders_refused;        /* datagrams from a new address with the table busy */
     void (*done)(srv_source *s);
 } udp_source;
 
@@ -130,7 +137,9 @@ static bool same_addr(const struct sockaddr *a, const struct sockaddr_storage *b
     return !memcmp(a, b, sizeof(struct sockaddr_in6));
 }
 
-static udp_sender *sender_for(udp_source *us, const struct sockaddr *addr)
+/* The entry of addr: its own, a free one, or that of a sender quiet for
+ * UDP_SENDER_IDLE_NS. NULL when every entry belongs to a recent sender. */
+static udp_sender *sender_for(udp_source *us, const struct sockaddr *addr, uint64_t now_mono)
 {
     udp_sender *lru = &us->senders[0];
     for (size_t i = 0; i < UDP_SENDERS; i++) {
@@ -140,6 +149,8 @@ static udp_sender *sender_for(udp_source *us, const struct sockaddr *addr)
         if (!s->used || (lru->used && s->last_seen < lru->last_seen))
             lru = s;
     }
+    if (lru->used && now_mono - lru->last_seen < UDP_SENDER_IDLE_NS)
+        return NULL;
     lru->used = true;
     memset(&lru->addr, 0, sizeof lru->addr);
     memcpy(&lru->addr, addr,
@@ -275,8 +286,15 @@ static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const stru
     srv_source_stats *st = srv_daemon_source_stats(us->base.daemon);
     uint64_t now = srv_now_ns(), now_mono = srv_mono_ns();
     srv_counter_add(&st->datagrams, 1);
-    udp_sender *snd = sender_for(us, addr);
-    snd->last_seen = now;
+    udp_sender *snd = sender_for(us, addr, now_mono);
+    if (!snd) {
+        us->senders_refused++;
+        if (srv_log_every(&us->refused_log, 1000000000u))
+            srv_log_warn("ingest", "datagram from a new sender dropped: %d senders active "
+                         "(%llu so far)", UDP_SENDERS, (unsigned long long)us->senders_refused);
+        return;
+    }
+    snd->last_seen = now_mono;
     proto_ingest_msg msg;
     proto_error err;
     int rc = proto_reasm_push(snd->reasm, p, len, &msg, &err);
@@ -385,6 +403,7 @@ static void udp_health(srv_source *s, json_t *obj)
     json_object_set_new(obj, "state", json_string(us->frames ? "receiving" : "listening"));
     json_object_set_new(obj, "frames", json_integer((json_int_t)us->frames));
     json_object_set_new(obj, "descriptions", json_integer((json_int_t)us->descriptions));
+    json_object_set_new(obj, "senders_refused", json_integer((json_int_t)us->senders_refused));
     json_t *arr = json_array();
     for (size_t i = 0; i < UDP_SENDERS; i++) {
         udp_sender *snd = &us->senders[i];
@@ -447,9 +466,13 @@ static void udp_metrics(srv_source *s, srv_text *out)
                     "bonecap_ingest_duplicates_total %llu\n"
                     "# HELP bonecap_ingest_incomplete_total Fragmented messages never completed\n"
                     "# TYPE bonecap_ingest_incomplete_total counter\n"
-                    "bonecap_ingest_incomplete_total %llu\n",
+                    "bonecap_ingest_incomplete_total %llu\n"
+                    "# HELP bonecap_ingest_senders_refused_total Datagrams dropped from a new "
+                    "sender while every sender entry was in recent use\n"
+                    "# TYPE bonecap_ingest_senders_refused_total counter\n"
+                    "bonecap_ingest_senders_refused_total %llu\n",
                     (unsigned long long)lost, (unsigned long long)reord, (unsigned long long)dup,
-                    (unsigned long long)incomplete);
+                    (unsigned long long)incomplete, (unsigned long long)us->senders_refused);
 }
 
 static void udp_close_cb(uv_handle_t *h)

@@ -29,6 +29,7 @@
 #include "solver/solve.h"
 #include "solver/synth.h"
 #include "protocol/ingest.h"
+#include "tests/testutil.h"
 
 #define MODEL "configs/models/pig_fullbody.json"
 
@@ -822,6 +823,149 @@ static void test_udp_ingest_frames_reach_an_output_solved_like_the_direct_solve(
     session_free(&ss);
 }
 
+/* Runs the loop until the ingest socket has taken want datagrams. */
+static void run_until_datagrams(uv_loop_t *loop, srv_daemon *d, uint64_t want)
+{
+    srv_source_stats *st = srv_daemon_source_stats(d);
+    int64_t deadline = tu_mono_ms() + 10000;
+    while (srv_counter_get(&st->datagrams) < want && tu_mono_ms() < deadline) {
+        uv_run(loop, UV_RUN_NOWAIT);
+        uv_sleep(1);
+    }
+    uv_run(loop, UV_RUN_NOWAIT);
+    assert_int_equal(srv_counter_get(&st->datagrams), want);
+}
+
+static json_int_t ingest_health(srv_daemon *d, const char *key, size_t *nsenders)
+{
+    json_t *h = srv_health_json(d);
+    assert_non_null(h);
+    json_t *src = json_array_get(json_object_get(h, "sources"), 0);
+    json_t *v = json_object_get(src, key);
+    assert_true(json_is_integer(v));
+    json_int_t r = json_integer_value(v);
+    *nsenders = json_array_size(json_object_get(src, "senders"));
+    json_decref(h);
+    return r;
+}
+
+static void test_udp_ingest_new_senders_never_evict_a_streaming_one(void **state)
+{
+    session ss;
+    session_make(&ss, 1, false);
+    const solver_subject *m = ss.models[0];
+    write_subject(m, 0);
+    srv_config cfg;
+    srv_config_init(&cfg);
+    cfg.log_level = SRV_LOG_ERROR;
+    int port = tu_free_port(SOCK_DGRAM);
+    cfg.ingest.port = (uint16_t)port;
+    const char *subs[1] = {subject_file[0]};
+    srv_daemon_opts opts = {.no_signals = true, .nsubjects = 1, .subjects = subs};
+    uv_loop_t loop;
+    assert_int_equal(uv_loop_init(&loop), 0);
+    srv_daemon *d;
+    assert_int_equal(srv_daemon_new(&loop, &cfg, &opts, &d), 0);
+    assert_int_equal(srv_daemon_start(d), 0);
+
+    static proto_ingest_subject_desc sd[1];
+    static proto_ingest_name names[256];
+    proto_ingest_layout l;
+    proto_ingest_layout_init(&l, sd, 1, names, 256);
+    l.layout_id = 3;
+    snprintf(sd[0].name, sizeof sd[0].name, "%s", m->name);
+    for (size_t j = 0; j < m->nmarkers; j++)
+        snprintf(names[l.nmarkers++], sizeof names[0], "%s", m->markers[j].name);
+    sd[0].nmarkers = l.nmarkers;
+    l.nsubjects = 1;
+    static uint8_t desc[PROTO_INGEST_MSG_MAX], msg[PROTO_INGEST_MSG_MAX];
+    int dlen = proto_ingest_desc_encode(&l, desc, sizeof desc, NULL);
+    assert_true(dlen > 0 && dlen < 1000);   /* one datagram */
+
+    static proto_ingest_subject_frame sf[1];
+    static proto_ingest_marker mk[256];
+    static proto_ingest_point up[1];
+    proto_ingest_frame fr;
+    /* 5 senders: the real one, then 4 others while it streams. */
+    sender snd[6];
+    memset(snd, 0, sizeof snd);
+    for (size_t k = 0; k < 6; k++) {
+        assert_int_equal(uv_udp_init(&loop, &snd[k].udp), 0);
+        assert_int_equal(uv_ip4_addr("127.0.0.1", port, &snd[k].to), 0);
+    }
+    uint64_t ndgrams = 0;
+    send_msg(&snd[0], PROTO_INGEST_T_DESC, desc, (size_t)dlen);
+    ndgrams++;
+    for (size_t i = 0; i < 20; i++) {
+        if (i == 10) {
+            /* the others, each with a description of its own */
+            for (size_t k = 1; k < 5; k++)
+                send_msg(&snd[k], PROTO_INGEST_T_DESC, desc, (size_t)dlen);
+            ndgrams += 4;
+            run_until_datagrams(&loop, d, ndgrams);
+        }
+        proto_ingest_frame_init(&fr, sf, 1, mk, 256, up, 1);
+        fr.layout_id = 3;
+        fr.frame_number = (uint32_t)(1 + i);
+        fr.rate = RATE;
+        sf[0].first_marker = 0;
+        for (size_t j = 0; j < m->nmarkers; j++)
+            mk[fr.nmarkers++] = (proto_ingest_marker){(float)j, 1, 2, 0};
+        sf[0].nmarkers = fr.nmarkers;
+        fr.nsubjects = 1;
+        int len = proto_ingest_frame_encode(&fr, msg, sizeof msg, NULL);
+        assert_true(len > 0 && len < 1000);
+        send_msg(&snd[0], PROTO_INGEST_T_FRAME, msg, (size_t)len);
+        ndgrams++;
+        run_until_datagrams(&loop, d, ndgrams);
+    }
+    srv_source_stats *st = srv_daemon_source_stats(d);
+    /* the fifth address found every entry in recent use: dropped, counted;
+     * the real sender kept its layout for all 20 frames */
+    size_t nsenders;
+    assert_int_equal(ingest_health(d, "senders_refused", &nsenders), 1);
+    assert_int_equal(nsenders, 4);
+    assert_int_equal(srv_counter_get(&st->frames_received), 20);
+    assert_int_equal(srv_counter_get(&st->no_layout), 0);
+    assert_int_equal(srv_counter_get(&srv_daemon_stats(d)->frames_in), 20);
+    srv_text t;
+    srv_text_init(&t);
+    assert_int_equal(srv_metrics_text(d, &t), 0);
+    assert_non_null(strstr(t.buf, "\nbonecap_ingest_senders_refused_total 1\n"));
+    srv_text_fini(&t);
+
+    /* Once the others have been quiet for 2 s, a new address may take the
+     * entry of the one quiet the longest (not the streaming sender). */
+    int64_t until = tu_mono_ms() + 2100;
+    while (tu_mono_ms() < until) {
+        send_msg(&snd[0], PROTO_INGEST_T_DESC, desc, (size_t)dlen);
+        ndgrams++;
+        run_until_datagrams(&loop, d, ndgrams);
+        uv_sleep(100);
+    }
+    send_msg(&snd[5], PROTO_INGEST_T_DESC, desc, (size_t)dlen);
+    ndgrams++;
+    run_until_datagrams(&loop, d, ndgrams);
+    assert_int_equal(ingest_health(d, "senders_refused", &nsenders), 1);
+    assert_int_equal(nsenders, 4);
+    int len = proto_ingest_frame_encode(&fr, msg, sizeof msg, NULL);
+    assert_true(len > 0);
+    send_msg(&snd[0], PROTO_INGEST_T_FRAME, msg, (size_t)len);
+    ndgrams++;
+    run_until_datagrams(&loop, d, ndgrams);
+    assert_int_equal(srv_counter_get(&st->no_layout), 0);
+    assert_int_equal(srv_counter_get(&st->frames_received), 21);
+
+    for (size_t k = 0; k < 6; k++)
+        uv_close((uv_handle_t *)&snd[k].udp, NULL);
+    srv_daemon_close(d);
+    assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
+    srv_daemon_free(d);
+    assert_int_equal(uv_loop_close(&loop), 0);
+    unlink(subject_file[0]);
+    session_free(&ss);
+}
+
 /* ---- the binary ---- */
 
 /* build/bonecapd next to this build's tests/ (build-asan/, build-tsan/ too). */
@@ -904,6 +1048,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(
             test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly),
         cmocka_unit_test(test_udp_ingest_frames_reach_an_output_solved_like_the_direct_solve),
+        cmocka_unit_test(test_udp_ingest_new_senders_never_evict_a_streaming_one),
         cmocka_unit_test(test_bonecapd_demo_reloads_on_sighup_and_exits_0_on_sigterm),
         cmocka_unit_test(test_bonecapd_misuse_exits_2_and_a_bad_config_exits_1),
     };
