@@ -1,5 +1,6 @@
 /* encode.c - buffer pool, subscriber formats and the per-frame encoding
  * cache (encode.h has the design). */
+#include <assert.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -216,13 +217,21 @@ static uint64_t fnv1a(const char *s, size_t n)
     return h;
 }
 
+/* The longest canonical key: the fixed keys with their longest values,
+ * then every name byte (NULs become commas). */
+static_assert(sizeof "format=binary&units=mm&axes=yup-left&subjects=&bones=" + SRV_SUBOPTS_TEXT_MAX <=
+                  SRV_KEY_MAX,
+              "SRV_KEY_MAX holds every canonical option string");
+
 int srv_fmt_init(srv_fmt *f, const srv_subopts *opts)
 {
+    char key[SRV_KEY_MAX];
+    int n = srv_subopts_key(opts, key, sizeof key);
+    if (n < 0)
+        return SRV_EINVAL; /* f untouched */
     memset(f, 0, sizeof *f);
     srv_subopts_copy(&f->opts, opts);
-    int n = srv_subopts_key(&f->opts, f->key, sizeof f->key);
-    if (n < 0)
-        return SRV_EINVAL;
+    memcpy(f->key, key, (size_t)n + 1);
     f->key_len = (size_t)n;
     f->hash = fnv1a(f->key, f->key_len);
     return 0;

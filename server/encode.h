@@ -107,7 +107,8 @@ typedef struct srv_fmt {
     const bool *bone_ptr[SRV_FMT_SUBJECTS_MAX];
 } srv_fmt;
 
-/* Sets f from opts (copied). Returns 0 or SRV_EINVAL (key too long). */
+/* Sets f from opts (copied). Returns 0, or SRV_EINVAL (key too long) with f
+ * untouched. */
 int srv_fmt_init(srv_fmt *f, const srv_subopts *opts);
 /* Resolves the subset names against sk (borrowed for the call). Names
  * matching nothing select nothing. */

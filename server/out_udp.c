@@ -278,8 +278,10 @@ static int sub_start(out_udp *o, udp_sub *s, const struct sockaddr *sa, const sr
     peer_name(sa, s->peer, sizeof s->peer);
     s->nframes = 0;
     s->sent = s->dropped = s->errors = 0;
-    if (srv_fmt_init(&s->fmt, opts) < 0)
+    if (srv_fmt_init(&s->fmt, opts) < 0) {
+        srv_log_warn("udp_out", "subscriber %s refused: options too long", s->peer);
         return SRV_EINVAL;
+    }
     send_skeleton(o, s);
     return 0;
 }
@@ -306,11 +308,20 @@ static void on_subscribe(out_udp *o, const struct sockaddr *sa, const proto_inge
         lease = 100;
     udp_sub *s = find_sub(o, sa, h->session);
     if (s) {
-        /* a repeated subscribe renews and may change the options */
+        /* A repeated subscribe renews and may change the options. Options
+         * that give no format refuse the renewal (the old ones and the old
+         * lease stay); new units or axes need the skeleton again in them. */
+        proto_units units = s->fmt.opts.units;
+        proto_axes axes = s->fmt.opts.axes;
+        if (srv_fmt_init(&s->fmt, &opts) < 0) {
+            o->stats.bad_options++;
+            srv_log_warn("udp_out", "renewal from %s refused: options too long", peer);
+            return;
+        }
         o->stats.renewals++;
-        srv_fmt_init(&s->fmt, &opts);
-        if (o->sk)
-            srv_fmt_skeleton(&s->fmt, o->sk);
+        srv_fmt_skeleton(&s->fmt, o->sk);
+        if (s->fmt.opts.units != units || s->fmt.opts.axes != axes)
+            send_skeleton(o, s);
     } else {
         for (size_t i = o->cfg.ntargets; i < o->nsubs && !s; i++)
             if (!o->subs[i].used)
@@ -599,7 +610,8 @@ int srv_udp_output_open(uv_loop_t *loop, const srv_udp_out_config *uc, srv_outpu
         }
         if (r == 0) {
             o->subs[i].is_static = true;
-            r = sub_start(o, &o->subs[i], (const struct sockaddr *)&ts, &opts);
+            if (sub_start(o, &o->subs[i], (const struct sockaddr *)&ts, &opts) < 0)
+                r = SRV_ECONFIG;
         }
     }
     if (r < 0) {

@@ -684,6 +684,7 @@ static void udp_control(int fd, int port, uint8_t type, uint64_t session, uint32
 typedef struct udp_rx {
     proto_reasm *r;
     int skeletons, frames, bad;
+    char skel_units[8];         /* "units" of the last skeleton */
     long last_seq;
     size_t max_dgram;
 } udp_rx;
@@ -707,6 +708,14 @@ static void udp_collect(fx *f, int fd, udp_rx *u, int ms)
             if (m.type == PROTO_INGEST_T_SKELETON_OUT) {
                 u->skeletons++;
                 assert_memory_equal(m.payload, "{\"type\":\"skeleton\"", 18);
+                char head[256];
+                size_t hl = m.len < sizeof head - 1 ? m.len : sizeof head - 1;
+                memcpy(head, m.payload, hl);
+                head[hl] = 0;
+                const char *un = strstr(head, "\"units\":\"");
+                assert_non_null(un);
+                snprintf(u->skel_units, sizeof u->skel_units, "%.*s", (int)strcspn(un + 9, "\""),
+                         un + 9);
             } else if (m.type == PROTO_INGEST_T_FRAME_OUT) {
                 u->frames++;
                 if (m.len >= 4 && memcmp(m.payload, "BCF1", 4) == 0) {
@@ -834,6 +843,50 @@ static void test_udp_static_target_subscribe_heartbeat_and_lease_expiry(void **s
     fx_close(&f);
 }
 
+static void test_udp_renewal_with_new_units_resends_the_skeleton_in_them(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int sport;
+    int dyn = udp_sock(&sport);
+    srv_udp_out_config uc;
+    srv_udp_out_config_init(&uc, NULL);
+    uc.addr.port = 0;
+    srv_output *uo;
+    assert_int_equal(srv_udp_output_open(&f.loop, &uc, &uo), 0);
+    int uport = srv_udp_output_port(uo);
+    uo->ops->skeleton(uo, &f.sk);
+    proto_reasm_config rc = {8, PROTO_INGEST_MSG_MAX, 16};
+    udp_rx ud = {0};
+    assert_int_equal(proto_reasm_new(&rc, &ud.r), 0);
+
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 9, 1, "units=m");
+    udp_collect(&f, dyn, &ud, 30);
+    assert_int_equal(ud.skeletons, 1);
+    assert_string_equal(ud.skel_units, "m");
+    /* the same units and axes: a renewal only */
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 9, 2, "units=m&decimate=2");
+    udp_collect(&f, dyn, &ud, 30);
+    assert_int_equal(srv_udp_output_stats(uo)->renewals, 1);
+    assert_int_equal(ud.skeletons, 1);
+    /* new units: the skeleton again, in them, before the next frame */
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 9, 3, "units=mm");
+    udp_collect(&f, dyn, &ud, 30);
+    assert_int_equal(srv_udp_output_stats(uo)->renewals, 2);
+    assert_int_equal(ud.skeletons, 2);
+    assert_string_equal(ud.skel_units, "mm");
+    /* new axes too */
+    udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 9, 4, "units=mm&axes=yup");
+    udp_collect(&f, dyn, &ud, 30);
+    assert_int_equal(ud.skeletons, 3);
+    assert_int_equal(srv_udp_output_stats(uo)->subscribes, 1);
+    assert_int_equal(srv_udp_output_stats(uo)->bad_options, 0);
+    uo->ops->close(uo, tu_output_closed_cb);
+    proto_reasm_free(ud.r);
+    close(dyn);
+    fx_close(&f);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -847,6 +900,7 @@ int main(void)
         cmocka_unit_test(test_bad_options_get_400_naming_the_option),
         cmocka_unit_test(test_decimation_and_skeleton_change),
         cmocka_unit_test(test_udp_static_target_subscribe_heartbeat_and_lease_expiry),
+        cmocka_unit_test(test_udp_renewal_with_new_units_resends_the_skeleton_in_them),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
