@@ -26,14 +26,26 @@ typedef struct skel_entry {
     srv_buf *buf;
 } skel_entry;
 
+/* nbufs buffers of buf_size bytes. The pool's current slab feeds the free
+ * list; a slab replaced by srv_enc_resize is retired and freed when its
+ * last buffer comes back. */
+typedef struct enc_slab {
+    size_t nbufs, buf_size;
+    size_t out;                 /* buffers taken and not yet returned */
+    uint8_t *data;
+    srv_buf *hdrs;
+    struct enc_slab *next;      /* the retired list */
+} enc_slab;
+
 struct srv_enc {
     uint32_t magic;
     size_t refs;                /* creator + buffers out */
     bool released;
-    size_t nbufs, buf_size;
-    uint8_t *slab;
-    srv_buf *hdrs;
-    srv_buf *free_list;
+    size_t nbufs, buf_size, max_size;
+    enc_slab *cur;
+    enc_slab *retired;
+    size_t nout;                /* buffers out, every slab */
+    srv_buf *free_list;         /* of cur */
     size_t nfree;
     srv_enc_stats stats;
 
@@ -62,10 +74,60 @@ struct srv_enc {
     skel_entry skel[SKEL_CACHE_MAX];
 };
 
+static void slab_free(enc_slab *sl)
+{
+    if (!sl)
+        return;
+    free(sl->data);
+    free(sl->hdrs);
+    free(sl);
+}
+
+static enc_slab *slab_new(srv_enc *e, size_t nbufs, size_t buf_size)
+{
+    enc_slab *sl = calloc(1, sizeof *sl);
+    if (!sl)
+        return NULL;
+    sl->nbufs = nbufs;
+    sl->buf_size = buf_size;
+    sl->data = malloc(nbufs * buf_size);
+    sl->hdrs = calloc(nbufs, sizeof *sl->hdrs);
+    if (!sl->data || !sl->hdrs) {
+        slab_free(sl);
+        return NULL;
+    }
+    for (size_t i = 0; i < nbufs; i++) {
+        srv_buf *b = &sl->hdrs[i];
+        b->enc = e;
+        b->slab = sl;
+        b->cap = buf_size;
+        b->data = sl->data + i * buf_size;
+    }
+    return sl;
+}
+
+/* Makes sl the slab the free list hands out. */
+static void slab_use(srv_enc *e, enc_slab *sl)
+{
+    e->cur = sl;
+    e->buf_size = sl->buf_size;
+    e->free_list = NULL;
+    /* the free list is LIFO so a steady state touches the same few pages */
+    for (size_t i = sl->nbufs; i-- > 0;) {
+        sl->hdrs[i].next_free = e->free_list;
+        e->free_list = &sl->hdrs[i];
+    }
+    e->nfree = sl->nbufs;
+}
+
 static void enc_free(srv_enc *e)
 {
-    free(e->slab);
-    free(e->hdrs);
+    slab_free(e->cur);
+    while (e->retired) {
+        enc_slab *n = e->retired->next;
+        slab_free(e->retired);
+        e->retired = n;
+    }
     free(e->full_subjects);
     free(e->full_bones);
     free(e->full_gap_names);
@@ -90,7 +152,8 @@ static void enc_unref(srv_enc *e)
 int srv_enc_new(const srv_enc_config *cfg, srv_enc **out)
 {
     if (!cfg || !out || cfg->nbufs == 0 || cfg->buf_size < 64 ||
-        cfg->nbufs > ((size_t)1 << 20) || cfg->buf_size > ((size_t)1 << 30))
+        cfg->nbufs > ((size_t)1 << 20) || cfg->buf_size > ((size_t)1 << 30) ||
+        cfg->max_size > ((size_t)1 << 30) || cfg->nbufs * cfg->buf_size > ((size_t)1 << 34))
         return SRV_EINVAL;
     srv_enc *e = calloc(1, sizeof *e);
     if (!e)
@@ -98,25 +161,79 @@ int srv_enc_new(const srv_enc_config *cfg, srv_enc **out)
     e->magic = ENC_MAGIC;
     e->refs = 1;
     e->nbufs = cfg->nbufs;
-    e->buf_size = cfg->buf_size;
-    e->slab = malloc(cfg->nbufs * cfg->buf_size);
-    e->hdrs = calloc(cfg->nbufs, sizeof *e->hdrs);
-    if (!e->slab || !e->hdrs) {
+    e->max_size = cfg->max_size > cfg->buf_size ? cfg->max_size : cfg->buf_size;
+    enc_slab *sl = slab_new(e, cfg->nbufs, cfg->buf_size);
+    if (!sl) {
         enc_free(e);
         return SRV_ENOMEM;
     }
-    /* the free list is LIFO so a steady state touches the same few pages */
-    for (size_t i = cfg->nbufs; i-- > 0;) {
-        srv_buf *b = &e->hdrs[i];
-        b->enc = e;
-        b->cap = cfg->buf_size;
-        b->data = e->slab + i * cfg->buf_size;
-        b->next_free = e->free_list;
-        e->free_list = b;
-    }
-    e->nfree = cfg->nbufs;
+    slab_use(e, sl);
     *out = e;
     return 0;
+}
+
+int srv_enc_resize(srv_enc *e, size_t buf_size)
+{
+    if (buf_size < 64)
+        buf_size = 64;
+    if (buf_size > e->max_size)
+        buf_size = e->max_size;
+    if (buf_size == e->buf_size)
+        return 0;
+    enc_slab *sl = slab_new(e, e->nbufs, buf_size);
+    if (!sl)
+        return SRV_ENOMEM;
+    enc_slab *old = e->cur;
+    if (old->out == 0) {
+        slab_free(old);
+    } else {
+        old->next = e->retired;
+        e->retired = old;
+    }
+    slab_use(e, sl);
+    return 0;
+}
+
+size_t srv_enc_buf_size(const srv_enc *e)
+{
+    return e->buf_size;
+}
+
+/* Largest JSON text of one number as the frame writer prints it ("%.3f" of
+ * mm, "%.6f" of m) for magnitudes below 1e40: float32 markers (at most
+ * 3.4e38) cannot give more. A frame with a larger value does not fit and
+ * is counted as too big. */
+#define ENC_NUM_MAX 48
+#define ENC_QNUM_MAX 12 /* a quaternion component, "%.7f" of [-1, 1] */
+
+/* Bytes of s as a JSON string, quotes and escapes included. */
+static size_t json_str_max(const char *s)
+{
+    size_t n = 2;
+    for (const unsigned char *p = (const unsigned char *)s; *p; p++)
+        n += (*p == '"' || *p == '\\') ? 2 : *p < 0x20 ? 6 : 1;
+    return n;
+}
+
+size_t srv_enc_frame_size(const srv_skeleton *sk)
+{
+    /* {"type":"frame","frame":..,"rate":..,"timecode":..,"units":..,
+     * the live fields, "subjects":[ ... ]}\n: under 512 bytes */
+    size_t n = 512;
+    size_t nb_all = 0;
+    for (size_t i = 0; sk && i < sk->nsubjects; i++) {
+        const solver_subject *m = sk->subjects[i].model;
+        /* {"name":..,"bones":[],"joint_gaps_mm":{}}, */
+        n += 48 + json_str_max(sk->subjects[i].name);
+        for (size_t b = 0; b < m->nbones; b++) {
+            /* {"name":..,"p":[3],"q":[4],"state":"predicted","err_mm":..,
+             * "markers":%d}, and its gap "name":..,  */
+            n += 136 + 2 * json_str_max(m->bones[b].name) + 5 * ENC_NUM_MAX + 4 * ENC_QNUM_MAX;
+        }
+        nb_all += m->nbones;
+    }
+    size_t bin = PROTO_BIN_HDR_LEN + PROTO_BIN_SUBJ_LEN * (sk ? sk->nsubjects : 0) + PROTO_BIN_BONE_LEN * nb_all;
+    return n > bin ? n : bin;
 }
 
 static void skel_cache_drop(srv_enc *e)
@@ -164,7 +281,8 @@ srv_buf *srv_enc_buf_get(srv_enc *e)
     b->ndgrams = 0;
     b->binary = b->skeleton = false;
     e->refs++;
-    e->stats.in_use = e->nbufs - e->nfree;
+    e->cur->out++;
+    e->stats.in_use = ++e->nout;
     if (e->stats.in_use > e->stats.in_use_max)
         e->stats.in_use_max = e->stats.in_use;
     return b;
@@ -186,10 +304,22 @@ void srv_buf_release(srv_buf *b)
         free(b);
         return;
     }
-    b->next_free = e->free_list;
-    e->free_list = b;
-    e->nfree++;
-    e->stats.in_use = e->nbufs - e->nfree;
+    enc_slab *sl = b->slab;
+    sl->out--;
+    e->stats.in_use = --e->nout;
+    if (sl == e->cur) {
+        b->next_free = e->free_list;
+        e->free_list = b;
+        e->nfree++;
+    } else if (sl->out == 0) {
+        /* the last buffer of a retired slab */
+        for (enc_slab **pp = &e->retired; *pp; pp = &(*pp)->next)
+            if (*pp == sl) {
+                *pp = sl->next;
+                break;
+            }
+        slab_free(sl);
+    }
     enc_unref(e);
 }
 
@@ -470,8 +600,8 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
     return cache_put(e, f, 0, b);
 }
 
-srv_buf *srv_enc_frame_udp(srv_enc *e, const srv_pub *pub, const srv_fmt *f, srv_enc_frag_cb frag,
-                           void *arg)
+srv_buf *srv_enc_frame_udp(srv_enc *e, srv_enc *msgs, const srv_pub *pub, const srv_fmt *f,
+                           srv_enc_frag_cb frag, void *arg)
 {
     frame_begin(e, pub);
     cache_entry *c = cache_find(e, f, 1);
@@ -480,7 +610,11 @@ srv_buf *srv_enc_frame_udp(srv_enc *e, const srv_pub *pub, const srv_fmt *f, srv
         srv_buf_hold(c->buf);
         return c->buf;
     }
-    srv_buf *msg = srv_enc_frame(e, pub, f);
+    /* The message is only read while fragmenting, so a shared one costs
+     * its pool nothing past this frame's cache. */
+    srv_buf *msg = msgs && msgs != e ? srv_enc_frame(msgs, pub, f) : NULL;
+    if (!msg)
+        msg = srv_enc_frame(e, pub, f);
     if (!msg)
         return NULL;
     srv_buf *d = srv_enc_buf_get(e);

@@ -1,17 +1,26 @@
 /* encode.h - the outputs' shared encoding machinery: a refcounted buffer
  * pool sized at startup, per-subscriber formats (srv_fmt), and the
  * per-frame encoding cache that makes each frame encoded once per distinct
- * format key and shared by every subscriber (and every output) using it.
+ * format key and shared by every subscriber using it (and by the UDP
+ * output, which fragments the WebSocket output's messages into its own
+ * datagram sets).
  *
- * DESIGN. An srv_enc owns one slab of nbufs buffers of buf_size bytes,
- * allocated by srv_enc_new and never grown; a free list hands them out.
- * A buffer is immutable once published and refcounted: the cache holds one
- * reference for the frame, every queued write holds one, and the last
- * srv_buf_release puts it back on the free list. Nothing on the frame path
- * allocates: when the pool is empty or a message does not fit buf_size, the
- * encode fails and is counted (srv_enc_stats), and the subscribers lose
- * that frame like any other drop. Skeleton messages (rare: on connect and
- * on reload) are heap buffers with the same refcount rules.
+ * DESIGN. An srv_enc owns a slab of nbufs buffers of buf_size bytes,
+ * allocated by srv_enc_new; a free list hands them out. Each output owns
+ * its pool and sizes nbufs from what its subscribers can hold at once
+ * (queue capacity x subscribers, plus the per-frame cache), so one output's
+ * backlog can never empty another's pool. buf_size follows the skeleton:
+ * srv_enc_resize (called by the outputs when the skeleton changes, never
+ * per frame) swaps in a new slab sized for the largest frame of the new
+ * skeleton (srv_enc_frame_size), up to max_size; the old slab is freed when
+ * its last buffer comes back. A buffer is immutable once published and
+ * refcounted: the cache holds one reference for the frame, every queued
+ * write holds one, and the last srv_buf_release puts it back on the free
+ * list. Nothing on the frame path allocates: when the pool is empty or a
+ * message does not fit buf_size, the encode fails and is counted
+ * (srv_enc_stats), and the subscribers lose that frame like any other drop.
+ * Skeleton messages (rare: on connect and on reload) are heap buffers with
+ * the same refcount rules.
  *
  * The cache is keyed by the canonical option string (srv_subopts_key) plus
  * a kind (a stream message, or the UDP datagram set built from it); the
@@ -58,6 +67,7 @@ typedef struct srv_buf {
     uint16_t ndgrams;
     uint16_t dgram_len[SRV_BUF_DGRAMS_MAX];
     struct srv_buf *next_free;    /* pool's */
+    void *slab;                   /* pool's: the slab holding data */
 } srv_buf;
 
 #define SRV_BUF_DGRAM_STRIDE 1200
@@ -70,7 +80,9 @@ void srv_buf_release(srv_buf *b);
 
 typedef struct srv_enc_config {
     size_t nbufs;       /* buffers in the pool, >= 1 */
-    size_t buf_size;    /* bytes each, >= 64 (UDP datagram sets need 1200 per datagram) */
+    size_t buf_size;    /* bytes each at start, >= 64 (UDP datagram sets need 1200 per
+                           datagram) */
+    size_t max_size;    /* the most srv_enc_resize may give each; 0: buf_size */
 } srv_enc_config;
 
 typedef struct srv_enc_stats {
@@ -91,6 +103,20 @@ void srv_enc_release(srv_enc *e);
 const srv_enc_stats *srv_enc_stats_get(const srv_enc *e);
 size_t srv_enc_nbufs(const srv_enc *e);
 size_t srv_enc_free_count(const srv_enc *e);
+size_t srv_enc_buf_size(const srv_enc *e);
+
+/* Gives every buffer buf_size bytes (clamped to 64..max_size) from now on:
+ * a new slab of nbufs buffers feeds the free list, and buffers out keep
+ * theirs until released (memory for both meanwhile). Not on the frame path:
+ * call when the skeleton changes. Returns 0, or SRV_ENOMEM with the pool
+ * unchanged. */
+int srv_enc_resize(srv_enc *e, size_t buf_size);
+
+/* An upper bound on the bytes of one frame message of sk (borrowed for the
+ * call), JSON or binary, in any units and axes, with live fields, every
+ * subject and bone solved, for values below 1e40 (encode.c). sk NULL: an
+ * empty frame. */
+size_t srv_enc_frame_size(const srv_skeleton *sk);
 
 /* A subscriber's format: its options, canonical key and the subset masks
  * resolved against the current skeleton. Caller storage, no allocation. */
@@ -116,7 +142,7 @@ void srv_fmt_skeleton(srv_fmt *f, const srv_skeleton *sk);
 
 /* The srv_enc to encode pub's frame with: pub->cache when it is an srv_enc
  * (shared across outputs; the daemon clears it), else own (the caller then
- * calls srv_enc_cache_clear(own) after its frame()). */
+ * calls srv_enc_cache_clear(own) after its frame()). own may be NULL. */
 srv_enc *srv_enc_for_pub(srv_enc *own, const srv_pub *pub);
 
 /* The frame message for f: from the cache, or encoded now (JSON or binary,
@@ -129,10 +155,14 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f);
  * (out_udp.c over protocol/ingest.h): it gets dst and fills data,
  * dgram_len and ndgrams and returns 0 or < 0. */
 typedef int (*srv_enc_frag_cb)(const srv_buf *msg, srv_buf *dst, void *arg);
-/* The UDP datagram set of f's frame, cached like srv_enc_frame (kind udp):
- * built by frag(msg, dst, arg) on a miss. New reference or NULL. */
-srv_buf *srv_enc_frame_udp(srv_enc *e, const srv_pub *pub, const srv_fmt *f, srv_enc_frag_cb frag,
-                           void *arg);
+/* The UDP datagram set of f's frame from e's pool, cached in e like
+ * srv_enc_frame (kind udp): built by frag(msg, dst, arg) on a miss. msg is
+ * srv_enc_frame(msgs, ...) when msgs (another output's shared cache) is set
+ * and gives one, else srv_enc_frame(e, ...): the set, the only buffer a
+ * subscriber queues, is always e's, and a shared message is held only by
+ * msgs's cache. New reference or NULL. */
+srv_buf *srv_enc_frame_udp(srv_enc *e, srv_enc *msgs, const srv_pub *pub, const srv_fmt *f,
+                           srv_enc_frag_cb frag, void *arg);
 
 /* The skeleton message in f's units and axes (always JSON text), cached per
  * skeleton generation. New reference (a heap buffer) or NULL on ENOMEM. */

@@ -12,7 +12,10 @@
 
 #define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
 
-#define UDP_BUF_SIZE ((size_t)PROTO_INGEST_FRAGS_MAX * SRV_BUF_DGRAM_STRIDE)
+/* A datagram set is at most PROTO_INGEST_FRAGS_MAX datagrams; buffers are
+ * sized for the skeleton's largest frame (udp_skeleton). */
+#define UDP_BUF_MAX ((size_t)PROTO_INGEST_FRAGS_MAX * SRV_BUF_DGRAM_STRIDE)
+#define UDP_BUF_START ((size_t)4 * SRV_BUF_DGRAM_STRIDE)
 
 typedef struct udp_sub {
     bool used, is_static, removing;
@@ -418,6 +421,23 @@ static void sweep_cb(uv_timer_t *t)
 static void udp_skeleton(srv_output *base, const srv_skeleton *sk)
 {
     out_udp *o = container_of(base, out_udp, base);
+    /* one buffer holds the datagram set of the largest frame (and so the
+     * frame message it is cut from) */
+    size_t need = srv_enc_frame_size(sk);
+    int nd = proto_ingest_fragment_count(need, 0);
+    if (nd < 0 || nd > SRV_BUF_DGRAMS_MAX) {
+        srv_log_warn("udp_out", "frames of this skeleton may reach %zu bytes; those over %d "
+                     "datagrams are not sent", need, PROTO_INGEST_FRAGS_MAX);
+        nd = SRV_BUF_DGRAMS_MAX;
+    }
+    size_t size = (size_t)nd * SRV_BUF_DGRAM_STRIDE, old = srv_enc_buf_size(o->enc);
+    if (srv_enc_resize(o->enc, size) < 0)
+        srv_log_warn("udp_out", "out of memory for %zu buffers of %zu bytes; keeping %zu",
+                     srv_enc_nbufs(o->enc), size, old);
+    else if (srv_enc_buf_size(o->enc) != old)
+        srv_log_info("udp_out", "datagram set buffers: %zu x %zu bytes (%.1f MiB)",
+                     srv_enc_nbufs(o->enc), srv_enc_buf_size(o->enc),
+                     (double)srv_enc_nbufs(o->enc) * (double)srv_enc_buf_size(o->enc) / 1048576.0);
     o->sk = sk;
     for (size_t i = 0; i < o->nsubs; i++)
         if (o->subs[i].used && !o->subs[i].removing)
@@ -427,13 +447,17 @@ static void udp_skeleton(srv_output *base, const srv_skeleton *sk)
 static void udp_frame(srv_output *base, const srv_pub *pub)
 {
     out_udp *o = container_of(base, out_udp, base);
-    srv_enc *e = srv_enc_for_pub(o->enc, pub);
+    /* Messages may come from the shared cache (encoded once for both
+     * outputs), but every datagram set, the buffers our queues hold, is
+     * from our own pool: a backed-up UDP subscriber never takes buffers the
+     * WebSocket output needs. */
+    srv_enc *shared = srv_enc_for_pub(NULL, pub);
     frag_arg a = {o, PROTO_INGEST_T_FRAME_OUT, ++o->seq};
     for (size_t i = 0; i < o->nsubs; i++) {
         udp_sub *s = &o->subs[i];
         if (!s->used || s->removing || s->nframes++ % s->fmt.opts.decimate)
             continue;
-        srv_buf *b = srv_enc_frame_udp(e, pub, &s->fmt, frag_into, &a);
+        srv_buf *b = srv_enc_frame_udp(o->enc, shared, pub, &s->fmt, frag_into, &a);
         if (!b) {
             o->stats.encode_failed++;
             continue;
@@ -441,8 +465,7 @@ static void udp_frame(srv_output *base, const srv_pub *pub)
         sub_push(s, b);
         srv_buf_release(b);
     }
-    if (e == o->enc)
-        srv_enc_cache_clear(o->enc);
+    srv_enc_cache_clear(o->enc);
 }
 
 static void udp_health(srv_output *base, json_t *subs)
@@ -564,7 +587,10 @@ int srv_udp_output_open(uv_loop_t *loop, const srv_udp_out_config *uc, srv_outpu
     size_t cap = uc->queue_depth + 1;
     o->subs = calloc(o->nsubs ? o->nsubs : 1, sizeof *o->subs);
     o->qmem = calloc((o->nsubs ? o->nsubs : 1) * cap, sizeof *o->qmem);
-    srv_enc_config ec = {o->nsubs * (cap + 1) + SRV_ENC_CACHE_MAX, UDP_BUF_SIZE};
+    /* Every buffer we can be holding: each subscriber's queue of cap sets,
+     * the frame's cache (sets and our own messages), and the one message
+     * being fragmented when the cache is full. */
+    srv_enc_config ec = {o->nsubs * cap + SRV_ENC_CACHE_MAX + 1, UDP_BUF_START, UDP_BUF_MAX};
     int r = (o->subs && o->qmem) ? srv_enc_new(&ec, &o->enc) : SRV_ENOMEM;
     if (r < 0) {
         free(o->subs);

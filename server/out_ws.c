@@ -9,8 +9,11 @@
 
 #define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
 
-/* a frame must fit one buffer; a larger one is counted in encode_failed */
-#define WS_BUF_SIZE ((size_t)256 << 10)
+/* A frame must fit one buffer; a larger one is counted in encode_failed.
+ * Buffers are sized for the skeleton's largest frame (srv_enc_frame_size,
+ * rounded up to WS_BUF_ROUND) and never beyond WS_BUF_MAX. */
+#define WS_BUF_MAX ((size_t)256 << 10)
+#define WS_BUF_ROUND ((size_t)4096)
 
 typedef struct out_ws {
     srv_output base;
@@ -23,6 +26,21 @@ typedef struct out_ws {
 static void ws_skeleton(srv_output *o, const srv_skeleton *sk)
 {
     out_ws *w = container_of(o, out_ws, base);
+    size_t need = srv_enc_frame_size(sk);
+    size_t size = (need + WS_BUF_ROUND - 1) / WS_BUF_ROUND * WS_BUF_ROUND;
+    if (size > WS_BUF_MAX) {
+        srv_log_warn("websocket", "frames of this skeleton may reach %zu bytes; those over %zu are "
+                     "not sent (bonecap_ws_encode_failed_total)", need, WS_BUF_MAX);
+        size = WS_BUF_MAX;
+    }
+    size_t old = srv_enc_buf_size(w->enc);
+    if (srv_enc_resize(w->enc, size) < 0)
+        srv_log_warn("websocket", "out of memory for %zu buffers of %zu bytes; keeping %zu",
+                     srv_enc_nbufs(w->enc), size, old);
+    else if (srv_enc_buf_size(w->enc) != old)
+        srv_log_info("websocket", "frame buffers: %zu x %zu bytes (%.1f MiB)", srv_enc_nbufs(w->enc),
+                     srv_enc_buf_size(w->enc),
+                     (double)srv_enc_nbufs(w->enc) * (double)srv_enc_buf_size(w->enc) / 1048576.0);
     srv_http_skeleton(w->http, sk);
 }
 
@@ -83,7 +101,14 @@ static const srv_output_ops ws_ops = {
 int srv_ws_output_open(uv_loop_t *loop, const srv_http_config *hc, const srv_http_hooks *hooks,
                        const srv_enc_config *ec, srv_output **out)
 {
-    srv_enc_config def = {hc->max_ws * (hc->queue_depth + 4) + SRV_ENC_CACHE_MAX, WS_BUF_SIZE};
+    /* Every buffer one can be holding: each subscriber's queue (queue_depth
+     * frames + 4 entries for control frames, srv_http_new's qcap), plus one
+     * per entry of the frame's cache, which also holds the messages the UDP
+     * output borrows to fragment. Buffers start at one WS_BUF_ROUND and
+     * follow the skeleton (ws_skeleton). */
+    size_t max_ws = hc->max_ws < hc->max_conns ? hc->max_ws : hc->max_conns;
+    srv_enc_config def = {max_ws * (hc->queue_depth + 4) + SRV_ENC_CACHE_MAX, WS_BUF_ROUND,
+                          WS_BUF_MAX};
     srv_enc *enc = NULL;
     int r = srv_enc_new(ec ? ec : &def, &enc);
     if (r < 0)

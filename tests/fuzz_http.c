@@ -114,7 +114,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         h->cfg.max_conns = 1;
         h->cfg.max_ws = 1;
         h->hooks = (srv_http_hooks){fz_health, fz_metrics, NULL};
-        srv_enc_config ec = {64, 4096};
+        srv_enc_config ec = {64, 4096, 0};
         srv_enc_new(&ec, &h->enc);
         h->nslots = 1;
         h->slots = calloc(1, sizeof *h->slots);

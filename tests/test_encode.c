@@ -173,7 +173,7 @@ static void test_cache_shares_one_buffer_per_format_key(void **state)
     fake f;
     fake_init(&f);
     srv_enc *e;
-    srv_enc_config cfg = {8, 4096};
+    srv_enc_config cfg = {8, 4096, 0};
     assert_int_equal(srv_enc_new(&cfg, &e), 0);
     fmt_of(&fa, "decimate=2", &f.sk);
     fmt_of(&fb, "units=m&decimate=5", &f.sk); /* same key as fa */
@@ -220,7 +220,7 @@ static void test_pool_exhaustion_is_counted_and_recovers(void **state)
     fake f;
     fake_init(&f);
     srv_enc *e;
-    srv_enc_config cfg = {2, 4096};
+    srv_enc_config cfg = {2, 4096, 0};
     assert_int_equal(srv_enc_new(&cfg, &e), 0);
     fmt_of(&fa, "", &f.sk);
     fmt_of(&fc, "format=binary", &f.sk);
@@ -239,7 +239,7 @@ static void test_pool_exhaustion_is_counted_and_recovers(void **state)
     assert_int_equal(d->refs, 1);
     srv_buf_release(d);
     /* too big for the buffer size */
-    srv_enc_config small = {2, 300};
+    srv_enc_config small = {2, 300, 0};
     assert_int_equal(srv_enc_new(&small, &e), 0);
     assert_non_null((d = srv_enc_frame(e, &f.pub, &fc))); /* binary fits */
     srv_buf_release(d);
@@ -247,6 +247,98 @@ static void test_pool_exhaustion_is_counted_and_recovers(void **state)
     assert_int_equal(srv_enc_stats_get(e)->too_big, 1);
     srv_enc_release(e);
     fake_fini(&f);
+}
+
+static void test_frame_size_bounds_the_largest_frame_of_the_skeleton(void **state)
+{
+    fake f;
+    fake_init(&f);
+    /* the worst case the bound covers: escaped long names, every value at
+     * the float32 limit, the longest state, every live field at its widest */
+    snprintf(f.subj[1]->bones[1].name, sizeof f.subj[1]->bones[1].name, "%s",
+             "\"\\\x01\x02\x03\x04\x05\x06\x07\x08\x09\x0a\x0b\x0c\x0d\x0e\x0f\x10\x11\x12\x13\x14"
+             "\x15\x16\x17\x18\x19\x1a\x1b\x1c\x1d\x1e\x1f\x01\x02\x03\x04\x05\x06\x07\x08\x09\x0a"
+             "\x0b\x0c\x0d");
+    for (int s = 0; s < 2; s++)
+        for (int b = 0; b < 2; b++) {
+            solver_pose *p = &f.poses[s][b];
+            p->p[0] = p->p[1] = p->p[2] = -3.4e38;
+            p->q[0] = p->q[1] = p->q[2] = p->q[3] = -1;
+            p->err_mm = 3.4e38;
+            p->markers = -2000000000;
+            p->state = SOLVER_PREDICTED;
+            f.gaps[s][b] = -3.4e38;
+        }
+    f.pub.seq = 4000000000u;
+    f.pub.frame = 4000000000u;
+    f.pub.rate = -1.23456e-300;
+    f.pub.capture_ns = f.pub.recv_ns = f.pub.solved_ns = f.pub.publish_ns = UINT64_MAX;
+    snprintf(f.pub.timecode, sizeof f.pub.timecode, "99:99:99;99.999");
+    size_t bound = srv_enc_frame_size(&f.sk);
+    srv_enc *e;
+    srv_enc_config cfg = {8, bound, 0};
+    assert_int_equal(srv_enc_new(&cfg, &e), 0);
+    const char *qs[] = {"units=mm&axes=yup-left", "units=m&axes=yup", "format=binary&units=mm"};
+    for (size_t i = 0; i < 3; i++) {
+        fmt_of(&fa, qs[i], &f.sk);
+        srv_buf *b = srv_enc_frame(e, &f.pub, &fa);
+        assert_non_null(b);
+        assert_true(b->len < bound);
+        srv_buf_release(b);
+    }
+    assert_int_equal(srv_enc_stats_get(e)->too_big, 0);
+    srv_enc_release(e);
+    /* the bound grows with the skeleton */
+    srv_skeleton one = {1, 1, f.views};
+    assert_true(srv_enc_frame_size(&one) < bound);
+    assert_true(srv_enc_frame_size(NULL) >= 512);
+    fake_fini(&f);
+}
+
+static void test_resize_swaps_the_slab_and_frees_the_old_one_when_its_buffers_return(void **state)
+{
+    srv_enc *e;
+    srv_enc_config cfg = {4, 256, 8192};
+    assert_int_equal(srv_enc_new(&cfg, &e), 0);
+    assert_int_equal(srv_enc_buf_size(e), 256);
+    srv_buf *old = srv_enc_buf_get(e);
+    assert_non_null(old);
+    memset(old->data, 0xab, old->cap);
+    assert_int_equal(srv_enc_resize(e, 5000), 0);
+    assert_int_equal(srv_enc_buf_size(e), 5000);
+    /* the new slab's buffers are all free; the one out keeps its memory */
+    assert_int_equal(srv_enc_free_count(e), 4);
+    assert_int_equal(srv_enc_stats_get(e)->in_use, 1);
+    srv_buf *b[4];
+    for (int i = 0; i < 4; i++) {
+        b[i] = srv_enc_buf_get(e);
+        assert_non_null(b[i]);
+        assert_int_equal(b[i]->cap, 5000);
+        memset(b[i]->data, i, b[i]->cap);
+    }
+    assert_null(srv_enc_buf_get(e));
+    assert_int_equal(srv_enc_stats_get(e)->in_use, 5);
+    assert_int_equal(old->cap, 256);
+    assert_int_equal(old->data[255], 0xab);
+    /* an old buffer coming back does not join the new free list */
+    srv_buf_release(old);
+    assert_int_equal(srv_enc_free_count(e), 0);
+    assert_int_equal(srv_enc_stats_get(e)->in_use, 4);
+    for (int i = 0; i < 4; i++)
+        srv_buf_release(b[i]);
+    assert_int_equal(srv_enc_free_count(e), 4);
+    /* clamped to max_size and to 64; the same size changes nothing */
+    assert_int_equal(srv_enc_resize(e, 1 << 20), 0);
+    assert_int_equal(srv_enc_buf_size(e), 8192);
+    assert_int_equal(srv_enc_resize(e, 8192), 0);
+    assert_int_equal(srv_enc_resize(e, 1), 0);
+    assert_int_equal(srv_enc_buf_size(e), 64);
+    /* a retired slab with buffers out outlives the pool's creator */
+    srv_buf *last = srv_enc_buf_get(e);
+    assert_int_equal(srv_enc_resize(e, 128), 0);
+    srv_enc_release(e);
+    assert_int_equal(last->cap, 64);
+    srv_buf_release(last);
 }
 
 /* ---- binary frames ---- */
@@ -428,6 +520,8 @@ int main(void)
         cmocka_unit_test(test_axes_commute_with_rotation),
         cmocka_unit_test(test_cache_shares_one_buffer_per_format_key),
         cmocka_unit_test(test_pool_exhaustion_is_counted_and_recovers),
+        cmocka_unit_test(test_frame_size_bounds_the_largest_frame_of_the_skeleton),
+        cmocka_unit_test(test_resize_swaps_the_slab_and_frees_the_old_one_when_its_buffers_return),
         cmocka_unit_test(test_binary_golden_bytes_and_round_trip),
         cmocka_unit_test(test_binary_decode_rejects_truncation_and_corruption),
         cmocka_unit_test(test_json_live_fields_and_solve_output_unchanged),

@@ -31,6 +31,23 @@
 #include "solver/subject.h"
 #include "tests/testutil.h"
 
+#include <sys/syscall.h>
+
+/* UDP sends to this port (network order; 0: none) fail with EAGAIN, so the
+ * UDP output's socket looks full for that subscriber: libuv's sendmsg is
+ * this one (the queued path, sendmmsg, is a raw syscall in libuv and still
+ * sends, but its callback waits for the loop). */
+static uint16_t blocked_port;
+ssize_t sendmsg(int fd, const struct msghdr *m, int flags)
+{
+    const struct sockaddr_in *to = m ? m->msg_name : NULL;
+    if (blocked_port && to && to->sin_family == AF_INET && to->sin_port == blocked_port) {
+        errno = EAGAIN;
+        return -1;
+    }
+    return syscall(SYS_sendmsg, fd, m, flags);
+}
+
 /* ---- fixture: a subject, a skeleton, a server ---- */
 
 typedef struct fx {
@@ -887,6 +904,109 @@ static void test_udp_renewal_with_new_units_resends_the_skeleton_in_them(void **
     fx_close(&f);
 }
 
+/* The daemon's dispatch: every output sees the frame with the WebSocket
+ * output's encoder as the shared cache, which is cleared after both. The
+ * UDP output goes first here (the daemon's order is the order outputs were
+ * added), so a shared pool it had emptied would fail the WebSocket encode. */
+static void fx_publish_both(fx *f, srv_output *uo)
+{
+    f->seq++;
+    for (int i = 0; i < 3; i++) {
+        solver_pose *p = &f->poses[i];
+        memset(p, 0, sizeof *p);
+        p->p[0] = 10.0 * f->seq, p->p[1] = 20.0 * i, p->p[2] = 900.0;
+        p->q[3] = 1;
+        p->state = SOLVER_TRACKED;
+        p->markers = 3;
+        f->gaps[i] = i ? 0.25 * i : NAN;
+    }
+    srv_pub_subject ps = {&f->view, f->poses, f->gaps, true};
+    srv_pub pub;
+    memset(&pub, 0, sizeof pub);
+    pub.seq = f->seq;
+    pub.frame = 100 + f->seq;
+    pub.rate = 250;
+    pub.publish_ns = f->seq;
+    pub.nsubjects = 1;
+    pub.subjects = &ps;
+    srv_enc *we = srv_ws_output_enc(f->out);
+    pub.cache = we;
+    uo->ops->frame(uo, &pub);
+    f->out->ops->frame(f->out, &pub);
+    srv_enc_cache_clear(we);
+}
+
+static void test_backed_up_udp_subscribers_cost_websocket_subscribers_no_frame(void **state)
+{
+    fx f;
+    fx_open(&f, 16);
+    int fd = tu_tcp_connect(f.port, 0);
+    rx r = {0};
+    assert_int_equal(ws_handshake(&f, fd, &r, "/stream"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1); /* skeleton */
+    free(msg);
+
+    /* 32 UDP subscribers, each with a format of its own, on one port */
+    int sport;
+    int dyn = udp_sock(&sport);
+    srv_udp_out_config uc;
+    srv_udp_out_config_init(&uc, NULL);
+    uc.addr.port = 0;
+    uc.queue_depth = 16;
+    assert_int_equal(uc.max_subscribers, 32);
+    srv_output *uo;
+    assert_int_equal(srv_udp_output_open(&f.loop, &uc, &uo), 0);
+    uo->ops->skeleton(uo, &f.sk);
+    int uport = srv_udp_output_port(uo);
+    for (uint32_t i = 0; i < 32; i++) {
+        char q[64];
+        snprintf(q, sizeof q, "subjects=Pat,X%u", i);
+        udp_control(dyn, uport, PROTO_INGEST_T_SUBSCRIBE, 100 + i, 1, q);
+    }
+    pump(&f, 50);
+    assert_int_equal(srv_udp_output_stats(uo)->subscribes, 32);
+
+    /* Their socket stops taking datagrams while 40 frames are published
+     * (the loop does not run, so no send completes): each UDP queue backs
+     * up with datagram sets and drops its oldest. */
+    blocked_port = htons((uint16_t)sport);
+    for (int i = 0; i < 40; i++)
+        fx_publish_both(&f, uo);
+
+    /* the WebSocket subscriber got every frame, in order */
+    for (int i = 1; i <= 40; i++) {
+        assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1);
+        json_t *j = json_loads(msg, 0, NULL);
+        assert_non_null(j);
+        assert_int_equal(json_int(j, "seq"), i);
+        json_decref(j);
+        free(msg);
+    }
+    const srv_enc_stats *ws = srv_enc_stats_get(srv_ws_output_enc(f.out));
+    assert_int_equal(ws->pool_empty, 0);
+    assert_int_equal(srv_http_stats_get(f.http)->encode_failed, 0);
+    json_t *subs = json_array();
+    f.out->ops->health(f.out, subs);
+    assert_int_equal(json_int(json_array_get(subs, 0), "dropped"), 0);
+    assert_int_equal(json_int(json_array_get(subs, 0), "encode_failed"), 0);
+    json_decref(subs);
+    /* The UDP sets lived in the UDP output's pool: the WebSocket pool held
+     * at most its subscriber's queue (16 + 4) and one frame's messages (its
+     * own and the 32 the UDP output fragmented), never the 32 x 17 sets. */
+    assert_true(ws->in_use_max <= 20 + 33);
+    /* and each UDP queue did back up: 17 sets kept, the rest dropped */
+    assert_true(srv_udp_output_stats(uo)->dropped >= 32 * (40 - 17));
+    assert_int_equal(srv_udp_output_stats(uo)->encode_failed, 0);
+    blocked_port = 0;
+    uo->ops->close(uo, tu_output_closed_cb);
+    close(dyn);
+    close(fd);
+    free(r.buf);
+    fx_close(&f);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -901,6 +1021,7 @@ int main(void)
         cmocka_unit_test(test_decimation_and_skeleton_change),
         cmocka_unit_test(test_udp_static_target_subscribe_heartbeat_and_lease_expiry),
         cmocka_unit_test(test_udp_renewal_with_new_units_resends_the_skeleton_in_them),
+        cmocka_unit_test(test_backed_up_udp_subscribers_cost_websocket_subscribers_no_frame),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
