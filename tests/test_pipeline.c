@@ -364,9 +364,12 @@ static void test_tiny_rings_and_slots_drop_and_count_and_never_block(void **stat
     assert_int_equal(acquired, 4);
     assert_int_equal(refused, NFRAMES - 4);
     assert_int_equal(srv_counter_get(&st->frames_dropped), NFRAMES - 4);
-    /* One worker's ring holds 2 jobs; 4 frames x 2 subjects were offered. */
+    /* One worker's ring holds 2 jobs; 4 frames x 2 subjects were offered.
+     * The worker runs meanwhile, so how many it took off the ring in time
+     * depends on scheduling: at most 6 can be dropped, and every drop must
+     * show as an unsolved subject below. */
     uint64_t jd = srv_counter_get(&st->jobs_dropped);
-    assert_true(jd >= 4 && jd <= 6);
+    assert_true(jd <= 6);
     while (c.published < acquired)
         uv_run(&loop, UV_RUN_ONCE);
     assert_int_equal(c.published, 4);
@@ -375,7 +378,7 @@ static void test_tiny_rings_and_slots_drop_and_count_and_never_block(void **stat
     assert_int_equal(srv_counter_get(&st->subjects_solved), 8 - jd);
     assert_int_equal(srv_counter_get(&st->frames_solved) + srv_counter_get(&st->frames_incomplete),
                      4);
-    assert_true(srv_counter_get(&st->frames_incomplete) >= 2);
+    assert_int_equal(srv_counter_get(&st->frames_incomplete) > 0, jd > 0);
     closed = 0;
     srv_pipeline_close(p, closed_cb, NULL);
     assert_int_equal(uv_run(&loop, UV_RUN_DEFAULT), 0);
@@ -584,15 +587,20 @@ static void test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_
     assert_int_equal(t.generation, 2);
     assert_int_equal(t.order_errors, 0);
     assert_int_equal(t.frames_after_reload, 20);
-    assert_int_equal(cache_token, (int)t.frames);   /* cleared once per frame */
+    /* cleared once per dispatched frame; frames still in flight when the
+     * output closed at shutdown are dispatched too, so the output may have
+     * seen fewer */
     const srv_pipeline_stats *st = srv_daemon_stats(d);
-    assert_int_equal(srv_counter_get(&st->frames_published), t.frames);
+    assert_int_equal(cache_token, (int)srv_counter_get(&st->frames_published));
+    assert_true(t.frames <= srv_counter_get(&st->frames_published));
+    assert_true(t.frames + 8 >= srv_counter_get(&st->frames_published));
 
     srv_text txt;
     srv_text_init(&txt);
     assert_int_equal(srv_metrics_text(d, &txt), 0);
     char want[96];
-    snprintf(want, sizeof want, "\nbonecap_frames_published_total %zu\n", t.frames);
+    snprintf(want, sizeof want, "\nbonecap_frames_published_total %llu\n",
+             (unsigned long long)srv_counter_get(&st->frames_published));
     assert_non_null(strstr(txt.buf, want));
     assert_non_null(strstr(txt.buf, "bonecap_receive_to_publish_seconds_bucket{le=\"+Inf\"}"));
     assert_null(strstr(txt.buf, "bonecap_test_output"));   /* closed outputs are gone */
