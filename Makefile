@@ -4,6 +4,7 @@
 #   make bench      solver benchmarks (prints a table and BENCH lines)
 #   make run        build and run the main job on the built-in default
 #   make fuzz       build libFuzzer targets (clang), see tests/fuzz_*.c
+#   make format     clang-format every source (make test runs format-check)
 
 CC      ?= cc
 OPT     ?= -O2 -g
@@ -36,7 +37,7 @@ LIB_CLIENTS := $(B)/libbonecap_clients.a
 LIB_SERVER  := $(B)/libbonecap_server.a
 LIBS        := $(LIB_SERVER) $(LIB_CLIENTS) $(LIB_SOLVER) $(LIB_PROTO)
 
-.PHONY: all test bench run fuzz clean deps check-data asan tsan soak
+.PHONY: all test bench run fuzz clean deps check-data asan tsan soak format format-check
 all: $(B)/bonecap $(LIB_PROTO) $(LIB_SOLVER) $(if $(wildcard server/main.c),$(B)/bonecapd)
 
 deps:
@@ -76,9 +77,16 @@ $(B)/bench/%: $(B)/bench/%.o $(LIBS)
 # Every test binary runs from the repository root. BONECAP_DATA (default
 # ../shared/data) points at the real recordings; tests that need them say so
 # and skip when the folder is absent.
-test: deps
+test: deps format-check
 	@$(MAKE) --no-print-directory all $(TEST_BIN)
 	@scripts/run-tests.sh $(TEST_BIN)
+
+# Every C source and header formatted by .clang-format (clang-format 14).
+FORMAT_SRC = $(shell find protocol solver server clients tests bench -name '*.[ch]')
+format-check:
+	@clang-format --dry-run --Werror $(FORMAT_SRC) && echo "format-check: $(words $(FORMAT_SRC)) files formatted"
+format:
+	clang-format -i $(FORMAT_SRC)
 
 bench: all $(BENCH_BIN)
 	@for b in $(BENCH_BIN); do echo "== $$b"; $$b || exit 1; done

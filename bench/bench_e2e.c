@@ -78,11 +78,11 @@
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define DAEMON "build/bonecapd"
 #define RATE 250.0
-#define MAX_SUBJECTS 32     /* the daemon's SRV_SUBJECTS_MAX */
+#define MAX_SUBJECTS 32 /* the daemon's SRV_SUBJECTS_MAX */
 #define MAX_WS 32
 #define MAX_UDP 8
-#define SYNTH_GENERATORS 4  /* distinct walks; other subjects are shifted copies */
-#define HIST_BINS 65536     /* 1 us bins; slower frames land in the last one */
+#define SYNTH_GENERATORS 4 /* distinct walks; other subjects are shifted copies */
+#define HIST_BINS 65536    /* 1 us bins; slower frames land in the last one */
 #define WS_BUF (1u << 20)
 
 /* ------------------------------------------------------------ helpers --- */
@@ -131,7 +131,8 @@ static int free_port(int type)
 
 static struct sockaddr_in loopback(int port)
 {
-    struct sockaddr_in a = {.sin_family = AF_INET, .sin_port = htons((uint16_t)port),
+    struct sockaddr_in a = {.sin_family = AF_INET,
+                            .sin_port = htons((uint16_t)port),
                             .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
     return a;
 }
@@ -286,8 +287,8 @@ static int alloc_counter_init(alloc_counter *ac, const char *dir)
     if (!f || fputs(interposer_src, f) < 0 || fclose(f) != 0)
         return -1;
     const char *cc = getenv("CC");
-    snprintf(cmd, sizeof cmd, "%s -O2 -std=c11 -shared -fPIC -o %s %s", cc && *cc ? cc : "cc", ac->so,
-             src);
+    snprintf(cmd, sizeof cmd, "%s -O2 -std=c11 -shared -fPIC -o %s %s", cc && *cc ? cc : "cc",
+             ac->so, src);
     if (system(cmd) != 0)
         return -1;
     int fd = open(ac->file, O_RDWR | O_CREAT | O_TRUNC, 0600);
@@ -329,7 +330,8 @@ static char *http_get(int port, const char *path)
         return NULL;
     }
     char req[256];
-    int n = snprintf(req, sizeof req, "GET %s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", path);
+    int n =
+        snprintf(req, sizeof req, "GET %s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", path);
     if (write(fd, req, (size_t)n) != n) {
         close(fd);
         return NULL;
@@ -525,20 +527,20 @@ typedef struct sender {
     int fd;
     uint64_t session;
     uint32_t seq;
-    uint32_t total_frames;        /* frames 1..total_frames */
-    int64_t start_mono;           /* deadline of frame 1 */
+    uint32_t total_frames; /* frames 1..total_frames */
+    int64_t start_mono;    /* deadline of frame 1 */
     const solver_subject *model;
     solver_synth *gen[SYNTH_GENERATORS];
-    double *xyz;                  /* [nmarkers][3] */
+    double *xyz; /* [nmarkers][3] */
     proto_ingest_layout *layout;
     proto_ingest_frame *frame;
     uint8_t *msg;
     size_t msg_cap;
     _Atomic uint32_t last_sent;
-    uint32_t win_lo, win_hi;      /* lateness is counted for these frames only */
+    uint32_t win_lo, win_hi; /* lateness is counted for these frames only */
     uint64_t late, send_errors;
     int64_t max_late_ns;
-    hist wake;                    /* wake-up lateness in the window */
+    hist wake; /* wake-up lateness in the window */
     pthread_t th;
 } sender;
 
@@ -663,7 +665,8 @@ static int sender_init(sender *s, const solver_subject *model, int nsubjects, in
         sd->nmarkers = nm;
         sd->first_marker = (size_t)i * nm;
         for (size_t m = 0; m < nm; m++)
-            snprintf(l->markers[(size_t)i * nm + m], sizeof l->markers[0], "%s", model->markers[m].name);
+            snprintf(l->markers[(size_t)i * nm + m], sizeof l->markers[0], "%s",
+                     model->markers[m].name);
     }
     l->nsubjects = (size_t)nsubjects;
     l->nmarkers = (size_t)nsubjects * nm;
@@ -711,7 +714,7 @@ typedef struct sub {
     /* WebSocket reader */
     uint8_t *buf;
     size_t len, cap;
-    uint8_t *msg;                 /* a message assembled from continuation frames */
+    uint8_t *msg; /* a message assembled from continuation frames */
     size_t msg_len, msg_cap;
     int msg_op;
     /* UDP */
@@ -719,7 +722,7 @@ typedef struct sub {
     uint64_t session;
     uint32_t seq;
     /* results */
-    uint8_t *seen;                /* [total_frames + 1] */
+    uint8_t *seen; /* [total_frames + 1] */
     uint64_t frames, skeletons, dups, bad, window_frames;
 } sub;
 
@@ -740,7 +743,8 @@ typedef struct receiver {
     int64_t last_hb;
 } receiver;
 
-static void record(receiver *r, sub *s, long frame, uint64_t capture, int64_t t, const uint64_t *live)
+static void record(receiver *r, sub *s, long frame, uint64_t capture, int64_t t,
+                   const uint64_t *live)
 {
     s->frames++;
     if (frame < 1 || (uint64_t)frame > r->total_frames) {
@@ -798,8 +802,10 @@ static void ws_message(receiver *r, sub *s, int op, const uint8_t *data, size_t 
         size_t head = len < 600 ? len : 600;
         const char *c = (const char *)data;
         uint64_t frame, live[4];
-        if (!json_u64(c, head, "\"frame\":", &frame) || !json_u64(c, head, "\"capture_ns\":", &live[0]) ||
-            !json_u64(c, head, "\"recv_ns\":", &live[1]) || !json_u64(c, head, "\"solved_ns\":", &live[2]) ||
+        if (!json_u64(c, head, "\"frame\":", &frame) ||
+            !json_u64(c, head, "\"capture_ns\":", &live[0]) ||
+            !json_u64(c, head, "\"recv_ns\":", &live[1]) ||
+            !json_u64(c, head, "\"solved_ns\":", &live[2]) ||
             !json_u64(c, head, "\"publish_ns\":", &live[3])) {
             s->bad++;
             return;
@@ -958,10 +964,12 @@ static int udp_control(sub *s, int port, uint8_t type, const char *query)
             return -1;
         len = (size_t)n;
     }
-    if (proto_ingest_fragment_into(type, s->session, s->seq++, msg, len, 0, dg, sizeof dg, lens, 1) != 1)
+    if (proto_ingest_fragment_into(type, s->session, s->seq++, msg, len, 0, dg, sizeof dg, lens,
+                                   1) != 1)
         return -1;
     struct sockaddr_in a = loopback(port);
-    return sendto(s->fd, dg, lens[0], 0, (struct sockaddr *)&a, sizeof a) == (ssize_t)lens[0] ? 0 : -1;
+    return sendto(s->fd, dg, lens[0], 0, (struct sockaddr *)&a, sizeof a) == (ssize_t)lens[0] ? 0
+                                                                                              : -1;
 }
 
 /* Blocking WebSocket handshake, then non-blocking. */
@@ -979,10 +987,11 @@ static int ws_open(sub *s, int port, const char *target)
         return -1;
     const char *key = "YmVuY2hfZTJlIGtleSAxNg==";
     char req[512], accept[29];
-    int n = snprintf(req, sizeof req,
-                     "GET %s HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nUpgrade: websocket\r\n"
-                     "Connection: Upgrade\r\nSec-WebSocket-Key: %s\r\nSec-WebSocket-Version: 13\r\n\r\n",
-                     target, port, key);
+    int n = snprintf(
+        req, sizeof req,
+        "GET %s HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nUpgrade: websocket\r\n"
+        "Connection: Upgrade\r\nSec-WebSocket-Key: %s\r\nSec-WebSocket-Version: 13\r\n\r\n",
+        target, port, key);
     if (write(s->fd, req, (size_t)n) != n)
         return -1;
     s->cap = WS_BUF;
@@ -1102,7 +1111,8 @@ static receiver *receiver_new(const daemon_run *d, int nws, int nudp, uint32_t t
             if (s->fd < 0 || bind(s->fd, (struct sockaddr *)&a, sizeof a) != 0)
                 goto fail;
             s->session = ((uint64_t)getpid() << 20) + 1000 + (uint64_t)i;
-            if (udp_control(s, d->sub_port, PROTO_INGEST_T_SUBSCRIBE, "format=binary&units=mm") != 0)
+            if (udp_control(s, d->sub_port, PROTO_INGEST_T_SUBSCRIBE, "format=binary&units=mm") !=
+                0)
                 goto fail;
         }
         struct epoll_event ev = {.events = EPOLLIN, .data.u32 = (uint32_t)i};
@@ -1123,8 +1133,8 @@ static receiver *receiver_new(const daemon_run *d, int nws, int nudp, uint32_t t
     }
     for (int i = 0; i < r->nsubs; i++)
         if (!r->subs[i].skeletons)
-            fprintf(stderr, "bench_e2e: subscriber %d (%s) has no skeleton after 5 s (%llu bad)\n", i,
-                    r->subs[i].ws ? "ws" : "udp", (unsigned long long)r->subs[i].bad);
+            fprintf(stderr, "bench_e2e: subscriber %d (%s) has no skeleton after 5 s (%llu bad)\n",
+                    i, r->subs[i].ws ? "ws" : "udp", (unsigned long long)r->subs[i].bad);
     atomic_store(&r->stop, true);
     pthread_join(r->th, NULL);
 fail:
@@ -1206,7 +1216,8 @@ static int phase_latency(const char *dir, const solver_subject *model, alloc_cou
     if (soak)
         printf("soak: %.0f s window, RSS after warm-up %ld kB\n", steady_s, res->rss_start);
     /* RSS samples every 10 s through the window */
-    for (int64_t t = t0 + 10000000000LL; t < frame_deadline(&snd, hi) - 500000000; t += 10000000000LL) {
+    for (int64_t t = t0 + 10000000000LL; t < frame_deadline(&snd, hi) - 500000000;
+         t += 10000000000LL) {
         sleep_until_mono(t);
         long kb = proc_rss_kb(d.pid);
         if (kb > res->rss_max)
@@ -1403,16 +1414,19 @@ int main(void)
     }
     alloc_counter ac;
     if (alloc_counter_init(&ac, dir) != 0) {
-        fprintf(stderr, "bench_e2e: cannot build the allocation counter; allocations not counted\n");
+        fprintf(stderr,
+                "bench_e2e: cannot build the allocation counter; allocations not counted\n");
         ac.ctr = NULL;
     }
     long ncpu = sysconf(_SC_NPROCESSORS_ONLN);
     double la[3] = {0};
     getloadavg(la, 3);
-    printf("bonecapd end-to-end benchmark: %ld CPUs, load average %.2f before start\n", ncpu, la[0]);
+    printf("bonecapd end-to-end benchmark: %ld CPUs, load average %.2f before start\n", ncpu,
+           la[0]);
     printf("phase 1: 4 subjects (%s, %zu markers, %zu bones), 250 Hz, %d WebSocket (%s) "
            "+ %d UDP (format=binary&units=mm) subscribers, %.0f s warm-up, %.0f s window\n",
-           model->name, model->nmarkers, model->nbones, MAX_WS, ws_target, MAX_UDP, warm_s, steady_s);
+           model->name, model->nmarkers, model->nbones, MAX_WS, ws_target, MAX_UDP, warm_s,
+           steady_s);
 
     latency_result lr;
     if (phase_latency(dir, model, ac.ctr ? &ac : NULL, warm_s, steady_s, soak, &lr) != 0) {
@@ -1428,7 +1442,8 @@ int main(void)
     printf("| 32 WebSocket | %.1f | %.1f | | %.0f | | |\n", lr.ws_p50, lr.ws_p99, lr.ws_max);
     printf("| 8 UDP (binary) | %.1f | %.1f | | %.0f | | |\n", lr.udp_p50, lr.udp_p99, lr.udp_max);
     printf("\n| stage (WebSocket frames, live fields), us | p50 | p99 |\n| --- | ---: | ---: |\n");
-    printf("| capture_ns -> recv_ns (bench encode + sendto, loopback, daemon wake-up) | %.1f | %.1f |\n",
+    printf("| capture_ns -> recv_ns (bench encode + sendto, loopback, daemon wake-up) | %.1f | "
+           "%.1f |\n",
            lr.st_recv[0], lr.st_recv[1]);
     printf("| recv_ns -> solved_ns (rings, worker solve of 4 subjects) | %.1f | %.1f |\n",
            lr.st_solve[0], lr.st_solve[1]);
@@ -1440,7 +1455,8 @@ int main(void)
            lr.h1.p50_us, lr.h1.p99_us);
     printf("\n| window | value |\n| --- | ---: |\n");
     printf("| frames sent in window | %u (%.1f s) |\n", lr.window_frames, lr.window_s);
-    printf("| frames missing, WebSocket (sum over 32) | %llu |\n", (unsigned long long)lr.missing_ws);
+    printf("| frames missing, WebSocket (sum over 32) | %llu |\n",
+           (unsigned long long)lr.missing_ws);
     printf("| frames missing, UDP (sum over 8) | %llu |\n", (unsigned long long)lr.missing_udp);
     printf("| subscribers missing any / worst one | %d / %llu |\n", lr.subs_missing,
            (unsigned long long)lr.worst_missing);
@@ -1450,11 +1466,13 @@ int main(void)
     printf("| bench process CPU (sender + 40 subscribers), %% of one core | %.1f |\n",
            lr.bench_cpu_pct);
     printf("| load average at the end of the window (1 min) | %.2f |\n", lr.loadavg[0]);
-    printf("| sender in window: late ticks / worst lateness us / send errors | %llu / %.0f / %llu |\n",
-           (unsigned long long)lr.late, lr.max_late_us, (unsigned long long)lr.send_errors);
-    printf("| sender wake-up lateness (clock_nanosleep TIMER_ABSTIME) p50 / p99 / p99.9 / max, us | "
-           "%.1f / %.1f / %.1f / %.0f |\n",
-           lr.wake_p50, lr.wake_p99, lr.wake_p999, lr.max_late_us);
+    printf(
+        "| sender in window: late ticks / worst lateness us / send errors | %llu / %.0f / %llu |\n",
+        (unsigned long long)lr.late, lr.max_late_us, (unsigned long long)lr.send_errors);
+    printf(
+        "| sender wake-up lateness (clock_nanosleep TIMER_ABSTIME) p50 / p99 / p99.9 / max, us | "
+        "%.1f / %.1f / %.1f / %.0f |\n",
+        lr.wake_p50, lr.wake_p99, lr.wake_p999, lr.max_late_us);
     printf("| daemon VmRSS after warm-up / end / max, kB | %ld / %ld / %ld |\n", lr.rss_start,
            lr.rss_end, lr.rss_max);
     if (ac.ctr)
@@ -1467,7 +1485,8 @@ int main(void)
     bool prefix_ok = true;
     if (!soak && env_num("BONECAP_E2E_CAPACITY", 1) != 0) {
         printf("\nphase 2: capacity at 250 Hz, 1 WebSocket subscriber, daemon restarted per step, "
-               "2 s warm-up + 5 s window, pipeline.frame_timeout_ms %g\n", cap_timeout_ms);
+               "2 s warm-up + 5 s window, pipeline.frame_timeout_ms %g\n",
+               cap_timeout_ms);
         int fails = 0;
         for (int n = 4; n <= MAX_SUBJECTS && fails < 2; n += 4) {
             cap_step *st = &steps[nsteps++];
@@ -1491,7 +1510,10 @@ int main(void)
             printf("| %d | %lld | %lld | %llu of %llu | %.1f | %.1f | %.1f | %.0f | %.1f | %s |\n",
                    st->nsubjects, st->dropped, st->incomplete, (unsigned long long)st->missing,
                    (unsigned long long)st->window, st->cpu_pct, st->p50, st->p99, st->max,
-                   st->solve_p99, !st->ran ? "did not run" : st->pass ? "pass" : "FAIL");
+                   st->solve_p99,
+                   !st->ran   ? "did not run"
+                   : st->pass ? "pass"
+                              : "FAIL");
         }
     }
 
@@ -1514,7 +1536,10 @@ int main(void)
 
     printf("\ngoals: p99 <= 250 us: %s; >= 20 subjects at 250 Hz: %s; RSS flat: %s; "
            "0 allocs per frame: %s\n",
-           lr.p99 <= 250 ? "met" : "missed", !nsteps ? "not measured" : capacity >= 20 ? "met" : "missed",
+           lr.p99 <= 250 ? "met" : "missed",
+           !nsteps          ? "not measured"
+           : capacity >= 20 ? "met"
+                            : "missed",
            rss_growth <= 0 ? "met" : "grew", lr.allocs == 0 ? "met" : "missed");
     solver_subject_free(model);
     char cmd[256];

@@ -259,8 +259,8 @@ typedef struct bench_input {
     const solver_subject *subj;
     size_t nframes;
     double rate;
-    double *xyz;          /* [nframes][nmarkers][3] */
-    solver_pose *truth;   /* [nframes][nbones] or NULL */
+    double *xyz;        /* [nframes][nmarkers][3] */
+    solver_pose *truth; /* [nframes][nbones] or NULL */
     size_t visible, samples;
 } bench_input;
 
@@ -269,7 +269,7 @@ typedef struct bench_result {
     double median_us, p99_us, max_us, mean_us;
     double allocs_per_frame;
     size_t allocs, frees;
-    double tracked_frac;  /* tracked bone-frames / bone-frames */
+    double tracked_frac;    /* tracked bone-frames / bone-frames */
     double rms_deg, rms_mm; /* worst per-bone RMS vs truth (NaN without truth) */
 } bench_result;
 
@@ -309,8 +309,9 @@ static int load_real(bench_input *in, const solver_subject *s, const char *path)
             in->visible += vm_isfinite3(d);
         }
     snprintf(in->name, sizeof in->name, "real");
-    snprintf(in->note, sizeof in->note, "Movement_trial.c3d, %zu frames at %g Hz, %zu/%zu markers mapped",
-             t->nframes, t->rate, mapped, nm);
+    snprintf(in->note, sizeof in->note,
+             "Movement_trial.c3d, %zu frames at %g Hz, %zu/%zu markers mapped", t->nframes, t->rate,
+             mapped, nm);
     in->subj = s;
     in->nframes = t->nframes;
     in->rate = t->rate;
@@ -499,7 +500,8 @@ int main(void)
     solver_subject *real_subj = calibrated ? calibrated : generic;
     solver_subject *synth_subj = generic ? generic : calibrated;
     if (!synth_subj) {
-        fprintf(stderr, "bench_solver: no subject: %s absent and no static trial to calibrate (%s)\n",
+        fprintf(stderr,
+                "bench_solver: no subject: %s absent and no static trial to calibrate (%s)\n",
                 model, why[0] ? why : static_path);
         return 1;
     }
@@ -561,7 +563,8 @@ int main(void)
                r->frames, r->median_us, r->p99_us, r->max_us, r->mean_us, r->allocs_per_frame,
                100 * r->tracked_frac, r->rms_deg, r->rms_mm);
     }
-    printf("(rms: worst per-bone RMS error against the synthetic ground truth, bones with markers)\n\n");
+    printf("(rms: worst per-bone RMS error against the synthetic ground truth, bones with "
+           "markers)\n\n");
 
     /* Headline figures: the real recording when present, else the clean walk. */
     const bench_result *head = &res[0];

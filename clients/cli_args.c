@@ -59,12 +59,8 @@ static int take_value(const cli_cmd *cmd, const cli_opt *o, const char *v)
 {
     const char *range = o->bad_range ? o->bad_range : o->bad;
     switch (o->kind) {
-    case CLI_FLAG:
-        *(bool *)o->dst = true;
-        break;
-    case CLI_STRING:
-        *(const char **)o->dst = v;
-        break;
+    case CLI_FLAG: *(bool *)o->dst = true; break;
+    case CLI_STRING: *(const char **)o->dst = v; break;
     case CLI_LIST:
         if (*o->count == o->max_count) {
             opt_error(cmd, o, "at most %zu", o->max_count);

@@ -35,42 +35,42 @@ typedef enum cli_kind {
 } cli_kind;
 
 typedef struct cli_opt {
-    const char *name;   /* as typed: "--speed", "-o" */
-    const char *arg;    /* value name in the help ("X"); NULL for CLI_FLAG */
+    const char *name; /* as typed: "--speed", "-o" */
+    const char *arg;  /* value name in the help ("X"); NULL for CLI_FLAG */
     cli_kind kind;
-    void *dst;          /* borrowed; written only when the value is good */
-    const char *help;   /* help text; '\n' continues at the help column; NULL: not listed */
+    void *dst;        /* borrowed; written only when the value is good */
+    const char *help; /* help text; '\n' continues at the help column; NULL: not listed */
     /* printf format with one %s (the value) for a value that does not parse,
      * and for one out of range unless bad_range is set. Required for
      * CLI_DOUBLE, CLI_LONG and CLI_CUSTOM; when NULL, CLI_FRAMES says
      * "expected A:B, got 'V'" and CLI_CHOICE "expected A, B or C, got 'V'". */
     const char *bad;
     const char *bad_range;
-    double lo, hi;          /* CLI_DOUBLE */
-    bool lo_open, hi_open;  /* CLI_DOUBLE: exclude lo / hi */
-    long min, max;          /* CLI_LONG */
-    size_t *count;          /* CLI_LIST: entries in dst so far */
-    size_t max_count;       /* CLI_LIST: capacity of dst */
+    double lo, hi;                          /* CLI_DOUBLE */
+    bool lo_open, hi_open;                  /* CLI_DOUBLE: exclude lo / hi */
+    long min, max;                          /* CLI_LONG */
+    size_t *count;                          /* CLI_LIST: entries in dst so far */
+    size_t max_count;                       /* CLI_LIST: capacity of dst */
     const char *const *choices;             /* CLI_CHOICE: NULL-terminated */
     int (*parse)(const char *v, void *dst); /* CLI_CUSTOM; borrows v for as long as argv lives */
-    bool *seen;             /* when set, becomes true once the option was given well */
+    bool *seen; /* when set, becomes true once the option was given well */
 } cli_opt;
 
 typedef struct cli_cmd {
-    const char *prog;     /* message prefix: "bonecap solve" */
-    const char *header;   /* help text before the option list (usage lines) */
-    const char *footer;   /* help text after it, or NULL */
-    int col;              /* 0-based column where option help starts (0: 21); an
+    const char *prog;    /* message prefix: "bonecap solve" */
+    const char *header;  /* help text before the option list (usage lines) */
+    const char *footer;  /* help text after it, or NULL */
+    int col;             /* 0-based column where option help starts (0: 21); an
                            * option at least col - 2 wide gets two spaces instead */
-    const cli_opt *opts;  /* set both with CLI_OPTS(array) */
+    const cli_opt *opts; /* set both with CLI_OPTS(array) */
     size_t nopts;
-    const char **pos[3];  /* positional arguments in order, NULL-terminated */
+    const char **pos[3]; /* positional arguments in order, NULL-terminated */
 } cli_cmd;
 
 #define CLI_OPTS(a) .opts = (a), .nopts = sizeof(a) / sizeof(a)[0]
 
-#define CLI_HELP 1      /* --help was printed to stdout: exit 0 */
-#define CLI_EUSAGE (-1) /* misuse, message printed: exit 2 */
+#define CLI_HELP 1        /* --help was printed to stdout: exit 0 */
+#define CLI_EUSAGE (-1)   /* misuse, message printed: exit 2 */
 #define CLI_EUNKNOWN (-2) /* an unknown option, message printed: exit 2 */
 
 /* Parses argv[1..argc) into the tables' destinations. Stops at the first

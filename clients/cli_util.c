@@ -74,8 +74,8 @@ int cli_load_subject(const char *path, solver_subject **out)
     int rc = solver_subject_parse((const char *)buf, len, path, out, &err);
     free(buf);
     if (rc < 0) {
-        fprintf(stderr, "bonecap: %s:%d:%d: %s%s%s\n", path, err.line, err.column,
-                err.path, err.path[0] ? ": " : "", err.msg[0] ? err.msg : solver_strerror(rc));
+        fprintf(stderr, "bonecap: %s:%d:%d: %s%s%s\n", path, err.line, err.column, err.path,
+                err.path[0] ? ": " : "", err.msg[0] ? err.msg : solver_strerror(rc));
         return -1;
     }
     return 0;
@@ -147,8 +147,8 @@ int cli_frame_indices(const proto_trial *t, long a, long b, size_t *i0, size_t *
     if (b > last)
         b = last;
     if (t->nframes == 0 || a > b) {
-        fprintf(stderr, "bonecap: frame range %ld:%ld is empty (file has frames %ld:%ld)\n",
-                a, b, first, last);
+        fprintf(stderr, "bonecap: frame range %ld:%ld is empty (file has frames %ld:%ld)\n", a, b,
+                first, last);
         return -1;
     }
     *i0 = (size_t)(a - first);

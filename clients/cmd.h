@@ -12,12 +12,12 @@
 #include "protocol/trial.h"
 #include "solver/subject.h"
 
-int cmd_c3d(int argc, char **argv);        /* c3d info | c3d dump */
-int cmd_calibrate(int argc, char **argv);  /* calibrate static */
-int cmd_solve(int argc, char **argv);      /* solve */
-int cmd_synth(int argc, char **argv);      /* synth */
-int cmd_replay(int argc, char **argv);     /* replay: a recording as a live UDP ingest feed */
-int cmd_tail(int argc, char **argv);       /* tail: print a bonecapd stream (WebSocket or UDP) */
+int cmd_c3d(int argc, char **argv);       /* c3d info | c3d dump */
+int cmd_calibrate(int argc, char **argv); /* calibrate static */
+int cmd_solve(int argc, char **argv);     /* solve */
+int cmd_synth(int argc, char **argv);     /* synth */
+int cmd_replay(int argc, char **argv);    /* replay: a recording as a live UDP ingest feed */
+int cmd_tail(int argc, char **argv);      /* tail: print a bonecapd stream (WebSocket or UDP) */
 
 /* Reads a whole file. On success *buf is malloc'd (NUL-terminated, not
  * counted in *len). On failure prints "bonecap: PATH: reason" and returns -1. */

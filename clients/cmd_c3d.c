@@ -12,10 +12,10 @@
 #include "clients/cmd.h"
 
 typedef struct c3d_cfg {
-    const char *verb;     /* "info" or "dump" */
+    const char *verb; /* "info" or "dump" */
     const char *path;
-    const char *frames;   /* "A:B" or NULL */
-    const char *subject;  /* NULL = all */
+    const char *frames;  /* "A:B" or NULL */
+    const char *subject; /* NULL = all */
 } c3d_cfg;
 
 /* The checks that involve more than one argument; rc is cli_parse's. */
@@ -193,7 +193,8 @@ static int cmd_info(const char *path, const proto_trial *t)
         if (t->kinds[i] != PROTO_POINT_MARKER)
             continue;
         size_t j = 0;
-        while (j < i && (t->kinds[j] != PROTO_POINT_MARKER || strcmp(t->subjects[j], t->subjects[i])))
+        while (j < i &&
+               (t->kinds[j] != PROTO_POINT_MARKER || strcmp(t->subjects[j], t->subjects[i])))
             j++;
         if (j < i)
             continue; /* this prefix was listed already */
@@ -228,8 +229,8 @@ static int cmd_info(const char *path, const proto_trial *t)
         printf("\n");
     }
     if (t->analog_channels)
-        printf("%-16s %zu channels at %g Hz (%zu samples per frame)\n", "analog:",
-               t->analog_channels, t->analog_rate, t->analog_per_frame);
+        printf("%-16s %zu channels at %g Hz (%zu samples per frame)\n",
+               "analog:", t->analog_channels, t->analog_rate, t->analog_per_frame);
     else
         printf("%-16s none\n", "analog:");
     printf("%-16s %zu\n", "events:", t->nevents);

@@ -66,10 +66,11 @@ static int parse_args(int argc, char **argv, cal_opts *o)
     };
     const cli_cmd cmd = {
         .prog = "bonecap calibrate",
-        .header = "usage: bonecap calibrate static TRIAL.c3d|TRIAL.trc [options] -o SUBJECT.json\n"
-                  "       bonecap calibrate generic [--height MM] [--marker-diameter MM] -o MODEL.json\n"
-                  "\n"
-                  "static: joint centres by the Plug-in Gait rules from the mean static pose\n",
+        .header =
+            "usage: bonecap calibrate static TRIAL.c3d|TRIAL.trc [options] -o SUBJECT.json\n"
+            "       bonecap calibrate generic [--height MM] [--marker-diameter MM] -o MODEL.json\n"
+            "\n"
+            "static: joint centres by the Plug-in Gait rules from the mean static pose\n",
         .footer = "generic: the generic model of an average adult (default height 1750 mm)\n",
         .col = 24,
         CLI_OPTS(opts),
@@ -141,8 +142,9 @@ static int meas_from_sets(const cal_opts *o, calib_meas *m)
             id = calib_meas_find(name);
         }
         if (id < 0 || cli_parse_double(eq + 1, &v) || !(v > 0)) {
-            fprintf(stderr, "bonecap calibrate: --set '%s': expected NAME=VALUE with a Vicon "
-                            "measurement name (e.g. LeftKneeWidth=105) and a positive value\n",
+            fprintf(stderr,
+                    "bonecap calibrate: --set '%s': expected NAME=VALUE with a Vicon "
+                    "measurement name (e.g. LeftKneeWidth=105) and a positive value\n",
                     o->sets[i]);
             return -1;
         }
@@ -192,9 +194,8 @@ static void print_report(const solver_subject *s, const calib_report *r, double 
     for (size_t i = 0; i < r->njoints; i++)
         fprintf(stderr, "  %-11s %9.2f %9.2f %9.2f%s%s%s\n", r->joints[i].name, r->joints[i].p[0],
                 r->joints[i].p[1], r->joints[i].p[2], r->joints[i].vicon[0] ? "  (Vicon " : "",
-                r->joints[i].vicon, r->joints[i].vicon[0]
-                                        ? (r->joints[i].from_outputs ? ", taken)" : ")")
-                                        : "");
+                r->joints[i].vicon,
+                r->joints[i].vicon[0] ? (r->joints[i].from_outputs ? ", taken)" : ")") : "");
     fprintf(stderr, "markers per bone:\n");
     for (size_t b = 0; b < s->nbones; b++) {
         int n = 0;
@@ -209,8 +210,8 @@ static void print_report(const solver_subject *s, const calib_report *r, double 
         fprintf(stderr, "extra markers:\n");
         for (size_t i = 0; i < r->nextra; i++) {
             if (r->extra[i].bone[0])
-                fprintf(stderr, "  %-10s -> %s (%.1f mm from its segment%s)\n",
-                        r->extra[i].marker, r->extra[i].bone, r->extra[i].dist,
+                fprintf(stderr, "  %-10s -> %s (%.1f mm from its segment%s)\n", r->extra[i].marker,
+                        r->extra[i].bone, r->extra[i].dist,
                         r->extra[i].by_assign ? ", model's assign map" : "");
             else
                 fprintf(stderr, "  %-10s left out (%.0f mm from the nearest bone, limit %.0f)\n",

@@ -117,12 +117,14 @@ static int parse_args(int argc, char **argv, replay_opts *o)
     snprintf(bad_mtu, sizeof bad_mtu, "expected 64..%d, got '%%s'", PROTO_INGEST_DGRAM_MAX);
     const char *bad_frame = "expected a frame number, got '%s'";
     const cli_opt opts[] = {
-        {"--to", "HOST:PORT", CLI_CUSTOM, o, .parse = parse_to, .bad = "expected HOST:PORT, got '%s'",
+        {"--to", "HOST:PORT", CLI_CUSTOM, o, .parse = parse_to,
+         .bad = "expected HOST:PORT, got '%s'",
          .help = "where bonecapd ingests (default port 51001)"},
         {"--speed", "X", CLI_DOUBLE, &o->speed, .lo = 0, .lo_open = true, .hi = 1000,
          .bad = "expected a number in (0, 1000], got '%s'",
          .help = "playback speed factor (default 1; 0 < X <= 1000)"},
-        {"--loop", NULL, CLI_FLAG, &o->loop, .help = "start again after the last frame until Ctrl-C"},
+        {"--loop", NULL, CLI_FLAG, &o->loop,
+         .help = "start again after the last frame until Ctrl-C"},
         {"--subject", "NAME", CLI_LIST, o->subjects, .count = &o->nsel, .max_count = MAX_SEL,
          .help = "only this subject (repeatable; default every subject)"},
         {"--start", "F", CLI_LONG, &o->start, .min = 0, .max = (long)UINT32_MAX, .bad = bad_frame,
@@ -176,7 +178,7 @@ typedef struct replay_layout {
     size_t nsubjects;
     replay_subject *subjects;
     size_t nmarkers;
-    size_t *points;     /* trial point index of each sent marker, subject by subject */
+    size_t *points; /* trial point index of each sent marker, subject by subject */
     size_t nunlabelled;
     size_t *unlabelled; /* trial point index of each "*NN" point */
 } replay_layout;
@@ -288,7 +290,8 @@ static int layout_build(const proto_trial *t, const replay_opts *o, replay_layou
     for (size_t s = 0; s < l->nsubjects; s++) {
         replay_subject *rs = &l->subjects[s];
         if (!name_ok(rs->name)) {
-            fprintf(stderr, "bonecap replay: %s: subject name '%s' cannot be sent (1..%d bytes of text)\n",
+            fprintf(stderr,
+                    "bonecap replay: %s: subject name '%s' cannot be sent (1..%d bytes of text)\n",
                     o->trial, rs->name, PROTO_INGEST_NAME_MAX);
             goto fail;
         }
@@ -298,8 +301,10 @@ static int layout_build(const proto_trial *t, const replay_opts *o, replay_layou
                 strcmp(t->subjects[p], rs->prefix))
                 continue;
             if (!name_ok(t->names[p])) {
-                fprintf(stderr, "bonecap replay: %s: marker label '%s' cannot be sent (1..%d bytes of text)\n",
-                        o->trial, t->labels[p], PROTO_INGEST_NAME_MAX);
+                fprintf(
+                    stderr,
+                    "bonecap replay: %s: marker label '%s' cannot be sent (1..%d bytes of text)\n",
+                    o->trial, t->labels[p], PROTO_INGEST_NAME_MAX);
                 goto fail;
             }
             bool dup = false;
@@ -311,7 +316,8 @@ static int layout_build(const proto_trial *t, const replay_opts *o, replay_layou
         }
         rs->n = l->nmarkers - rs->first;
         if (rs->n > PROTO_INGEST_MARKERS_MAX) {
-            fprintf(stderr, "bonecap replay: %s: subject %s has %zu markers, the protocol carries %d\n",
+            fprintf(stderr,
+                    "bonecap replay: %s: subject %s has %zu markers, the protocol carries %d\n",
                     o->trial, rs->name, rs->n, PROTO_INGEST_MARKERS_MAX);
             goto fail;
         }
@@ -381,7 +387,7 @@ static void make_timecode(long n, double rate, int standard, proto_ingest_timeco
     memset(tc, 0, sizeof *tc);
     if (fps <= 0 || n < 0)
         return;
-    double t_frames = (double)n * fps / rate;    /* timecode frames since 0 */
+    double t_frames = (double)n * fps / rate; /* timecode frames since 0 */
     long tcf = (long)floor(t_frames + 1e-9);
     long sub = 0;
     long maxsub = rate > fps ? (long)ceil(rate / fps - 1e-9) - 1 : 0;
@@ -501,13 +507,15 @@ int cmd_replay(int argc, char **argv)
         goto fail;
     }
     if (first < 0 || last > (long)UINT32_MAX) {
-        fprintf(stderr, "bonecap replay: %s: frame numbers %ld:%ld do not fit the protocol's 32 bits\n",
+        fprintf(stderr,
+                "bonecap replay: %s: frame numbers %ld:%ld do not fit the protocol's 32 bits\n",
                 o.trial, first, last);
         goto fail;
     }
     if (o.start > last || o.end < first) {
-        fprintf(stderr, "bonecap replay: %s: frames %ld:%ld are outside the file's %ld:%ld\n", o.trial,
-                o.start < first ? first : o.start, o.end > last ? last : o.end, first, last);
+        fprintf(stderr, "bonecap replay: %s: frames %ld:%ld are outside the file's %ld:%ld\n",
+                o.trial, o.start < first ? first : o.start, o.end > last ? last : o.end, first,
+                last);
         goto fail;
     }
     size_t i0, i1;
@@ -540,8 +548,8 @@ int cmd_replay(int argc, char **argv)
     proto_error perr;
     memset(&perr, 0, sizeof perr);
     int dlen = proto_ingest_desc_encode(desc, NULL, 0, &perr);
-    if (dlen < 0 || !(dbuf = malloc((size_t)dlen + 1))
-        || proto_ingest_desc_encode(desc, dbuf, (size_t)dlen, &perr) != dlen) {
+    if (dlen < 0 || !(dbuf = malloc((size_t)dlen + 1)) ||
+        proto_ingest_desc_encode(desc, dbuf, (size_t)dlen, &perr) != dlen) {
         fprintf(stderr, "bonecap replay: %s: cannot encode the description: %s\n", o.trial,
                 perr.msg[0] ? perr.msg : proto_strerror(dlen < 0 ? dlen : PROTO_ENOMEM));
         goto fail;
@@ -579,7 +587,8 @@ int cmd_replay(int argc, char **argv)
         goto fail;
     }
     if ((size_t)fmax > PROTO_INGEST_MSG_MAX) {
-        fprintf(stderr, "bonecap replay: %s: a frame is %d bytes, over the protocol's %d (use --subject)\n",
+        fprintf(stderr,
+                "bonecap replay: %s: a frame is %d bytes, over the protocol's %d (use --subject)\n",
                 o.trial, fmax, PROTO_INGEST_MSG_MAX);
         goto fail;
     }
@@ -605,8 +614,9 @@ int cmd_replay(int argc, char **argv)
 
     size_t n = i1 - i0 + 1;
     if (!o.quiet) {
-        fprintf(stderr, "bonecap replay: %s: %zu frames (%ld:%ld) at %g Hz x %g, subject%s", o.trial,
-                n, first + (long)i0, first + (long)i1, rate, o.speed, rl.nsubjects == 1 ? "" : "s");
+        fprintf(stderr, "bonecap replay: %s: %zu frames (%ld:%ld) at %g Hz x %g, subject%s",
+                o.trial, n, first + (long)i0, first + (long)i1, rate, o.speed,
+                rl.nsubjects == 1 ? "" : "s");
         for (size_t s = 0; s < rl.nsubjects; s++)
             fprintf(stderr, "%s %s (%zu)", s ? "," : "", rl.subjects[s].name, rl.subjects[s].n);
         fprintf(stderr, ", %zu unlabelled, session %016llx -> %s\n", rl.nunlabelled,
@@ -627,9 +637,9 @@ int cmd_replay(int argc, char **argv)
             for (size_t m = 0; m < rl.nmarkers; m++) {
                 const float *c = proto_trial_xyz(t, f, rl.points[m]);
                 proto_ingest_marker *mk = &fr->markers[m];
-                if (isnan(c[0]) || isnan(c[1]) || isnan(c[2])
-                    || fabsf(c[0]) > PROTO_INGEST_COORD_MAX || fabsf(c[1]) > PROTO_INGEST_COORD_MAX
-                    || fabsf(c[2]) > PROTO_INGEST_COORD_MAX) {
+                if (isnan(c[0]) || isnan(c[1]) || isnan(c[2]) ||
+                    fabsf(c[0]) > PROTO_INGEST_COORD_MAX || fabsf(c[1]) > PROTO_INGEST_COORD_MAX ||
+                    fabsf(c[2]) > PROTO_INGEST_COORD_MAX) {
                     *mk = (proto_ingest_marker){0, 0, 0, PROTO_MARKER_OCCLUDED};
                 } else {
                     *mk = (proto_ingest_marker){c[0], c[1], c[2], 0};
@@ -638,9 +648,9 @@ int cmd_replay(int argc, char **argv)
             size_t nu = 0;
             for (size_t u = 0; u < rl.nunlabelled; u++) {
                 const float *c = proto_trial_xyz(t, f, rl.unlabelled[u]);
-                if (isfinite(c[0]) && isfinite(c[1]) && isfinite(c[2])
-                    && fabsf(c[0]) <= PROTO_INGEST_COORD_MAX && fabsf(c[1]) <= PROTO_INGEST_COORD_MAX
-                    && fabsf(c[2]) <= PROTO_INGEST_COORD_MAX)
+                if (isfinite(c[0]) && isfinite(c[1]) && isfinite(c[2]) &&
+                    fabsf(c[0]) <= PROTO_INGEST_COORD_MAX &&
+                    fabsf(c[1]) <= PROTO_INGEST_COORD_MAX && fabsf(c[2]) <= PROTO_INGEST_COORD_MAX)
                     fr->unlabelled[nu++] = (proto_ingest_point){c[0], c[1], c[2]};
             }
             fr->nunlabelled = nu;
@@ -662,8 +672,8 @@ int cmd_replay(int argc, char **argv)
                 last_report = now;
             }
             if (now - last_desc >= 1000000000) {
-                int r = proto_ingest_fragment(PROTO_INGEST_T_DESC, session, seq++, dbuf, (size_t)dlen,
-                                              (size_t)o.mtu, emit_cb, &tx);
+                int r = proto_ingest_fragment(PROTO_INGEST_T_DESC, session, seq++, dbuf,
+                                              (size_t)dlen, (size_t)o.mtu, emit_cb, &tx);
                 if (r < 0) {
                     fprintf(stderr, "bonecap replay: cannot fragment the description: %s\n",
                             proto_strerror(r));
@@ -697,10 +707,12 @@ int cmd_replay(int argc, char **argv)
 
             if (!o.quiet && t_send - last_report >= 1000000000) {
                 double dt = (double)(t_send - last_report) / 1e9;
-                fprintf(stderr, "bonecap replay: frame %ld, %llu sent (loop %llu), %.1f fr/s (target %.1f), late %llu%s\n",
+                fprintf(stderr,
+                        "bonecap replay: frame %ld, %llu sent (loop %llu), %.1f fr/s (target "
+                        "%.1f), late %llu%s\n",
                         num, (unsigned long long)sent, (unsigned long long)loops + 1,
-                        (double)(sent - sent_at_report) / dt, hz,
-                        (unsigned long long)pacer->late, tx.errors ? ", send errors" : "");
+                        (double)(sent - sent_at_report) / dt, hz, (unsigned long long)pacer->late,
+                        tx.errors ? ", send errors" : "");
                 last_report = t_send;
                 sent_at_report = sent;
             }
@@ -717,16 +729,18 @@ int cmd_replay(int argc, char **argv)
     double achieved = sent > 1 ? (double)(sent - 1) * 1e9 / (double)(t_end - t_start) : 0;
     cli_pacer_stats st;
     cli_pacer_stats_get(pacer, &st);
-    fprintf(stderr,
-            "bonecap replay: %llu frames (%llu full loop%s) to %s in %.3f s: %.2f fr/s (target %.2f),"
-            " %llu datagrams, %llu descriptions, %llu fragmented frames, %llu late\n",
-            (unsigned long long)sent, (unsigned long long)loops, loops == 1 ? "" : "s", o.to, secs,
-            achieved, hz, (unsigned long long)tx.datagrams, (unsigned long long)desc_sent,
-            (unsigned long long)fragmented, (unsigned long long)st.late);
-    fprintf(stderr,
-            "bonecap replay: pacing jitter (send - deadline): mean %.1f us, p50 %.0f us, p99 %.0f us,"
-            " max %.1f us\n",
-            st.mean_us, st.p50_us, st.p99_us, st.max_us);
+    fprintf(
+        stderr,
+        "bonecap replay: %llu frames (%llu full loop%s) to %s in %.3f s: %.2f fr/s (target %.2f),"
+        " %llu datagrams, %llu descriptions, %llu fragmented frames, %llu late\n",
+        (unsigned long long)sent, (unsigned long long)loops, loops == 1 ? "" : "s", o.to, secs,
+        achieved, hz, (unsigned long long)tx.datagrams, (unsigned long long)desc_sent,
+        (unsigned long long)fragmented, (unsigned long long)st.late);
+    fprintf(
+        stderr,
+        "bonecap replay: pacing jitter (send - deadline): mean %.1f us, p50 %.0f us, p99 %.0f us,"
+        " max %.1f us\n",
+        st.mean_us, st.p50_us, st.p99_us, st.max_us);
     if (tx.errors)
         fprintf(stderr, "bonecap replay: %llu datagrams not sent to %s (first error: %s)\n",
                 (unsigned long long)tx.errors, o.to, strerror(tx.first_errno));

@@ -30,7 +30,8 @@ static int parse_args(int argc, char **argv, solve_opts *o)
     const cli_opt opts[] = {
         {"--subject", "FILE", CLI_STRING, &o->subject,
          .help = "calibrated subject (bonecap calibrate) or a model"},
-        {"--frames", "A:B", CLI_FRAMES, o->frames, .help = "file frame numbers to solve (default all)"},
+        {"--frames", "A:B", CLI_FRAMES, o->frames,
+         .help = "file frame numbers to solve (default all)"},
         {"--units", "mm|m", CLI_CHOICE, &o->units, .choices = units_names,
          .help = "position units of the output (default mm)"},
         {"--format", "ndjson|csv", CLI_CHOICE, &o->format, .choices = format_names,
@@ -71,8 +72,8 @@ static void csv_header(FILE *f, const solver_subject *s)
     fprintf(f, "frame,timecode");
     for (size_t i = 0; i < s->nbones; i++) {
         const char *n = s->bones[i].name;
-        fprintf(f, ",%s_px,%s_py,%s_pz,%s_qx,%s_qy,%s_qz,%s_qw,%s_state,%s_err_mm,%s_markers",
-                n, n, n, n, n, n, n, n, n, n);
+        fprintf(f, ",%s_px,%s_py,%s_pz,%s_qx,%s_qy,%s_qz,%s_qw,%s_state,%s_err_mm,%s_markers", n, n,
+                n, n, n, n, n, n, n, n);
     }
     fprintf(f, "\n");
 }
@@ -140,11 +141,13 @@ int cmd_solve(int argc, char **argv)
         if (map[m] >= 0)
             found++;
         else if (!o.quiet)
-            fprintf(stderr, "bonecap solve: %s: subject marker %s not in the trial (treated as missing)\n",
+            fprintf(stderr,
+                    "bonecap solve: %s: subject marker %s not in the trial (treated as missing)\n",
                     o.trial, subj->markers[m].name);
     }
     if (found == 0) {
-        fprintf(stderr, "bonecap solve: %s: none of the %zu markers of subject %s (%s) is in the trial\n",
+        fprintf(stderr,
+                "bonecap solve: %s: none of the %zu markers of subject %s (%s) is in the trial\n",
                 o.trial, nm, subj->name, o.subject);
         goto fail;
     }
@@ -229,11 +232,12 @@ int cmd_solve(int argc, char **argv)
         goto fail;
     }
     if (!o.quiet) {
-        fprintf(stderr, "bonecap solve: %zu frames of %s, subject %s: %.2f us/frame solve time\n", n,
-                o.trial, subj->name, 1e6 * solve_time / (double)n);
+        fprintf(stderr, "bonecap solve: %zu frames of %s, subject %s: %.2f us/frame solve time\n",
+                n, o.trial, subj->name, 1e6 * solve_time / (double)n);
         fprintf(stderr, "  tracked:");
         for (size_t b = 0; b < nb; b++)
-            fprintf(stderr, " %s %.0f%%", subj->bones[b].name, 100.0 * (double)tracked[b] / (double)n);
+            fprintf(stderr, " %s %.0f%%", subj->bones[b].name,
+                    100.0 * (double)tracked[b] / (double)n);
         fprintf(stderr, "\n");
     }
     rc = 0;

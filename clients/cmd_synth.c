@@ -58,11 +58,11 @@ static int parse_args(int argc, char **argv, synth_opts *o)
          .help = "walk (1.3 m/s gait), twist (forearm pronation/supination),\n"
                  "rom (range of motion), run (3.5 m/s)"},
         {"--seconds", "S", CLI_DOUBLE, &o->seconds, .lo = 0, .lo_open = true, .hi = 3600,
-         .seen = &o->have_seconds, .bad = nan_msg,
-         .bad_range = "must be in (0, 3600] s, got %s", .help = "duration, (0, 3600]"},
+         .seen = &o->have_seconds, .bad = nan_msg, .bad_range = "must be in (0, 3600] s, got %s",
+         .help = "duration, (0, 3600]"},
         {"--rate", "HZ", CLI_DOUBLE, &o->cfg.rate, .lo = 0, .lo_open = true, .hi = 2000,
-         .seen = &o->have_rate, .bad = nan_msg,
-         .bad_range = "must be in (0, 2000] Hz, got %s", .help = "frame rate, (0, 2000]"},
+         .seen = &o->have_rate, .bad = nan_msg, .bad_range = "must be in (0, 2000] Hz, got %s",
+         .help = "frame rate, (0, 2000]"},
         {"--noise-mm", "X", CLI_DOUBLE, &o->cfg.noise_mm, .lo = 0, .hi = 100, .bad = nan_msg,
          .bad_range = "must be in [0, 100] mm, got %s",
          .help = "Gaussian noise sigma per coordinate (default 0)"},
@@ -72,11 +72,12 @@ static int parse_args(int argc, char **argv, synth_opts *o)
         {"--occlude", "P", CLI_DOUBLE, &o->cfg.occlude, .lo = 0, .hi = 1, .hi_open = true,
          .bad = nan_msg, .bad_range = "must be a probability in [0, 1), got %s",
          .help = "probability that a marker sample is missing, [0, 1) (default 0)"},
-        {"--occlude-run", "N", CLI_DOUBLE, &o->cfg.occlude_run, .lo = 0, .hi = 1e6,
-         .bad = nan_msg, .bad_range = "must be in [0, 1e6] frames, got %s",
+        {"--occlude-run", "N", CLI_DOUBLE, &o->cfg.occlude_run, .lo = 0, .hi = 1e6, .bad = nan_msg,
+         .bad_range = "must be in [0, 1e6] frames, got %s",
          .help = "mean length of a missing run in frames (default 0: independent)"},
         {"--seed", "N", CLI_CUSTOM, &o->cfg.seed, .parse = parse_seed,
-         .bad = "expected an integer 0..2^64-1, got '%s'", .help = "PRNG seed, 0..2^64-1 (default 1)"},
+         .bad = "expected an integer 0..2^64-1, got '%s'",
+         .help = "PRNG seed, 0..2^64-1 (default 1)"},
         {"-o", "DIR", CLI_STRING, &o->dir,
          .help = "output folder, created when missing: writes DIR/<motion>.c3d\n"
                  "and DIR/<motion>_truth.ndjson"},
@@ -84,8 +85,9 @@ static int parse_args(int argc, char **argv, synth_opts *o)
     };
     const cli_cmd cmd = {
         .prog = "bonecap synth",
-        .header = "usage: bonecap synth --model FILE --motion walk|twist|rom|run --seconds S --rate HZ\n"
-                  "                     [options] -o DIR\n",
+        .header =
+            "usage: bonecap synth --model FILE --motion walk|twist|rom|run --seconds S --rate HZ\n"
+            "                     [options] -o DIR\n",
         CLI_OPTS(opts),
     };
     int rc = cli_parse(&cmd, argc, argv);

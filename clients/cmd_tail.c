@@ -107,7 +107,8 @@ static int parse_url(const char *url, tail_opts *o)
     }
     const char *qs = q ? q + 1 : "";
     if (strlen(qs) > PROTO_INGEST_QUERY_MAX) {
-        fprintf(stderr, "bonecap tail: %s: query longer than %d bytes\n", url, PROTO_INGEST_QUERY_MAX);
+        fprintf(stderr, "bonecap tail: %s: query longer than %d bytes\n", url,
+                PROTO_INGEST_QUERY_MAX);
         return -1;
     }
     snprintf(o->query, sizeof o->query, "%s", qs);
@@ -160,8 +161,10 @@ static int parse_args(int argc, char **argv, tail_opts *o)
         .prog = "bonecap tail",
         .header =
             "usage: bonecap tail [URL] [options]\n"
-            "  URL                ws://HOST:PORT/stream[?options] (default ws://127.0.0.1:8080/stream)\n"
-            "                     or udp://HOST:PORT[?options] (the daemon's subscription port, 51002)\n"
+            "  URL                ws://HOST:PORT/stream[?options] (default "
+            "ws://127.0.0.1:8080/stream)\n"
+            "                     or udp://HOST:PORT[?options] (the daemon's subscription port, "
+            "51002)\n"
             "                     options: format=json|binary, units=m|mm, axes=zup|yup|yup-left,\n"
             "                     subjects=A,B, bones=a,b, decimate=N\n",
         CLI_OPTS(opts),
@@ -275,8 +278,8 @@ static void report(tail_stats *s, const tail_opts *o, int64_t now)
 typedef struct tail_ctx {
     const tail_opts *o;
     tail_stats *st;
-    json_t *skeleton;       /* last skeleton message, owned */
-    proto_bin_frame bin;    /* decode storage for binary frames */
+    json_t *skeleton;    /* last skeleton message, owned */
+    proto_bin_frame bin; /* decode storage for binary frames */
     proto_bin_subject *bin_subjects;
     proto_bin_bone *bin_bones;
 } tail_ctx;
@@ -299,11 +302,7 @@ static const char *skel_bone_name(const tail_ctx *c, size_t si, size_t bi)
     return n ? n : NULL;
 }
 
-
-static const char *or_str(const char *s, const char *dflt)
-{
-    return s ? s : dflt;
-}
+static const char *or_str(const char *s, const char *dflt) { return s ? s : dflt; }
 
 static uint64_t json_u64(json_t *v)
 {
@@ -349,7 +348,8 @@ static void print_frame_json_line(tail_ctx *c, json_t *fr)
             const char *bn = json_string_value(json_object_get(b, "name"));
             if (json_array_size(p) == 3 && json_is_number(json_array_get(p, 0)))
                 printf(" %s (%.4g, %.4g, %.4g)", bn ? bn : "?",
-                       json_number_value(json_array_get(p, 0)), json_number_value(json_array_get(p, 1)),
+                       json_number_value(json_array_get(p, 0)),
+                       json_number_value(json_array_get(p, 1)),
                        json_number_value(json_array_get(p, 2)));
             else
                 printf(" %s (-)", bn ? bn : "?");
@@ -373,8 +373,8 @@ static void handle_json(tail_ctx *c, const uint8_t *data, size_t len)
     if (!m || !type) {
         c->st->bad++;
         if (!c->o->json)
-            fprintf(stderr, "bonecap tail: %s: unreadable message (%zu bytes): %s\n", c->o->url, len,
-                    m ? "no \"type\"" : jerr.text);
+            fprintf(stderr, "bonecap tail: %s: unreadable message (%zu bytes): %s\n", c->o->url,
+                    len, m ? "no \"type\"" : jerr.text);
         json_decref(m);
         return;
     }
@@ -512,7 +512,6 @@ static void handle_binary(tail_ctx *c, const uint8_t *data, size_t len)
     printf(" %s\n", f->units == PROTO_UNITS_M ? "m" : "mm");
 }
 
-
 static void handle_message(tail_ctx *c, const uint8_t *data, size_t len)
 {
     if (len >= 4 && !memcmp(data, PROTO_BIN_MAGIC, 4)) {
@@ -602,7 +601,8 @@ static int udp_control(udp_peer *p, uint8_t type, const uint8_t *msg, size_t len
 {
     uint8_t d[PROTO_INGEST_DGRAM_MAX];
     size_t dl;
-    int n = proto_ingest_fragment_into(type, p->session, p->seq++, msg, len, 0, d, sizeof d, &dl, 1);
+    int n =
+        proto_ingest_fragment_into(type, p->session, p->seq++, msg, len, 0, d, sizeof d, &dl, 1);
     if (n != 1)
         return -1;
     ssize_t r = sendto(p->fd, d, dl, 0, (struct sockaddr *)&p->addr, p->addrlen);
@@ -632,7 +632,8 @@ static int run_udp(tail_ctx *c)
     hints.ai_socktype = SOCK_DGRAM;
     int g = getaddrinfo(o->host, o->port, &hints, &res);
     if (g != 0) {
-        fprintf(stderr, "bonecap tail: %s: cannot resolve %s: %s\n", o->url, o->host, gai_strerror(g));
+        fprintf(stderr, "bonecap tail: %s: cannot resolve %s: %s\n", o->url, o->host,
+                gai_strerror(g));
         return 1;
     }
     udp_peer p;
@@ -660,7 +661,8 @@ static int run_udp(tail_ctx *c)
         goto out;
     }
     if (udp_subscribe(&p, o) != 0) {
-        fprintf(stderr, "bonecap tail: %s: cannot send the subscription: %s\n", o->url, strerror(errno));
+        fprintf(stderr, "bonecap tail: %s: cannot send the subscription: %s\n", o->url,
+                strerror(errno));
         goto out;
     }
     proto_seqtrack seqt;
@@ -710,8 +712,8 @@ static int run_udp(tail_ctx *c)
         if (r < 0) {
             c->st->bad++;
             if (c->st->bad <= 10)
-                fprintf(stderr, "bonecap tail: %s: bad datagram (%zd bytes): byte %ld: %s\n", o->url, n,
-                        err.offset, err.msg[0] ? err.msg : proto_strerror(r));
+                fprintf(stderr, "bonecap tail: %s: bad datagram (%zd bytes): byte %ld: %s\n",
+                        o->url, n, err.offset, err.msg[0] ? err.msg : proto_strerror(r));
             continue;
         }
         if (r == 0)

@@ -12,11 +12,15 @@ static const struct {
     const char *help;
 } cmds[] = {
     {"c3d", cmd_c3d, "c3d info FILE | c3d dump FILE [--frames A:B]   inspect a C3D/TRC recording"},
-    {"calibrate", cmd_calibrate, "calibrate static TRIAL.c3d [...] -o subject.json   build a subject"},
+    {"calibrate", cmd_calibrate,
+     "calibrate static TRIAL.c3d [...] -o subject.json   build a subject"},
     {"solve", cmd_solve, "solve TRIAL.c3d --subject S.json [...]   bone poses for every frame"},
-    {"replay", cmd_replay, "replay TRIAL.c3d --to HOST:PORT [--speed X] [--loop] [...]   recording as a live UDP feed"},
-    {"tail", cmd_tail, "tail [ws://HOST:PORT/stream | udp://HOST:PORT] [--json] [...]   print a live stream"},
-    {"synth", cmd_synth, "synth --model FILE --motion walk|twist|rom [...] -o DIR   synthetic session"},
+    {"replay", cmd_replay,
+     "replay TRIAL.c3d --to HOST:PORT [--speed X] [--loop] [...]   recording as a live UDP feed"},
+    {"tail", cmd_tail,
+     "tail [ws://HOST:PORT/stream | udp://HOST:PORT] [--json] [...]   print a live stream"},
+    {"synth", cmd_synth,
+     "synth --model FILE --motion walk|twist|rom [...] -o DIR   synthetic session"},
 };
 
 static void usage(FILE *f)

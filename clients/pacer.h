@@ -22,11 +22,11 @@
 /* Caller storage (about 23 KB: keep it off small stacks). Fields are
  * read-only to callers. */
 typedef struct cli_pacer {
-    int64_t start_ns;  /* CLOCK_MONOTONIC of tick 0 */
+    int64_t start_ns; /* CLOCK_MONOTONIC of tick 0 */
     double period_ns;
-    uint64_t tick;     /* next tick to wait for */
-    uint64_t late;     /* ticks whose deadline had passed before waiting */
-    uint64_t n;        /* recorded sends */
+    uint64_t tick; /* next tick to wait for */
+    uint64_t late; /* ticks whose deadline had passed before waiting */
+    uint64_t n;    /* recorded sends */
     double sum_us;
     int64_t max_ns;
     uint32_t hist[CLI_PACER_BINS];

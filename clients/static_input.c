@@ -18,8 +18,8 @@ bool cli_is_output_name(const char *n)
                 return true;
     if (n[0] == '*' || n[0] == '#' || !n[0])
         return true;
-    static const char *const words[] = {"Angle", "Force", "Moment", "Power", "CentreOfMass",
-                                        "Center", "Centre", "GRF"};
+    static const char *const words[] = {"Angle",        "Force",  "Moment", "Power",
+                                        "CentreOfMass", "Center", "Centre", "GRF"};
     for (size_t i = 0; i < sizeof words / sizeof *words; i++)
         if (strstr(n, words[i]))
             return true;

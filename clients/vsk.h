@@ -15,12 +15,12 @@
 
 typedef struct vsk_param {
     char name[64];
-    double value;      /* NAN when the element has no (numeric) VALUE */
+    double value; /* NAN when the element has no (numeric) VALUE */
     bool has_value;
 } vsk_param;
 
 typedef struct vsk_file {
-    char model[64];    /* KinematicModel MODEL attribute, or "" */
+    char model[64]; /* KinematicModel MODEL attribute, or "" */
     size_t nparams;
     vsk_param *params; /* in file order; owned */
 } vsk_file;

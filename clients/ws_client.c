@@ -102,7 +102,8 @@ void cli_ws_accept_key(const char *key, char out[29])
     unsigned int mdlen = 0;
     char buf[128];
     int n = snprintf(buf, sizeof buf, "%s%s", key, WS_GUID);
-    if (n < 0 || (size_t)n >= sizeof buf || !EVP_Digest(buf, (size_t)n, md, &mdlen, EVP_sha1(), NULL)) {
+    if (n < 0 || (size_t)n >= sizeof buf ||
+        !EVP_Digest(buf, (size_t)n, md, &mdlen, EVP_sha1(), NULL)) {
         out[0] = 0;
         return;
     }
@@ -487,7 +488,8 @@ int cli_ws_recv(cli_ws *ws, int timeout_ms, cli_ws_msg *msg, char *err, size_t e
             if (ws->eof && !wslay_event_get_close_received(ws->ctx))
                 seterr(err, errsize, "server closed the connection without a close frame");
             else
-                seterr(err, errsize, "server closed the stream (status %u)", (unsigned)ws->close_status);
+                seterr(err, errsize, "server closed the stream (status %u)",
+                       (unsigned)ws->close_status);
             return CLI_WS_ECLOSED;
         }
         if (ws->opre == ws->npre) {

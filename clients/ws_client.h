@@ -18,12 +18,12 @@
 #include <stdint.h>
 
 #define CLI_WS_OK 0
-#define CLI_WS_ESYS -1      /* socket call failed (errno text in the message) */
+#define CLI_WS_ESYS -1       /* socket call failed (errno text in the message) */
 #define CLI_WS_EHANDSHAKE -2 /* the server did not complete the upgrade */
-#define CLI_WS_EPROTO -3    /* a framing error reported by wslay */
-#define CLI_WS_ECLOSED -4   /* the peer closed the connection */
-#define CLI_WS_ETIMEDOUT -5 /* connect or handshake took too long */
-#define CLI_WS_EINTR -6     /* a signal interrupted the wait */
+#define CLI_WS_EPROTO -3     /* a framing error reported by wslay */
+#define CLI_WS_ECLOSED -4    /* the peer closed the connection */
+#define CLI_WS_ETIMEDOUT -5  /* connect or handshake took too long */
+#define CLI_WS_EINTR -6      /* a signal interrupted the wait */
 #define CLI_WS_ENOMEM -7
 
 const char *cli_ws_strerror(int code);

@@ -55,8 +55,8 @@ typedef struct c3d_rd {
 } c3d_rd;
 
 typedef struct c3d_hdr {
-    size_t param_off;   /* first byte of the parameter section */
-    size_t param_end;   /* one past its last byte (clamped to the buffer) */
+    size_t param_off; /* first byte of the parameter section */
+    size_t param_end; /* one past its last byte (clamped to the buffer) */
     unsigned npoints;
     unsigned analog_total;
     unsigned first, last;
@@ -130,9 +130,7 @@ static float rd_f32(const c3d_rd *r, size_t off)
             return 0.0f;
         memcpy(&f, &bits, sizeof f);
         return f / 4.0f;
-    default:
-        bits = (uint32_t)p[3] << 24 | (uint32_t)p[2] << 16 | (uint32_t)p[1] << 8 | p[0];
-        break;
+    default: bits = (uint32_t)p[3] << 24 | (uint32_t)p[2] << 16 | (uint32_t)p[1] << 8 | p[0]; break;
     }
     memcpy(&f, &bits, sizeof f);
     return f;
@@ -228,8 +226,9 @@ static int read_param_body(const c3d_rd *r, size_t off, size_t end, const char *
                            proto_param *p)
 {
     if (end - off < 2)
-        return fail(r, PROTO_ETRUNC, off, "parameter %s:%s type/dims run past section end (byte %zu)",
-                    gname, p->name, end);
+        return fail(r, PROTO_ETRUNC, off,
+                    "parameter %s:%s type/dims run past section end (byte %zu)", gname, p->name,
+                    end);
     p->type = (int8_t)r->buf[off];
     int nd = (int8_t)r->buf[off + 1];
     if (p->type != PROTO_PARAM_CHAR && p->type != PROTO_PARAM_BYTE &&
@@ -287,9 +286,7 @@ static int read_param_body(const c3d_rd *r, size_t off, size_t end, const char *
         memcpy(p->data, src, nbytes);
         ((char *)p->data)[nbytes] = '\0';
         break;
-    case PROTO_PARAM_BYTE:
-        memcpy(p->data, src, nbytes);
-        break;
+    case PROTO_PARAM_BYTE: memcpy(p->data, src, nbytes); break;
     case PROTO_PARAM_INT16:
         for (size_t i = 0; i < count; i++)
             ((int16_t *)p->data)[i] = rd_i16(r, data + 2 * i);
@@ -318,8 +315,8 @@ static int read_params(c3d_rd *r, const c3d_hdr *h, proto_trial *t)
         if (r->buf[pos] == 0)
             break;
         if (end - pos < 2) {
-            rc = fail(r, PROTO_ETRUNC, pos, "parameter record header runs past section end (byte %zu)",
-                      end);
+            rc = fail(r, PROTO_ETRUNC, pos,
+                      "parameter record header runs past section end (byte %zu)", end);
             goto fail;
         }
         int nlen = (int8_t)r->buf[pos];
@@ -327,8 +324,8 @@ static int read_params(c3d_rd *r, const c3d_hdr *h, proto_trial *t)
         size_t alen = (size_t)abs(nlen);
         size_t link = pos + 2 + alen;
         if (link > end || end - link < 2) {
-            rc = fail(r, PROTO_ETRUNC, pos, "parameter record name runs past section end (byte %zu)",
-                      end);
+            rc = fail(r, PROTO_ETRUNC, pos,
+                      "parameter record name runs past section end (byte %zu)", end);
             goto fail;
         }
         char name[32];
@@ -462,10 +459,7 @@ static bool param_num_cont(const proto_trial *t, const char *g, const char *name
     return false;
 }
 
-static char **strv_new(size_t n)
-{
-    return calloc(n ? n : 1, sizeof(char *));
-}
+static char **strv_new(size_t n) { return calloc(n ? n : 1, sizeof(char *)); }
 
 /* ---- points: count, labels, subjects, kinds, units ---- */
 
@@ -512,7 +506,6 @@ static int mark_kind(const c3d_rd *r, proto_trial *t, const char *pname, proto_p
     return 0;
 }
 
-
 /* Kind named by a POINT:TYPE_GROUPS type ("ANGLE", "MODELED_MARKER" ...). */
 static bool kind_from_type(const char *type, proto_point_kind *kind)
 {
@@ -520,9 +513,12 @@ static bool kind_from_type(const char *type, proto_point_kind *kind)
         const char *type;
         proto_point_kind kind;
     } map[] = {
-        {"ANGLE", PROTO_POINT_ANGLE},   {"FORCE", PROTO_POINT_FORCE},
-        {"MOMENT", PROTO_POINT_MOMENT}, {"POWER", PROTO_POINT_POWER},
-        {"MODELED_MARKER", PROTO_POINT_MODELED}, {"SCALAR", PROTO_POINT_OTHER},
+        {"ANGLE", PROTO_POINT_ANGLE},
+        {"FORCE", PROTO_POINT_FORCE},
+        {"MOMENT", PROTO_POINT_MOMENT},
+        {"POWER", PROTO_POINT_POWER},
+        {"MODELED_MARKER", PROTO_POINT_MODELED},
+        {"SCALAR", PROTO_POINT_OTHER},
         {"REACTION", PROTO_POINT_FORCE},
     };
     for (size_t i = 0; i < sizeof map / sizeof map[0]; i++)
@@ -542,8 +538,10 @@ static void classify_points(const c3d_rd *r, proto_trial *t)
         const char *param;
         proto_point_kind kind;
     } lists[] = {
-        {"ANGLES", PROTO_POINT_ANGLE},       {"FORCES", PROTO_POINT_FORCE},
-        {"MOMENTS", PROTO_POINT_MOMENT},     {"POWERS", PROTO_POINT_POWER},
+        {"ANGLES", PROTO_POINT_ANGLE},
+        {"FORCES", PROTO_POINT_FORCE},
+        {"MOMENTS", PROTO_POINT_MOMENT},
+        {"POWERS", PROTO_POINT_POWER},
         {"MODELED_MARKERS", PROTO_POINT_MODELED},
     };
     const proto_param *tg = proto_trial_param(t, "POINT", "TYPE_GROUPS");
@@ -715,10 +713,10 @@ static void read_scale_rate(const c3d_hdr *h, proto_trial *t)
 }
 
 typedef struct c3d_layout {
-    size_t data_off;       /* first byte of frame 0 */
-    size_t wsize;          /* 2 for int16, 4 for float */
-    size_t analog_total;   /* analog values per point frame */
-    size_t stride;         /* bytes per frame */
+    size_t data_off;     /* first byte of frame 0 */
+    size_t wsize;        /* 2 for int16, 4 for float */
+    size_t analog_total; /* analog values per point frame */
+    size_t stride;       /* bytes per frame */
 } c3d_layout;
 
 static void read_analog_meta(const c3d_hdr *h, proto_trial *t, c3d_layout *lay)
@@ -867,9 +865,7 @@ static int read_analog_data(const c3d_rd *r, proto_trial *t, const c3d_layout *l
             float *dst = t->analog + (f * per + s) * nch;
             for (size_t c = 0; c < nch; c++) {
                 size_t o = off + c * lay->wsize;
-                double raw = t->is_float ? rd_f32(r, o)
-                             : is_unsigned ? rd_u16(r, o)
-                                           : rd_i16(r, o);
+                double raw = t->is_float ? rd_f32(r, o) : is_unsigned ? rd_u16(r, o) : rd_i16(r, o);
                 dst[c] = (float)((raw - gain[2 * c + 1]) * gain[2 * c]);
             }
         }
@@ -903,8 +899,8 @@ static int read_events(const c3d_rd *r, proto_trial *t)
     if (rd_u16(r, HDR_EVENT_KEY) == C3D_HDR_EVENT_KEY) {
         int n = rd_i16(r, HDR_EVENT_COUNT);
         if (n < 0 || n > C3D_HDR_MAX_EVENTS)
-            return fail(r, PROTO_EFORMAT, HDR_EVENT_COUNT, "header declares %d events (0..18 allowed)",
-                        n);
+            return fail(r, PROTO_EFORMAT, HDR_EVENT_COUNT,
+                        "header declares %d events (0..18 allowed)", n);
         for (int i = 0; i < n; i++) {
             if ((rc = events_push(r, t, &cap, &ev)) < 0)
                 return rc;

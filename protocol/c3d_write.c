@@ -22,7 +22,7 @@ typedef struct c3d_wr {
     size_t len, cap;
     int proc;
     bool nomem;
-    size_t last_link;   /* offset field of the previous parameter record */
+    size_t last_link; /* offset field of the previous parameter record */
     int ngroups;
 } c3d_wr;
 
@@ -56,10 +56,7 @@ static void wr_bytes(c3d_wr *w, const void *p, size_t n)
     w->len += n;
 }
 
-static void wr_u8(c3d_wr *w, uint8_t v)
-{
-    wr_bytes(w, &v, 1);
-}
+static void wr_u8(c3d_wr *w, uint8_t v) { wr_bytes(w, &v, 1); }
 
 static void wr_fill(c3d_wr *w, uint8_t v, size_t n)
 {
@@ -123,10 +120,7 @@ static void wr_u16(c3d_wr *w, uint16_t v)
     wr_bytes(w, b, 2);
 }
 
-static void wr_i16(c3d_wr *w, int v)
-{
-    wr_u16(w, (uint16_t)(v & 0xffff));
-}
+static void wr_i16(c3d_wr *w, int v) { wr_u16(w, (uint16_t)(v & 0xffff)); }
 
 static void wr_f32(c3d_wr *w, float f)
 {
@@ -156,8 +150,7 @@ static void group(c3d_wr *w, int id, const char *name)
     wr_u8(w, 0); /* no description */
 }
 
-static void param_head(c3d_wr *w, int gid, const char *name, int type, int ndims,
-                       const int *dims)
+static void param_head(c3d_wr *w, int gid, const char *name, int type, int ndims, const int *dims)
 {
     rec_begin(w, gid, name);
     wr_u8(w, (uint8_t)(int8_t)type);
@@ -268,10 +261,7 @@ static int check_spec(const proto_c3d_spec *s, proto_error *err)
     return 0;
 }
 
-static bool present(const float *p)
-{
-    return isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]);
-}
+static bool present(const float *p) { return isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]); }
 
 /* Integer scale: the largest coordinate maps to 32000 counts. */
 static float int_scale(const proto_c3d_spec *s)

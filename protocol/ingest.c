@@ -22,7 +22,10 @@ static uint32_t get32(const uint8_t *p)
 {
     return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
 }
-static uint64_t get64(const uint8_t *p) { return (uint64_t)get32(p) | (uint64_t)get32(p + 4) << 32; }
+static uint64_t get64(const uint8_t *p)
+{
+    return (uint64_t)get32(p) | (uint64_t)get32(p + 4) << 32;
+}
 static void put16(uint8_t *p, uint16_t v)
 {
     p[0] = (uint8_t)v;
@@ -129,8 +132,10 @@ int proto_ingest_hdr_decode(const uint8_t *d, size_t len, proto_ingest_hdr *out,
     if (len >= 4 && memcmp(d, "BCAP", 4) != 0)
         return set_err(err, PROTO_EFORMAT, 0, "bad magic (not a bonecap datagram)");
     if (len < PROTO_INGEST_HDR_LEN)
-        return set_err(err, PROTO_ETRUNC, (long)len, "datagram of %zu bytes is shorter than the "
-                       "32-byte header", len);
+        return set_err(err, PROTO_ETRUNC, (long)len,
+                       "datagram of %zu bytes is shorter than the "
+                       "32-byte header",
+                       len);
     if (len > PROTO_INGEST_DGRAM_MAX)
         return set_err(err, PROTO_EFORMAT, PROTO_INGEST_DGRAM_MAX,
                        "datagram of %zu bytes is over the 1200-byte limit", len);
@@ -153,8 +158,10 @@ int proto_ingest_hdr_decode(const uint8_t *d, size_t len, proto_ingest_hdr *out,
     if (h.hdr_len < PROTO_INGEST_HDR_LEN)
         return set_err(err, PROTO_EFORMAT, 6, "header length %u is under 32", h.hdr_len);
     if (h.hdr_len > len)
-        return set_err(err, PROTO_ETRUNC, (long)len, "header length %u is past the datagram's "
-                       "%zu bytes", h.hdr_len, len);
+        return set_err(err, PROTO_ETRUNC, (long)len,
+                       "header length %u is past the datagram's "
+                       "%zu bytes",
+                       h.hdr_len, len);
     if (h.session == 0)
         return set_err(err, PROTO_EFORMAT, 8, "session id 0");
     if (h.frag_count == 0 || h.frag_count > PROTO_INGEST_FRAGS_MAX)
@@ -178,8 +185,8 @@ int proto_ingest_hdr_decode(const uint8_t *d, size_t len, proto_ingest_hdr *out,
             return set_err(err, PROTO_EFORMAT, 28, "unfragmented message at offset %u",
                            h.frag_offset);
         if (pl < h.total_len)
-            return set_err(err, PROTO_ETRUNC, (long)len, "message of %u bytes has %zu",
-                           h.total_len, pl);
+            return set_err(err, PROTO_ETRUNC, (long)len, "message of %u bytes has %zu", h.total_len,
+                           pl);
         if (pl > h.total_len)
             return set_err(err, PROTO_EFORMAT, (long)(h.hdr_len + h.total_len),
                            "%zu trailing bytes after the message", pl - h.total_len);
@@ -188,28 +195,38 @@ int proto_ingest_hdr_decode(const uint8_t *d, size_t len, proto_ingest_hdr *out,
         if (s == 0)
             return set_err(err, PROTO_EFORMAT, (long)len, "empty fragment");
         if (h.frag_offset != (uint64_t)h.frag_index * s)
-            return set_err(err, PROTO_EFORMAT, 28, "fragment %u of %zu bytes at offset %u "
-                           "(want %zu)", h.frag_index, s, h.frag_offset, h.frag_index * s);
+            return set_err(err, PROTO_EFORMAT, 28,
+                           "fragment %u of %zu bytes at offset %u "
+                           "(want %zu)",
+                           h.frag_index, s, h.frag_offset, h.frag_index * s);
         if ((uint64_t)(h.frag_count - 1) * s >= h.total_len ||
             (uint64_t)h.frag_count * s < h.total_len)
-            return set_err(err, PROTO_EFORMAT, 24, "message length %u does not take %u "
-                           "fragments of %zu bytes", h.total_len, h.frag_count, s);
+            return set_err(err, PROTO_EFORMAT, 24,
+                           "message length %u does not take %u "
+                           "fragments of %zu bytes",
+                           h.total_len, h.frag_count, s);
     } else {
         if (pl == 0)
             return set_err(err, PROTO_ETRUNC, (long)len, "empty last fragment");
         if ((uint64_t)h.frag_offset + pl < h.total_len)
-            return set_err(err, PROTO_ETRUNC, (long)len, "last fragment ends at %zu, message "
-                           "length %u", h.frag_offset + pl, h.total_len);
+            return set_err(err, PROTO_ETRUNC, (long)len,
+                           "last fragment ends at %zu, message "
+                           "length %u",
+                           h.frag_offset + pl, h.total_len);
         if (h.frag_offset >= h.total_len)
-            return set_err(err, PROTO_EFORMAT, 28, "fragment offset %u is past the message "
-                           "length %u", h.frag_offset, h.total_len);
+            return set_err(err, PROTO_EFORMAT, 28,
+                           "fragment offset %u is past the message "
+                           "length %u",
+                           h.frag_offset, h.total_len);
         if ((uint64_t)h.frag_offset + pl > h.total_len)
             return set_err(err, PROTO_EFORMAT, (long)(h.hdr_len + (h.total_len - h.frag_offset)),
                            "last fragment runs past the message length %u", h.total_len);
         size_t s = frag_size(h.frag_index, h.frag_count, h.frag_offset, pl);
         if (h.frag_offset % (uint32_t)(h.frag_count - 1) != 0 || s == 0 || s > room || pl > s)
-            return set_err(err, PROTO_EFORMAT, 28, "last fragment offset %u does not follow "
-                           "%u fragments of equal size", h.frag_offset, h.frag_count - 1);
+            return set_err(err, PROTO_EFORMAT, 28,
+                           "last fragment offset %u does not follow "
+                           "%u fragments of equal size",
+                           h.frag_offset, h.frag_count - 1);
     }
     *out = h;
     return 0;
@@ -244,11 +261,11 @@ static int need(cur *c, size_t n, const char *what)
     return 0;
 }
 
-#define NEED(c, n, what)                                                                          \
-    do {                                                                                          \
-        int need_rc_ = need((c), (n), (what));                                                    \
-        if (need_rc_)                                                                             \
-            return need_rc_;                                                                      \
+#define NEED(c, n, what)                                                                           \
+    do {                                                                                           \
+        int need_rc_ = need((c), (n), (what));                                                     \
+        if (need_rc_)                                                                              \
+            return need_rc_;                                                                       \
     } while (0)
 
 static uint8_t rd8(cur *c) { return c->p[c->off++]; }
@@ -342,8 +359,8 @@ static int rd_marker_count(cur *c, size_t s, size_t total, size_t max_markers, s
     size_t at = c->off;
     size_t nm = rd16(c);
     if (nm > PROTO_INGEST_MARKERS_MAX)
-        return set_err(c->err, PROTO_EFORMAT, (long)at, "subject %zu has %zu markers (limit %d)",
-                       s, nm, PROTO_INGEST_MARKERS_MAX);
+        return set_err(c->err, PROTO_EFORMAT, (long)at, "subject %zu has %zu markers (limit %d)", s,
+                       nm, PROTO_INGEST_MARKERS_MAX);
     if (nm > max_markers - total)
         return set_err(c->err, PROTO_EUNSUP, (long)at,
                        "more than the %zu markers this receiver holds", max_markers);
@@ -358,8 +375,7 @@ static int rd_marker_count(cur *c, size_t s, size_t total, size_t max_markers, s
  * success. */
 typedef int (*parse_fn)(cur *c, void *out, const void *cap);
 
-static int parse_twice(parse_fn parse, const uint8_t *buf, size_t len, void *obj,
-                       proto_error *err)
+static int parse_twice(parse_fn parse, const uint8_t *buf, size_t len, void *obj, proto_error *err)
 {
     cur c = {buf, len, 0, err};
     int rc = parse(&c, NULL, obj);
@@ -443,8 +459,10 @@ static int desc_parse(cur *c, void *out, const void *cap)
             return rc;
         for (size_t k = 0; k < s; k++)
             if (span_eq(c->p, subj_at[k], subj_len[k], at, n))
-                return set_err(c->err, PROTO_EFORMAT, (long)at, "subject %zu repeats the name of "
-                               "subject %zu", s, k);
+                return set_err(c->err, PROTO_EFORMAT, (long)at,
+                               "subject %zu repeats the name of "
+                               "subject %zu",
+                               s, k);
         subj_at[s] = (uint32_t)at;
         subj_len[s] = (uint8_t)n;
         rc = rd_marker_count(c, s, total, max_markers, &nm);
@@ -572,16 +590,17 @@ int proto_ingest_desc_encode(const proto_ingest_layout *l, uint8_t *buf, size_t 
                 return set_err(err, PROTO_EINVAL, -1, "subject %zu repeats subject %zu", s, k);
         if (sd->nmarkers > PROTO_INGEST_MARKERS_MAX || sd->first_marker > l->nmarkers ||
             sd->nmarkers > l->nmarkers - sd->first_marker || (sd->nmarkers && !l->markers))
-            return set_err(err, PROTO_EINVAL, -1, "subject %zu: marker range out of the layout",
-                           s);
+            return set_err(err, PROTO_EINVAL, -1, "subject %zu: marker range out of the layout", s);
         for (size_t m = 0; m < sd->nmarkers; m++) {
             const char *name = l->markers[sd->first_marker + m];
             if (!name_ok(name))
                 return set_err(err, PROTO_EINVAL, -1, "subject %zu marker %zu: bad name", s, m);
             for (size_t k = 0; k < m; k++)
                 if (strcmp(l->markers[sd->first_marker + k], name) == 0)
-                    return set_err(err, PROTO_EINVAL, -1, "subject %zu: marker %zu repeats "
-                                   "marker %zu", s, m, k);
+                    return set_err(err, PROTO_EINVAL, -1,
+                                   "subject %zu: marker %zu repeats "
+                                   "marker %zu",
+                                   s, m, k);
         }
     }
     wcur w = {buf, size, 0};
@@ -624,9 +643,8 @@ static bool rate_ok(double r) { return isfinite(r) && r > 0 && r <= PROTO_INGEST
 int proto_ingest_timecode_check(const proto_ingest_timecode *tc, double rate)
 {
     if (tc->standard == PROTO_TC_NONE)
-        return tc->hours || tc->minutes || tc->seconds || tc->frames || tc->subframe
-                   ? PROTO_EFORMAT
-                   : 0;
+        return tc->hours || tc->minutes || tc->seconds || tc->frames || tc->subframe ? PROTO_EFORMAT
+                                                                                     : 0;
     int fps = proto_ingest_tc_fps(tc->standard);
     if (fps == 0 || tc->hours > 23 || tc->minutes > 59 || tc->seconds > 59 || tc->frames >= fps)
         return PROTO_EFORMAT;
@@ -684,8 +702,8 @@ static int frame_parse(cur *c, void *out, const void *cap)
         return set_err(c->err, PROTO_EFORMAT, (long)tc_at + 7, "timecode reserved byte is not 0");
     if (proto_ingest_timecode_check(&tc, rate))
         return set_err(c->err, PROTO_EFORMAT, (long)tc_at,
-                       "timecode %02u:%02u:%02u:%02u.%u is out of range for its standard",
-                       tc.hours, tc.minutes, tc.seconds, tc.frames, tc.subframe);
+                       "timecode %02u:%02u:%02u:%02u.%u is out of range for its standard", tc.hours,
+                       tc.minutes, tc.seconds, tc.frames, tc.subframe);
     uint64_t capture_ns = rd64(c);
     size_t stages_at = c->off;
     size_t nstages = rd8(c);
@@ -790,9 +808,8 @@ int proto_ingest_frame_decode(const uint8_t *buf, size_t len, proto_ingest_frame
 }
 
 void proto_ingest_frame_init(proto_ingest_frame *f, proto_ingest_subject_frame *subjects,
-                             size_t max_subjects, proto_ingest_marker *markers,
-                             size_t max_markers, proto_ingest_point *unlabelled,
-                             size_t max_unlabelled)
+                             size_t max_subjects, proto_ingest_marker *markers, size_t max_markers,
+                             proto_ingest_point *unlabelled, size_t max_unlabelled)
 {
     memset(f, 0, sizeof *f);
     f->subjects = subjects;
@@ -855,8 +872,10 @@ int proto_ingest_frame_encode(const proto_ingest_frame *f, uint8_t *buf, size_t 
                                m);
             if (!(mk->flags & PROTO_MARKER_OCCLUDED) &&
                 !(coord_ok(mk->x) && coord_ok(mk->y) && coord_ok(mk->z)))
-                return set_err(err, PROTO_EINVAL, -1, "subject %zu marker %zu: coordinate not "
-                               "finite or over 1e6 mm (send it occluded)", s, m);
+                return set_err(err, PROTO_EINVAL, -1,
+                               "subject %zu marker %zu: coordinate not "
+                               "finite or over 1e6 mm (send it occluded)",
+                               s, m);
         }
     }
     if (f->nunlabelled > PROTO_INGEST_UNLABELLED_MAX || (f->nunlabelled && !f->unlabelled))
@@ -865,8 +884,10 @@ int proto_ingest_frame_encode(const proto_ingest_frame *f, uint8_t *buf, size_t 
     for (size_t i = 0; i < f->nunlabelled; i++) {
         const proto_ingest_point *p = &f->unlabelled[i];
         if (!(coord_ok(p->x) && coord_ok(p->y) && coord_ok(p->z)))
-            return set_err(err, PROTO_EINVAL, -1, "unlabelled marker %zu: coordinate not finite "
-                           "or over 1e6 mm", i);
+            return set_err(err, PROTO_EINVAL, -1,
+                           "unlabelled marker %zu: coordinate not finite "
+                           "or over 1e6 mm",
+                           i);
     }
     wcur w = {buf, size, 0};
     wr32(&w, f->layout_id);
@@ -915,16 +936,19 @@ int proto_ingest_frame_matches(const proto_ingest_frame *f, const proto_ingest_l
                                proto_error *err)
 {
     if (f->layout_id != l->layout_id)
-        return set_err(err, PROTO_EFORMAT, -1, "frame follows layout %u, the description is "
-                       "layout %u", f->layout_id, l->layout_id);
+        return set_err(err, PROTO_EFORMAT, -1,
+                       "frame follows layout %u, the description is "
+                       "layout %u",
+                       f->layout_id, l->layout_id);
     if (f->nsubjects != l->nsubjects)
         return set_err(err, PROTO_EFORMAT, -1, "frame has %zu subjects, the description %zu",
                        f->nsubjects, l->nsubjects);
     for (size_t s = 0; s < f->nsubjects; s++)
         if (f->subjects[s].nmarkers != l->subjects[s].nmarkers)
-            return set_err(err, PROTO_EFORMAT, -1, "subject %s: frame has %zu markers, the "
-                           "description %zu", l->subjects[s].name, f->subjects[s].nmarkers,
-                           l->subjects[s].nmarkers);
+            return set_err(err, PROTO_EFORMAT, -1,
+                           "subject %s: frame has %zu markers, the "
+                           "description %zu",
+                           l->subjects[s].name, f->subjects[s].nmarkers, l->subjects[s].nmarkers);
     return 0;
 }
 

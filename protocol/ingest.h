@@ -121,42 +121,42 @@
 #include "protocol/trial.h" /* proto_error, PROTO_* codes, proto_strerror */
 
 /* ---- limits (each checked by the code) ---- */
-#define PROTO_INGEST_VERSION         1
-#define PROTO_INGEST_HDR_LEN         32
-#define PROTO_INGEST_DGRAM_MAX       1200
-#define PROTO_INGEST_FRAG_PAYLOAD    (PROTO_INGEST_DGRAM_MAX - PROTO_INGEST_HDR_LEN) /* 1168 */
-#define PROTO_INGEST_FRAGS_MAX       64
-#define PROTO_INGEST_MSG_MAX         (PROTO_INGEST_FRAGS_MAX * PROTO_INGEST_FRAG_PAYLOAD) /* 74752 */
-#define PROTO_INGEST_NAME_MAX        63   /* bytes of a subject, marker or stage name */
-#define PROTO_INGEST_SUBJECTS_MAX    256
-#define PROTO_INGEST_MARKERS_MAX     1024 /* labelled markers per subject */
-#define PROTO_INGEST_UNLABELLED_MAX  4096
-#define PROTO_INGEST_STAGES_MAX      16
-#define PROTO_INGEST_QUERY_MAX       1024
-#define PROTO_INGEST_COORD_MAX       1e6  /* mm */
-#define PROTO_INGEST_RATE_MAX        10000.0
+#define PROTO_INGEST_VERSION 1
+#define PROTO_INGEST_HDR_LEN 32
+#define PROTO_INGEST_DGRAM_MAX 1200
+#define PROTO_INGEST_FRAG_PAYLOAD (PROTO_INGEST_DGRAM_MAX - PROTO_INGEST_HDR_LEN) /* 1168 */
+#define PROTO_INGEST_FRAGS_MAX 64
+#define PROTO_INGEST_MSG_MAX (PROTO_INGEST_FRAGS_MAX * PROTO_INGEST_FRAG_PAYLOAD) /* 74752 */
+#define PROTO_INGEST_NAME_MAX 63 /* bytes of a subject, marker or stage name */
+#define PROTO_INGEST_SUBJECTS_MAX 256
+#define PROTO_INGEST_MARKERS_MAX 1024 /* labelled markers per subject */
+#define PROTO_INGEST_UNLABELLED_MAX 4096
+#define PROTO_INGEST_STAGES_MAX 16
+#define PROTO_INGEST_QUERY_MAX 1024
+#define PROTO_INGEST_COORD_MAX 1e6 /* mm */
+#define PROTO_INGEST_RATE_MAX 10000.0
 
 static_assert(PROTO_INGEST_FRAG_PAYLOAD == 1168, "header is 32 bytes");
 static_assert(PROTO_INGEST_MSG_MAX == 74752, "64 fragments of 1168 bytes");
 
 /* Message types (header byte 5). */
-#define PROTO_INGEST_T_DESC         1
-#define PROTO_INGEST_T_FRAME        2
-#define PROTO_INGEST_T_SUBSCRIBE    3
-#define PROTO_INGEST_T_HEARTBEAT    4
-#define PROTO_INGEST_T_UNSUBSCRIBE  5
+#define PROTO_INGEST_T_DESC 1
+#define PROTO_INGEST_T_FRAME 2
+#define PROTO_INGEST_T_SUBSCRIBE 3
+#define PROTO_INGEST_T_HEARTBEAT 4
+#define PROTO_INGEST_T_UNSUBSCRIBE 5
 #define PROTO_INGEST_T_SKELETON_OUT 6
-#define PROTO_INGEST_T_FRAME_OUT    7
+#define PROTO_INGEST_T_FRAME_OUT 7
 
 /* Timecode standards (timecode byte 6). */
-#define PROTO_TC_NONE     0
-#define PROTO_TC_24       1
-#define PROTO_TC_25       2
-#define PROTO_TC_2997DF   3   /* 29.97 drop-frame, frames 0..29 */
-#define PROTO_TC_30       4
-#define PROTO_TC_50       5
-#define PROTO_TC_5994     6   /* 59.94 counted like 60 (no drop-frame), frames 0..59 */
-#define PROTO_TC_60       7
+#define PROTO_TC_NONE 0
+#define PROTO_TC_24 1
+#define PROTO_TC_25 2
+#define PROTO_TC_2997DF 3 /* 29.97 drop-frame, frames 0..29 */
+#define PROTO_TC_30 4
+#define PROTO_TC_50 5
+#define PROTO_TC_5994 6 /* 59.94 counted like 60 (no drop-frame), frames 0..59 */
+#define PROTO_TC_60 7
 
 #define PROTO_MARKER_OCCLUDED 0x01u
 
@@ -175,8 +175,8 @@ typedef struct proto_ingest_hdr {
     uint16_t frag_count;
     uint32_t total_len;
     uint32_t frag_offset;
-    const uint8_t *payload;   /* decode: borrowed pointer into the datagram */
-    size_t payload_len;       /* fragment bytes (datagram length - hdr_len) */
+    const uint8_t *payload; /* decode: borrowed pointer into the datagram */
+    size_t payload_len;     /* fragment bytes (datagram length - hdr_len) */
 } proto_ingest_hdr;
 
 /* Decodes and checks one datagram's header and fragment geometry (every rule
@@ -227,7 +227,7 @@ typedef char proto_ingest_name[PROTO_INGEST_NAME_MAX + 1]; /* NUL terminated */
 typedef struct proto_ingest_subject_desc {
     proto_ingest_name name;
     size_t nmarkers;
-    size_t first_marker;      /* index of its first name in layout->markers */
+    size_t first_marker; /* index of its first name in layout->markers */
 } proto_ingest_subject_desc;
 
 /* A description. Caller storage: subjects[max_subjects], markers[max_markers]
@@ -236,7 +236,7 @@ typedef struct proto_ingest_subject_desc {
 typedef struct proto_ingest_layout {
     uint32_t layout_id;
     size_t nsubjects;
-    size_t nmarkers;                     /* total over subjects */
+    size_t nmarkers; /* total over subjects */
     size_t max_subjects;
     size_t max_markers;
     proto_ingest_subject_desc *subjects; /* borrowed [max_subjects] */
@@ -271,26 +271,26 @@ int proto_ingest_desc_encode(const proto_ingest_layout *l, uint8_t *buf, size_t 
 typedef struct proto_ingest_timecode {
     uint8_t hours, minutes, seconds, frames;
     uint16_t subframe;
-    uint8_t standard;         /* PROTO_TC_* */
+    uint8_t standard; /* PROTO_TC_* */
 } proto_ingest_timecode;
 
 typedef struct proto_ingest_stage {
-    proto_ingest_name name;   /* e.g. "camera", "reconstruct", "label" */
+    proto_ingest_name name; /* e.g. "camera", "reconstruct", "label" */
     uint32_t us;
 } proto_ingest_stage;
 
 typedef struct proto_ingest_marker {
-    float x, y, z;            /* mm; 0 when occluded */
-    uint8_t flags;            /* PROTO_MARKER_OCCLUDED */
+    float x, y, z; /* mm; 0 when occluded */
+    uint8_t flags; /* PROTO_MARKER_OCCLUDED */
 } proto_ingest_marker;
 
 typedef struct proto_ingest_point {
-    float x, y, z;            /* mm */
+    float x, y, z; /* mm */
 } proto_ingest_point;
 
 typedef struct proto_ingest_subject_frame {
     size_t nmarkers;
-    size_t first_marker;      /* index of its first marker in frame->markers */
+    size_t first_marker; /* index of its first marker in frame->markers */
 } proto_ingest_subject_frame;
 
 /* A frame. Caller storage for subjects, markers (all subjects', subject by
@@ -308,14 +308,13 @@ typedef struct proto_ingest_frame {
     size_t nmarkers, max_markers;         /* labelled, total over subjects */
     proto_ingest_marker *markers;         /* borrowed [max_markers] */
     size_t nunlabelled, max_unlabelled;
-    proto_ingest_point *unlabelled;       /* borrowed [max_unlabelled] */
+    proto_ingest_point *unlabelled; /* borrowed [max_unlabelled] */
 } proto_ingest_frame;
 
 /* Points f at caller arrays (borrowed for f's life) and empties it. */
 void proto_ingest_frame_init(proto_ingest_frame *f, proto_ingest_subject_frame *subjects,
-                             size_t max_subjects, proto_ingest_marker *markers,
-                             size_t max_markers, proto_ingest_point *unlabelled,
-                             size_t max_unlabelled);
+                             size_t max_subjects, proto_ingest_marker *markers, size_t max_markers,
+                             proto_ingest_point *unlabelled, size_t max_unlabelled);
 /* Startup helper: one allocation holding the frame and its arrays, or NULL.
  * Free with proto_ingest_frame_free (accepts NULL). */
 proto_ingest_frame *proto_ingest_frame_new(size_t max_subjects, size_t max_markers,
@@ -352,9 +351,9 @@ int proto_ingest_tc_fps(int standard);
 /* ---- subscribe (type 3); heartbeat (4) and unsubscribe (5) are empty ---- */
 
 typedef struct proto_ingest_subscribe {
-    uint32_t lease_ms;                          /* 0 = server default */
+    uint32_t lease_ms; /* 0 = server default */
     size_t query_len;
-    char query[PROTO_INGEST_QUERY_MAX + 1];     /* NUL terminated */
+    char query[PROTO_INGEST_QUERY_MAX + 1]; /* NUL terminated */
 } proto_ingest_subscribe;
 
 /* Returns 0, PROTO_ETRUNC or PROTO_EFORMAT; s untouched on failure. */
@@ -399,24 +398,24 @@ bool proto_ingest_text_valid(const uint8_t *s, size_t len);
 typedef struct proto_reasm proto_reasm; /* opaque */
 
 typedef struct proto_reasm_config {
-    size_t slots;        /* in-progress messages held at once, 1..64 */
-    size_t max_msg;      /* largest message accepted, <= PROTO_INGEST_MSG_MAX */
-    uint32_t max_age;    /* 1..64: evict an incomplete message once one this
+    size_t slots;     /* in-progress messages held at once, 1..64 */
+    size_t max_msg;   /* largest message accepted, <= PROTO_INGEST_MSG_MAX */
+    uint32_t max_age; /* 1..64: evict an incomplete message once one this
                             many sequence numbers newer has started */
 } proto_reasm_config;
 
 typedef struct proto_reasm_stats {
-    uint64_t datagrams;       /* every push */
-    uint64_t fragments;       /* fragments accepted (stored or delivered) */
-    uint64_t messages;        /* complete messages delivered */
-    uint64_t fragmented;      /* ... of which had more than one fragment */
-    uint64_t duplicates;      /* duplicate fragments ignored */
-    uint64_t late;            /* fragments of dropped/too-old messages ignored */
-    uint64_t dropped;         /* incomplete messages evicted (not delivered) */
-    uint64_t malformed;       /* datagrams rejected (header or inconsistency) */
-    uint64_t too_big;         /* well formed, total_len > max_msg */
-    uint64_t sessions;        /* sessions seen (1 after the first datagram) */
-    uint64_t stale_session;   /* datagrams of the previous session ignored */
+    uint64_t datagrams;     /* every push */
+    uint64_t fragments;     /* fragments accepted (stored or delivered) */
+    uint64_t messages;      /* complete messages delivered */
+    uint64_t fragmented;    /* ... of which had more than one fragment */
+    uint64_t duplicates;    /* duplicate fragments ignored */
+    uint64_t late;          /* fragments of dropped/too-old messages ignored */
+    uint64_t dropped;       /* incomplete messages evicted (not delivered) */
+    uint64_t malformed;     /* datagrams rejected (header or inconsistency) */
+    uint64_t too_big;       /* well formed, total_len > max_msg */
+    uint64_t sessions;      /* sessions seen (1 after the first datagram) */
+    uint64_t stale_session; /* datagrams of the previous session ignored */
 } proto_reasm_stats;
 
 /* A complete message. payload is borrowed: it points into the datagram just
@@ -458,28 +457,28 @@ const proto_reasm_stats *proto_reasm_stats_get(const proto_reasm *r);
 /* ---- sequence tracker (per sender, over complete messages) ---- */
 
 typedef enum proto_seq_event {
-    PROTO_SEQ_FIRST = 0,  /* first message of a session (or after init) */
-    PROTO_SEQ_NEXT,       /* exactly the next sequence number */
-    PROTO_SEQ_GAP,        /* newer than the next: seq - next counted lost */
-    PROTO_SEQ_REORDERED,  /* older, not seen yet, within 64: one lost undone */
-    PROTO_SEQ_DUPLICATE,  /* older and already seen within 64 */
-    PROTO_SEQ_LATE,       /* older than the 64-message window */
-    PROTO_SEQ_RESTART     /* new session id: counters keep running */
+    PROTO_SEQ_FIRST = 0, /* first message of a session (or after init) */
+    PROTO_SEQ_NEXT,      /* exactly the next sequence number */
+    PROTO_SEQ_GAP,       /* newer than the next: seq - next counted lost */
+    PROTO_SEQ_REORDERED, /* older, not seen yet, within 64: one lost undone */
+    PROTO_SEQ_DUPLICATE, /* older and already seen within 64 */
+    PROTO_SEQ_LATE,      /* older than the 64-message window */
+    PROTO_SEQ_RESTART    /* new session id: counters keep running */
 } proto_seq_event;
 
 /* Open struct; fields are read-only to callers. */
 typedef struct proto_seqtrack {
     bool started;
     uint64_t session;
-    uint32_t highest;     /* highest sequence number seen */
-    uint64_t seen;        /* bit k: highest - k was seen */
-    uint64_t received;    /* every push */
-    uint64_t in_order;    /* NEXT */
-    uint64_t lost;        /* gaps not (yet) filled by reordered messages */
+    uint32_t highest;  /* highest sequence number seen */
+    uint64_t seen;     /* bit k: highest - k was seen */
+    uint64_t received; /* every push */
+    uint64_t in_order; /* NEXT */
+    uint64_t lost;     /* gaps not (yet) filled by reordered messages */
     uint64_t reordered;
     uint64_t duplicates;
     uint64_t late;
-    uint64_t restarts;    /* session changes after the first session */
+    uint64_t restarts; /* session changes after the first session */
 } proto_seqtrack;
 
 void proto_seqtrack_init(proto_seqtrack *t);

@@ -109,8 +109,8 @@ typedef struct slot {
     uint8_t type;
     uint16_t count, got;
     uint32_t seq, total, seg;
-    uint64_t have;       /* bit i: fragment i stored */
-    uint8_t *buf;        /* max_msg bytes */
+    uint64_t have; /* bit i: fragment i stored */
+    uint8_t *buf;  /* max_msg bytes */
 } slot;
 
 struct proto_reasm {
@@ -118,9 +118,9 @@ struct proto_reasm {
     proto_reasm_stats st;
     bool has_session, has_prev, has_hi;
     uint64_t session, prev_session;
-    uint32_t hi;         /* highest sequence number accepted */
-    uint64_t done;       /* bit k: hi - k completed */
-    uint64_t dropped;    /* bit k: hi - k evicted incomplete */
+    uint32_t hi;      /* highest sequence number accepted */
+    uint64_t done;    /* bit k: hi - k completed */
+    uint64_t dropped; /* bit k: hi - k evicted incomplete */
     bool heap;
     slot *slots;
 };
@@ -131,7 +131,10 @@ static bool cfg_ok(const proto_reasm_config *c)
            c->max_age >= 1 && c->max_age <= WINDOW;
 }
 
-static size_t align_up(size_t n) { return (n + alignof(max_align_t) - 1) & ~(alignof(max_align_t) - 1); }
+static size_t align_up(size_t n)
+{
+    return (n + alignof(max_align_t) - 1) & ~(alignof(max_align_t) - 1);
+}
 
 size_t proto_reasm_size(const proto_reasm_config *cfg)
 {
@@ -295,7 +298,7 @@ int proto_reasm_push(proto_reasm *r, const uint8_t *dgram, size_t len, proto_ing
             break;
         }
     if (d <= 0 && !s) {
-        uint32_t k = (uint32_t)-(int64_t)d;
+        uint32_t k = (uint32_t) - (int64_t)d;
         if (k < WINDOW && (r->done >> k & 1)) {
             r->st.duplicates++;
             return 0;
@@ -309,15 +312,16 @@ int proto_reasm_push(proto_reasm *r, const uint8_t *dgram, size_t len, proto_ing
         }
     }
 
-    size_t seg = h.frag_count == 1                    ? h.payload_len
-                 : h.frag_index < h.frag_count - 1    ? h.payload_len
-                                                      : h.frag_offset / (uint32_t)(h.frag_count - 1);
+    size_t seg = h.frag_count == 1                 ? h.payload_len
+                 : h.frag_index < h.frag_count - 1 ? h.payload_len
+                                                   : h.frag_offset / (uint32_t)(h.frag_count - 1);
     if (s) {
         if (s->type != h.type || s->count != h.frag_count || s->total != h.total_len ||
             s->seg != seg) {
             r->st.malformed++;
             long off = s->type != h.type ? 5 : s->count != h.frag_count ? 22 : 24;
-            return set_err(err, PROTO_EFORMAT, off, "fragment disagrees with the earlier "
+            return set_err(err, PROTO_EFORMAT, off,
+                           "fragment disagrees with the earlier "
                            "fragments of its message");
         }
         if (s->have >> h.frag_index & 1) {
@@ -412,7 +416,7 @@ proto_seq_event proto_seqtrack_push(proto_seqtrack *t, uint64_t session, uint32_
         t->lost += u - 1;
         return PROTO_SEQ_GAP;
     }
-    uint32_t k = (uint32_t)-(int64_t)d;
+    uint32_t k = (uint32_t) - (int64_t)d;
     if (k >= WINDOW) {
         t->late++;
         return PROTO_SEQ_LATE;

@@ -9,10 +9,7 @@
 
 static const char *axes_names[] = {"zup", "yup", "yup-left"};
 
-const char *proto_axes_name(proto_axes a)
-{
-    return (unsigned)a < 3 ? axes_names[a] : "zup";
-}
+const char *proto_axes_name(proto_axes a) { return (unsigned)a < 3 ? axes_names[a] : "zup"; }
 
 /* Gap names are the bone names themselves when the daemon or a solver
  * writes them (the same pointers), so the per-frame merge compares pointers
@@ -187,7 +184,8 @@ void proto_timecode(long frame, long first, double rate, char out[16])
     long ff = (long)floor((t - (double)secs) * (double)fps + 1e-6);
     if (ff >= fps)
         ff = fps - 1;
-    unsigned h = (unsigned)((secs / 3600) % 100), m = (unsigned)((secs / 60) % 60), s = (unsigned)(secs % 60);
+    unsigned h = (unsigned)((secs / 3600) % 100), m = (unsigned)((secs / 60) % 60),
+             s = (unsigned)(secs % 60);
     snprintf(out, 16, "%02u:%02u:%02u:%02u", h % 100, m % 60, s % 60, (unsigned)(ff % 1000));
 }
 
@@ -209,15 +207,9 @@ void proto_axes_point(proto_axes a, const double in[3], double out[3])
 {
     double x = in[0], y = in[1], z = in[2];
     switch (a) {
-    case PROTO_AXES_YUP:
-        out[0] = x, out[1] = z, out[2] = -y;
-        break;
-    case PROTO_AXES_YUP_LEFT:
-        out[0] = x, out[1] = z, out[2] = y;
-        break;
-    default:
-        out[0] = x, out[1] = y, out[2] = z;
-        break;
+    case PROTO_AXES_YUP: out[0] = x, out[1] = z, out[2] = -y; break;
+    case PROTO_AXES_YUP_LEFT: out[0] = x, out[1] = z, out[2] = y; break;
+    default: out[0] = x, out[1] = y, out[2] = z; break;
     }
 }
 
@@ -316,13 +308,16 @@ int proto_skeleton_json(const proto_skeleton *sk, proto_units units, proto_axes 
     double scale = units == PROTO_UNITS_M ? 0.001 : 1.0;
     const char *pfmt = units == PROTO_UNITS_M ? "%.6f" : "%.3f";
     jw w = {buf, size, 0, false};
-    jw_printf(&w, "{\"type\":\"skeleton\",\"skeleton\":%lu,\"units\":\"%s\",\"axes\":\"%s\",\"subjects\":[",
-              (unsigned long)sk->generation, units == PROTO_UNITS_M ? "m" : "mm", proto_axes_name(axes));
+    jw_printf(
+        &w,
+        "{\"type\":\"skeleton\",\"skeleton\":%lu,\"units\":\"%s\",\"axes\":\"%s\",\"subjects\":[",
+        (unsigned long)sk->generation, units == PROTO_UNITS_M ? "m" : "mm", proto_axes_name(axes));
     for (size_t i = 0; i < sk->nsubjects; i++) {
         const proto_skel_subject *s = &sk->subjects[i];
         jw_printf(&w, "%s{\"name\":", i ? "," : "");
         jw_string(&w, s->name ? s->name : "");
-        jw_printf(&w, ",\"index\":%zu,\"generation\":%lu,\"bones\":[", i, (unsigned long)s->generation);
+        jw_printf(&w, ",\"index\":%zu,\"generation\":%lu,\"bones\":[", i,
+                  (unsigned long)s->generation);
         for (size_t b = 0; b < s->nbones; b++) {
             const proto_skel_bone *sb = &s->bones[b];
             double p[3], q[4], d[3];
@@ -374,10 +369,7 @@ int proto_skeleton_json(const proto_skeleton *sk, proto_units units, proto_axes 
 
 /* ---- binary frames ---- */
 
-static void put16(uint8_t *p, uint16_t v)
-{
-    p[0] = (uint8_t)v, p[1] = (uint8_t)(v >> 8);
-}
+static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v, p[1] = (uint8_t)(v >> 8); }
 static void put32(uint8_t *p, uint32_t v)
 {
     for (int i = 0; i < 4; i++)
@@ -401,10 +393,7 @@ static void putf64(uint8_t *p, double v)
     memcpy(&u, &v, 8);
     put64(p, u);
 }
-static uint16_t get16(const uint8_t *p)
-{
-    return (uint16_t)(p[0] | (p[1] << 8));
-}
+static uint16_t get16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
 static uint32_t get32(const uint8_t *p)
 {
     return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
@@ -586,7 +575,8 @@ int proto_frame_bin_decode(const uint8_t *buf, size_t len, proto_bin_frame *f, p
             for (int k = 0; k < 8; k++) {
                 float v = getf32(bp + 4 + 4 * k);
                 if (!isfinite(v) && !(k == 7 && isnan(v)))
-                    return bin_fail(err, PROTO_EFORMAT, off + b * PROTO_BIN_BONE_LEN + 4 + 4 * (size_t)k,
+                    return bin_fail(err, PROTO_EFORMAT,
+                                    off + b * PROTO_BIN_BONE_LEN + 4 + 4 * (size_t)k,
                                     "non-finite bone value");
             }
         }

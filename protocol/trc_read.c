@@ -22,8 +22,8 @@ typedef struct trc_cell {
 
 typedef struct trc_rd {
     const char *p, *end;
-    long line;          /* number of the line last returned */
-    trc_cell *cells;    /* cells of that line */
+    long line;       /* number of the line last returned */
+    trc_cell *cells; /* cells of that line */
     size_t ncells, cap;
     proto_error *err;
 } trc_rd;
@@ -94,10 +94,7 @@ static bool line_blank_from(const trc_rd *r, size_t from)
     return true;
 }
 
-static bool line_blank(const trc_rd *r)
-{
-    return line_blank_from(r, 0);
-}
+static bool line_blank(const trc_rd *r) { return line_blank_from(r, 0); }
 
 static bool cell_is(const trc_cell *c, const char *s)
 {
@@ -162,8 +159,8 @@ static int read_header(trc_rd *r, trc_hdr *h)
         if (!names[i].n || c->n == 0)
             continue;
         if (!cell_num(c, &v) || !isfinite(v) || v < 0 || v > 1e9)
-            return fail(r, PROTO_EFORMAT, r->line, "header value %zu (%.*s) is not a number",
-                        i + 1, (int)names[i].n, names[i].s);
+            return fail(r, PROTO_EFORMAT, r->line, "header value %zu (%.*s) is not a number", i + 1,
+                        (int)names[i].n, names[i].s);
         if (cell_is(&names[i], "DataRate"))
             h->rate = v;
         else if (cell_is(&names[i], "CameraRate"))

@@ -10,20 +10,13 @@
 const char *proto_strerror(int code)
 {
     switch (code) {
-    case PROTO_OK:
-        return "success";
-    case PROTO_ETRUNC:
-        return "input truncated";
-    case PROTO_EFORMAT:
-        return "malformed input";
-    case PROTO_ENOMEM:
-        return "out of memory";
-    case PROTO_EUNSUP:
-        return "unsupported format variant";
-    case PROTO_EINVAL:
-        return "invalid argument";
-    default:
-        return "unknown error";
+    case PROTO_OK: return "success";
+    case PROTO_ETRUNC: return "input truncated";
+    case PROTO_EFORMAT: return "malformed input";
+    case PROTO_ENOMEM: return "out of memory";
+    case PROTO_EUNSUP: return "unsupported format variant";
+    case PROTO_EINVAL: return "invalid argument";
+    default: return "unknown error";
     }
 }
 
@@ -109,17 +102,10 @@ int proto_param_double(const proto_param *p, size_t idx, double *out)
     if (!p || !out || !p->data || idx >= p->count)
         return PROTO_EINVAL;
     switch (p->type) {
-    case PROTO_PARAM_BYTE:
-        *out = ((const int8_t *)p->data)[idx];
-        return 0;
-    case PROTO_PARAM_INT16:
-        *out = ((const int16_t *)p->data)[idx];
-        return 0;
-    case PROTO_PARAM_FLOAT:
-        *out = ((const float *)p->data)[idx];
-        return 0;
-    default:
-        return PROTO_EINVAL;
+    case PROTO_PARAM_BYTE: *out = ((const int8_t *)p->data)[idx]; return 0;
+    case PROTO_PARAM_INT16: *out = ((const int16_t *)p->data)[idx]; return 0;
+    case PROTO_PARAM_FLOAT: *out = ((const float *)p->data)[idx]; return 0;
+    default: return PROTO_EINVAL;
     }
 }
 

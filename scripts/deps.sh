@@ -5,7 +5,7 @@
 set -eu
 
 PKGS="build-essential pkg-config libjansson-dev liblapacke-dev libopenblas-dev \
-libcmocka-dev libexpat1-dev libuv1-dev libwslay-dev libhttp-parser-dev libssl-dev"
+libcmocka-dev libexpat1-dev libuv1-dev libwslay-dev libhttp-parser-dev libssl-dev clang-format"
 
 missing=""
 for p in $PKGS; do

@@ -93,7 +93,8 @@ static int known_keys(json_t *obj, const char *path, const char *const *allowed,
 {
     const char *k;
     json_t *v;
-    json_object_foreach(obj, k, v) {
+    json_object_foreach(obj, k, v)
+    {
         bool ok = false;
         for (size_t i = 0; allowed[i]; i++)
             if (!strcmp(k, allowed[i]))
@@ -151,8 +152,8 @@ static int get_num(json_t *obj, const char *path, const char *key, double lo, bo
         return 0;
     char p[128];
     join(p, sizeof p, path, key);
-    const char *range_fmt = lo_open ? (hi_open ? "(%g, %g)" : "(%g, %g]")
-                                    : (hi_open ? "[%g, %g)" : "[%g, %g]");
+    const char *range_fmt =
+        lo_open ? (hi_open ? "(%g, %g)" : "(%g, %g]") : (hi_open ? "[%g, %g)" : "[%g, %g]");
     char range[64];
     snprintf(range, sizeof range, range_fmt, lo, hi);
     if (!json_is_number(v))
@@ -224,8 +225,8 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
 {
     int rc;
     json_t *sec;
-    static const char *const top[] = {"ingest", "http", "udp_out", "subscribers", "subjects",
-                                      "pipeline", "demo", "log", "comment", NULL};
+    static const char *const top[] = {"ingest",   "http", "udp_out", "subscribers", "subjects",
+                                      "pipeline", "demo", "log",     "comment",     NULL};
     if (!json_is_object(root))
         return cerr(err, "$", "the configuration must be a JSON object");
     if ((rc = known_keys(root, "$", top, err)))
@@ -245,8 +246,8 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
         return rc;
     if (sec && ((rc = known_keys(sec, "$.http", k_http, err)) ||
                 (rc = get_endpoint(sec, "$.http", &c->http, err)) ||
-                (rc = get_str(sec, "$.http", "stream_path", c->stream_path,
-                              sizeof c->stream_path, false, err)) ||
+                (rc = get_str(sec, "$.http", "stream_path", c->stream_path, sizeof c->stream_path,
+                              false, err)) ||
                 (rc = get_uint(sec, "$.http", "max_clients", 1, 4096, &c->max_clients, err))))
         return rc;
     if (c->stream_path[0] != '/' || strpbrk(c->stream_path, "?# \t\r\n"))
@@ -256,10 +257,10 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
     static const char *const k_udp[] = {"host", "port", "lease_s", "targets", NULL};
     if ((rc = section(root, "udp_out", &sec, err)))
         return rc;
-    if (sec && ((rc = known_keys(sec, "$.udp_out", k_udp, err)) ||
-                (rc = get_endpoint(sec, "$.udp_out", &c->udp_subscribe, err)) ||
-                (rc = get_num(sec, "$.udp_out", "lease_s", 0.5, false, 3600, false, &c->lease_s,
-                              err))))
+    if (sec &&
+        ((rc = known_keys(sec, "$.udp_out", k_udp, err)) ||
+         (rc = get_endpoint(sec, "$.udp_out", &c->udp_subscribe, err)) ||
+         (rc = get_num(sec, "$.udp_out", "lease_s", 0.5, false, 3600, false, &c->lease_s, err))))
         return rc;
     json_t *targets = sec ? json_object_get(sec, "targets") : NULL;
     if (targets) {
@@ -270,7 +271,8 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
         c->ntargets = 0;
         size_t i;
         json_t *t;
-        json_array_foreach(targets, i, t) {
+        json_array_foreach(targets, i, t)
+        {
             char p[128];
             snprintf(p, sizeof p, "$.udp_out.targets[%zu]", i);
             static const char *const k_t[] = {"host", "port", "options", NULL};
@@ -294,9 +296,9 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
     static const char *const k_sub[] = {"queue_depth", NULL};
     if ((rc = section(root, "subscribers", &sec, err)))
         return rc;
-    if (sec && ((rc = known_keys(sec, "$.subscribers", k_sub, err)) ||
-                (rc = get_uint(sec, "$.subscribers", "queue_depth", 1, 4096, &c->queue_depth,
-                               err))))
+    if (sec &&
+        ((rc = known_keys(sec, "$.subscribers", k_sub, err)) ||
+         (rc = get_uint(sec, "$.subscribers", "queue_depth", 1, 4096, &c->queue_depth, err))))
         return rc;
 
     json_t *subs = json_object_get(root, "subjects");
@@ -308,7 +310,8 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
         size_t i;
         json_t *s;
         c->nsubjects = 0;
-        json_array_foreach(subs, i, s) {
+        json_array_foreach(subs, i, s)
+        {
             char p[128];
             snprintf(p, sizeof p, "$.subjects[%zu]", i);
             if (!json_is_string(s) || json_string_length(s) == 0)
@@ -325,8 +328,7 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
         return rc;
     if (sec && ((rc = known_keys(sec, "$.pipeline", k_pipe, err)) ||
                 (rc = get_uint(sec, "$.pipeline", "workers", 0, 64, &c->workers, err)) ||
-                (rc = get_uint(sec, "$.pipeline", "ring_frames", 2, 65536, &c->ring_frames,
-                               err)) ||
+                (rc = get_uint(sec, "$.pipeline", "ring_frames", 2, 65536, &c->ring_frames, err)) ||
                 (rc = get_uint(sec, "$.pipeline", "slots", 2, 4096, &c->slots, err)) ||
                 (rc = get_num(sec, "$.pipeline", "frame_timeout_ms", 0, true, 10000, false,
                               &c->frame_timeout_ms, err))))
@@ -337,14 +339,13 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
     static const char *const k_demo[] = {"rate", "motion", "noise_mm", "occlude", NULL};
     if ((rc = section(root, "demo", &sec, err)))
         return rc;
-    if (sec && ((rc = known_keys(sec, "$.demo", k_demo, err)) ||
-                (rc = get_num(sec, "$.demo", "rate", 0, true, 2000, false, &c->demo_rate, err)) ||
-                (rc = get_str(sec, "$.demo", "motion", c->demo_motion, sizeof c->demo_motion,
-                              false, err)) ||
-                (rc = get_num(sec, "$.demo", "noise_mm", 0, false, 100, false, &c->demo_noise_mm,
-                              err)) ||
-                (rc = get_num(sec, "$.demo", "occlude", 0, false, 1, true, &c->demo_occlude,
-                              err))))
+    if (sec &&
+        ((rc = known_keys(sec, "$.demo", k_demo, err)) ||
+         (rc = get_num(sec, "$.demo", "rate", 0, true, 2000, false, &c->demo_rate, err)) ||
+         (rc = get_str(sec, "$.demo", "motion", c->demo_motion, sizeof c->demo_motion, false,
+                       err)) ||
+         (rc = get_num(sec, "$.demo", "noise_mm", 0, false, 100, false, &c->demo_noise_mm, err)) ||
+         (rc = get_num(sec, "$.demo", "occlude", 0, false, 1, true, &c->demo_occlude, err))))
         return rc;
 
     static const char *const k_log[] = {"level", NULL};

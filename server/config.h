@@ -13,21 +13,21 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define SRV_OK        0
-#define SRV_EINVAL   -1   /* bad argument or invalid value */
-#define SRV_ENOMEM   -2
-#define SRV_EIO      -3   /* file could not be read */
-#define SRV_EPARSE   -4   /* not valid JSON */
-#define SRV_ECONFIG  -5   /* valid JSON, invalid configuration */
-#define SRV_ESUBJECT -6   /* a subject file failed to load */
-#define SRV_EUV      -7   /* a libuv call failed */
+#define SRV_OK 0
+#define SRV_EINVAL -1 /* bad argument or invalid value */
+#define SRV_ENOMEM -2
+#define SRV_EIO -3      /* file could not be read */
+#define SRV_EPARSE -4   /* not valid JSON */
+#define SRV_ECONFIG -5  /* valid JSON, invalid configuration */
+#define SRV_ESUBJECT -6 /* a subject file failed to load */
+#define SRV_EUV -7      /* a libuv call failed */
 
 const char *srv_strerror(int code);
 
-#define SRV_HOST_MAX      64
-#define SRV_PATH_MAX      256
-#define SRV_SUBJECTS_MAX  32
-#define SRV_TARGETS_MAX   16
+#define SRV_HOST_MAX 64
+#define SRV_PATH_MAX 256
+#define SRV_SUBJECTS_MAX 32
+#define SRV_TARGETS_MAX 16
 
 typedef enum srv_log_level {
     SRV_LOG_DEBUG = 0,
@@ -37,8 +37,8 @@ typedef enum srv_log_level {
 } srv_log_level;
 
 typedef struct srv_endpoint {
-    char host[SRV_HOST_MAX];   /* numeric IPv4 or IPv6 address */
-    uint16_t port;             /* 1..65535 */
+    char host[SRV_HOST_MAX]; /* numeric IPv4 or IPv6 address */
+    uint16_t port;           /* 1..65535 */
 } srv_endpoint;
 
 /* A static UDP subscriber: frames are sent there without a subscribe
@@ -51,31 +51,31 @@ typedef struct srv_udp_target {
 
 typedef struct srv_config {
     /* "ingest" */
-    srv_endpoint ingest;               /* UDP address marker frames arrive on */
-    size_t ingest_buffers;             /* receive buffers in the pool (each 64 KiB x batch) */
-    size_t ingest_batch;               /* datagrams per recvmmsg call */
+    srv_endpoint ingest;   /* UDP address marker frames arrive on */
+    size_t ingest_buffers; /* receive buffers in the pool (each 64 KiB x batch) */
+    size_t ingest_batch;   /* datagrams per recvmmsg call */
     /* "http" */
-    srv_endpoint http;                 /* HTTP + WebSocket listener */
-    char stream_path[64];              /* WebSocket stream path, "/stream" */
-    size_t max_clients;                /* WebSocket subscribers at once */
+    srv_endpoint http;    /* HTTP + WebSocket listener */
+    char stream_path[64]; /* WebSocket stream path, "/stream" */
+    size_t max_clients;   /* WebSocket subscribers at once */
     /* "udp_out" */
-    srv_endpoint udp_subscribe;        /* where subscribe datagrams arrive */
-    double lease_s;                    /* dynamic subscriber lease, seconds */
+    srv_endpoint udp_subscribe; /* where subscribe datagrams arrive */
+    double lease_s;             /* dynamic subscriber lease, seconds */
     size_t ntargets;
     srv_udp_target targets[SRV_TARGETS_MAX];
     /* "subscribers" */
-    size_t queue_depth;                /* frames queued per subscriber before drop-oldest */
+    size_t queue_depth; /* frames queued per subscriber before drop-oldest */
     /* "subjects": subject JSON files, loaded at start and on SIGHUP */
     size_t nsubjects;
     char subjects[SRV_SUBJECTS_MAX][SRV_PATH_MAX];
     /* "pipeline" */
-    size_t workers;                    /* solver threads; 0 = one per core, at most subjects */
-    size_t ring_frames;                /* work/result ring capacity per worker (power of two) */
-    size_t slots;                      /* frames in flight (slot pool size) */
-    double frame_timeout_ms;           /* a frame is published with missing subjects after this */
+    size_t workers;          /* solver threads; 0 = one per core, at most subjects */
+    size_t ring_frames;      /* work/result ring capacity per worker (power of two) */
+    size_t slots;            /* frames in flight (slot pool size) */
+    double frame_timeout_ms; /* a frame is published with missing subjects after this */
     /* "demo" */
-    double demo_rate;                  /* Hz of the --demo feed */
-    char demo_motion[16];              /* "walk", "run", "twist", "rom" */
+    double demo_rate;     /* Hz of the --demo feed */
+    char demo_motion[16]; /* "walk", "run", "twist", "rom" */
     double demo_noise_mm;
     double demo_occlude;
     /* "log" */
@@ -86,8 +86,8 @@ typedef struct srv_config {
  * for invalid values ("$.ingest.port"), and why. */
 typedef struct srv_config_error {
     char source[SRV_PATH_MAX];
-    int line, column;          /* 1-based; 0 when the error is not syntax */
-    char path[128];            /* "$.http.port"; "" for syntax errors */
+    int line, column; /* 1-based; 0 when the error is not syntax */
+    char path[128];   /* "$.http.port"; "" for syntax errors */
     char msg[200];
 } srv_config_error;
 
@@ -100,8 +100,8 @@ void srv_config_init(srv_config *cfg);
  * present replace them; unknown keys are errors. source names the text in
  * errors. *cfg is written only on success. Returns SRV_OK, SRV_EPARSE
  * (err has line:column) or SRV_ECONFIG (err has the path and why). */
-int srv_config_parse(const char *buf, size_t len, const char *source,
-                     srv_config *cfg, srv_config_error *err);
+int srv_config_parse(const char *buf, size_t len, const char *source, srv_config *cfg,
+                     srv_config_error *err);
 
 /* Reads the file and srv_config_parse()s it. Relative subject paths in the
  * file are kept as written (relative to the working directory).

@@ -32,7 +32,7 @@
 #include "server/pipeline.h"
 #include "server/source.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
 /* What a reload builds off the loop. */
 typedef struct reload_job {
@@ -53,9 +53,9 @@ struct srv_daemon {
     uint64_t start_mono;
     uint32_t generation;
 
-    srv_subject_set *set;            /* current; owned */
-    srv_pipeline *pipeline;          /* current; owned */
-    srv_subject_set *old_set;        /* draining during a reload; owned */
+    srv_subject_set *set;     /* current; owned */
+    srv_pipeline *pipeline;   /* current; owned */
+    srv_subject_set *old_set; /* draining during a reload; owned */
     srv_pipeline *old_pipeline;
     srv_pipeline_stats stats;
     srv_source_stats source_stats;
@@ -67,20 +67,17 @@ struct srv_daemon {
 
     uv_signal_t sig[3];
     int nsig;
-    reload_job *reload;              /* in progress */
+    reload_job *reload; /* in progress */
 
     bool started, closing;
-    int pending_close;               /* things still closing */
+    int pending_close; /* things still closing */
 
-    uint32_t seq;                    /* frames dispatched */
-    uint64_t rate_t, rate_frames;    /* input rate sample */
+    uint32_t seq;                 /* frames dispatched */
+    uint64_t rate_t, rate_frames; /* input rate sample */
     double input_rate;
 };
 
-const char *srv_version(void)
-{
-    return "bonecapd 0.1.0";
-}
+const char *srv_version(void) { return "bonecapd 0.1.0"; }
 
 /* ---- subjects ---- */
 
@@ -157,8 +154,8 @@ static int load_subjects(const srv_config *cfg, const srv_daemon_opts *opts, uin
     }
     int rc = srv_subject_set_new(models, n, gen, out);
     if (rc) {
-        snprintf(why, why_size, "%s", rc == SRV_EINVAL ? "two subjects share a name" :
-                                                         "out of memory");
+        snprintf(why, why_size, "%s",
+                 rc == SRV_EINVAL ? "two subjects share a name" : "out of memory");
         return SRV_ESUBJECT;
     }
     return 0;
@@ -184,7 +181,7 @@ static void publish_cb(const srv_pub *pub, void *arg)
     srv_daemon *d = arg;
     srv_pub p = *pub;
     p.cache = d->pub_cache;
-    p.seq = ++d->seq;   /* continuous across reloads (each pipeline counts its own) */
+    p.seq = ++d->seq; /* continuous across reloads (each pipeline counts its own) */
     for (srv_output *o = d->outputs; o; o = o->next)
         o->ops->frame(o, &p);
     if (d->pub_cache_clear)
@@ -224,8 +221,8 @@ int srv_daemon_new(uv_loop_t *loop, const srv_config *cfg, const srv_daemon_opts
     pipeline_config(&d->cfg, d->set->nsubjects, &pc);
     rc = srv_pipeline_new(d->set, &pc, &d->stats, &d->pipeline);
     if (rc) {
-        srv_log_error("daemon", "pipeline: %s", rc == SRV_ENOMEM ? "out of memory" :
-                                                                   "invalid configuration");
+        srv_log_error("daemon", "pipeline: %s",
+                      rc == SRV_ENOMEM ? "out of memory" : "invalid configuration");
         srv_subject_set_free(d->set);
         free(d);
         return rc;
@@ -245,8 +242,8 @@ int srv_daemon_new(uv_loop_t *loop, const srv_config *cfg, const srv_daemon_opts
     for (size_t i = 0; i < d->set->nsubjects; i++)
         srv_log_info("daemon", "subject %s: %zu bones, %zu markers", d->set->views[i].name,
                      d->set->models[i]->nbones, d->set->models[i]->nmarkers);
-    srv_log_info("daemon", "%zu solver worker(s), %zu slots, rings of %zu", pc.workers,
-                 pc.slots, pc.ring_frames);
+    srv_log_info("daemon", "%zu solver worker(s), %zu slots, rings of %zu", pc.workers, pc.slots,
+                 pc.ring_frames);
     *out = d;
     return 0;
 }
@@ -331,15 +328,9 @@ static void close_one(srv_daemon *d)
         srv_log_info("daemon", "closed");
 }
 
-static void source_done(srv_source *s)
-{
-    close_one(s->daemon);
-}
+static void source_done(srv_source *s) { close_one(s->daemon); }
 
-static void output_done(srv_output *o)
-{
-    close_one(o->daemon);
-}
+static void output_done(srv_output *o) { close_one(o->daemon); }
 
 static void pipeline_done(srv_pipeline *p, void *arg)
 {
@@ -356,10 +347,7 @@ static void pipeline_done(srv_pipeline *p, void *arg)
     close_one(d);
 }
 
-static void sig_close_cb(uv_handle_t *h)
-{
-    close_one(h->data);
-}
+static void sig_close_cb(uv_handle_t *h) { close_one(h->data); }
 
 void srv_daemon_close(srv_daemon *d)
 {
@@ -445,7 +433,7 @@ static void old_drained_cb(srv_pipeline *old, void *arg)
         if (o->ops->reconfig)
             o->ops->reconfig(o, &d->cfg);
     srv_pipeline_hold(d->pipeline, false);
-    d->pending_close++;   /* the old pipeline's close is waited for like any other */
+    d->pending_close++; /* the old pipeline's close is waited for like any other */
     srv_pipeline_close(d->old_pipeline, pipeline_done, d);
     srv_log_info("daemon", "reloaded: skeleton generation %u, %zu subject(s)", d->generation,
                  d->set->nsubjects);
@@ -458,8 +446,7 @@ static void reload_after_cb(uv_work_t *w, int status)
     d->reload = NULL;
     if (status || d->closing || j->rc) {
         if (j->rc && !d->closing)
-            srv_log_error("daemon", "reload failed, keeping the running configuration: %s",
-                          j->why);
+            srv_log_error("daemon", "reload failed, keeping the running configuration: %s", j->why);
         srv_pipeline_free(j->pipeline);
         srv_subject_set_free(j->set);
         free(j);
@@ -533,47 +520,23 @@ srv_frame *srv_daemon_frame_acquire(srv_daemon *d)
     return srv_pipeline_acquire(d->pipeline);
 }
 
-void srv_daemon_frame_submit(srv_daemon *d, srv_frame *f)
-{
-    srv_pipeline_submit(d->pipeline, f);
-}
+void srv_daemon_frame_submit(srv_daemon *d, srv_frame *f) { srv_pipeline_submit(d->pipeline, f); }
 
-void srv_daemon_frame_release(srv_daemon *d, srv_frame *f)
-{
-    srv_pipeline_release(d->pipeline, f);
-}
+void srv_daemon_frame_release(srv_daemon *d, srv_frame *f) { srv_pipeline_release(d->pipeline, f); }
 
-srv_source_stats *srv_daemon_source_stats(srv_daemon *d)
-{
-    return &d->source_stats;
-}
+srv_source_stats *srv_daemon_source_stats(srv_daemon *d) { return &d->source_stats; }
 
 /* ---- accessors ---- */
 
-const srv_skeleton *srv_daemon_skeleton(const srv_daemon *d)
-{
-    return &d->set->skeleton;
-}
+const srv_skeleton *srv_daemon_skeleton(const srv_daemon *d) { return &d->set->skeleton; }
 
-const srv_config *srv_daemon_config(const srv_daemon *d)
-{
-    return &d->cfg;
-}
+const srv_config *srv_daemon_config(const srv_daemon *d) { return &d->cfg; }
 
-uv_loop_t *srv_daemon_loop(const srv_daemon *d)
-{
-    return d->loop;
-}
+uv_loop_t *srv_daemon_loop(const srv_daemon *d) { return d->loop; }
 
-bool srv_daemon_closing(const srv_daemon *d)
-{
-    return d->closing;
-}
+bool srv_daemon_closing(const srv_daemon *d) { return d->closing; }
 
-const srv_pipeline_stats *srv_daemon_stats(const srv_daemon *d)
-{
-    return &d->stats;
-}
+const srv_pipeline_stats *srv_daemon_stats(const srv_daemon *d) { return &d->stats; }
 
 /* ---- health and metrics ---- */
 
@@ -616,11 +579,14 @@ json_t *srv_health_json(srv_daemon *d)
     JSET(fr, "dropped", CNT(d->stats.frames_dropped));
     JSET(fr, "subject_solves_dropped", CNT(d->stats.jobs_dropped));
     JSET(fr, "malformed", CNT(d->source_stats.malformed));
-    JSET(fr, "in_flight", json_integer(d->pipeline ? (json_int_t)srv_pipeline_in_flight(d->pipeline) : 0));
+    JSET(fr, "in_flight",
+         json_integer(d->pipeline ? (json_int_t)srv_pipeline_in_flight(d->pipeline) : 0));
     JSET(h, "frames", fr);
     json_t *lat = json_object();
-    JSET(lat, "receive_to_publish_p50_us", json_real(srv_hist_quantile_us(&d->stats.recv_to_publish, 0.5)));
-    JSET(lat, "receive_to_publish_p99_us", json_real(srv_hist_quantile_us(&d->stats.recv_to_publish, 0.99)));
+    JSET(lat, "receive_to_publish_p50_us",
+         json_real(srv_hist_quantile_us(&d->stats.recv_to_publish, 0.5)));
+    JSET(lat, "receive_to_publish_p99_us",
+         json_real(srv_hist_quantile_us(&d->stats.recv_to_publish, 0.99)));
     JSET(h, "latency", lat);
     json_t *subs = json_array();
     for (size_t i = 0; i < d->set->nsubjects; i++) {
@@ -682,8 +648,7 @@ int srv_metrics_text(srv_daemon *d, srv_text *out)
                       "Subject solves completed", out);
     srv_counter_write(&st->solve_errors, "bonecap_solve_errors_total",
                       "Subject solves that returned an error", out);
-    srv_hist_write(&st->solve, "bonecap_solve_seconds", "One subject's solve on its worker",
-                   out);
+    srv_hist_write(&st->solve, "bonecap_solve_seconds", "One subject's solve on its worker", out);
     srv_hist_write(&st->recv_to_solved, "bonecap_receive_to_solved_seconds",
                    "Frame received to its last subject solved (on the loop)", out);
     srv_hist_write(&st->solved_to_publish, "bonecap_solved_to_publish_seconds",
@@ -692,8 +657,9 @@ int srv_metrics_text(srv_daemon *d, srv_text *out)
                    "Frame received to dispatch start", out);
     srv_hist_write(&st->dispatch, "bonecap_dispatch_seconds",
                    "Dispatch of one frame to every output", out);
-    srv_text_printf(out, "# HELP bonecap_uptime_seconds Seconds since start\n"
-                         "# TYPE bonecap_uptime_seconds gauge\nbonecap_uptime_seconds %.3f\n",
+    srv_text_printf(out,
+                    "# HELP bonecap_uptime_seconds Seconds since start\n"
+                    "# TYPE bonecap_uptime_seconds gauge\nbonecap_uptime_seconds %.3f\n",
                     (double)(srv_mono_ns() - d->start_mono) / 1e9);
     for (srv_source *s = d->sources; s; s = s->next)
         if (s->ops->metrics)

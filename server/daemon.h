@@ -32,11 +32,11 @@
 
 /* Options from the command line, over the config file. */
 typedef struct srv_daemon_opts {
-    const char *config_path;        /* file reloaded on SIGHUP; NULL: defaults only */
-    size_t nsubjects;               /* --subject FILE..., replacing the config's list */
-    const char *const *subjects;    /* [nsubjects], borrowed for the daemon's life */
-    bool demo;                      /* --demo: the synthetic feed instead of UDP ingest */
-    bool no_signals;                /* tests: do not install SIGTERM/SIGINT/SIGHUP handlers */
+    const char *config_path;     /* file reloaded on SIGHUP; NULL: defaults only */
+    size_t nsubjects;            /* --subject FILE..., replacing the config's list */
+    const char *const *subjects; /* [nsubjects], borrowed for the daemon's life */
+    bool demo;                   /* --demo: the synthetic feed instead of UDP ingest */
+    bool no_signals;             /* tests: do not install SIGTERM/SIGINT/SIGHUP handlers */
 } srv_daemon_opts;
 
 /* loop, cfg and opts are borrowed (cfg is copied; opts' strings must live as

@@ -13,10 +13,10 @@
 
 typedef struct cache_entry {
     uint64_t hash;
-    int kind;                   /* 0 message, 1 UDP datagram set */
+    int kind; /* 0 message, 1 UDP datagram set */
     size_t key_len;
     char key[SRV_KEY_MAX];
-    srv_buf *buf;               /* one reference */
+    srv_buf *buf; /* one reference */
 } cache_entry;
 
 typedef struct skel_entry {
@@ -31,21 +31,21 @@ typedef struct skel_entry {
  * last buffer comes back. */
 typedef struct enc_slab {
     size_t nbufs, buf_size;
-    size_t out;                 /* buffers taken and not yet returned */
+    size_t out; /* buffers taken and not yet returned */
     uint8_t *data;
     srv_buf *hdrs;
-    struct enc_slab *next;      /* the retired list */
+    struct enc_slab *next; /* the retired list */
 } enc_slab;
 
 struct srv_enc {
     uint32_t magic;
-    size_t refs;                /* creator + buffers out */
+    size_t refs; /* creator + buffers out */
     bool released;
     size_t nbufs, buf_size, max_size;
     enc_slab *cur;
     enc_slab *retired;
-    size_t nout;                /* buffers out, every slab */
-    srv_buf *free_list;         /* of cur */
+    size_t nout;        /* buffers out, every slab */
+    srv_buf *free_list; /* of cur */
     size_t nfree;
     srv_enc_stats stats;
 
@@ -151,9 +151,9 @@ static void enc_unref(srv_enc *e)
 
 int srv_enc_new(const srv_enc_config *cfg, srv_enc **out)
 {
-    if (!cfg || !out || cfg->nbufs == 0 || cfg->buf_size < 64 ||
-        cfg->nbufs > ((size_t)1 << 20) || cfg->buf_size > ((size_t)1 << 30) ||
-        cfg->max_size > ((size_t)1 << 30) || cfg->nbufs * cfg->buf_size > ((size_t)1 << 34))
+    if (!cfg || !out || cfg->nbufs == 0 || cfg->buf_size < 64 || cfg->nbufs > ((size_t)1 << 20) ||
+        cfg->buf_size > ((size_t)1 << 30) || cfg->max_size > ((size_t)1 << 30) ||
+        cfg->nbufs * cfg->buf_size > ((size_t)1 << 34))
         return SRV_EINVAL;
     srv_enc *e = calloc(1, sizeof *e);
     if (!e)
@@ -194,10 +194,7 @@ int srv_enc_resize(srv_enc *e, size_t buf_size)
     return 0;
 }
 
-size_t srv_enc_buf_size(const srv_enc *e)
-{
-    return e->buf_size;
-}
+size_t srv_enc_buf_size(const srv_enc *e) { return e->buf_size; }
 
 /* Largest JSON text of one number as the frame writer prints it ("%.3f" of
  * mm, "%.6f" of m) for magnitudes below 1e40: float32 markers (at most
@@ -232,7 +229,8 @@ size_t srv_enc_frame_size(const srv_skeleton *sk)
         }
         nb_all += m->nbones;
     }
-    size_t bin = PROTO_BIN_HDR_LEN + PROTO_BIN_SUBJ_LEN * (sk ? sk->nsubjects : 0) + PROTO_BIN_BONE_LEN * nb_all;
+    size_t bin = PROTO_BIN_HDR_LEN + PROTO_BIN_SUBJ_LEN * (sk ? sk->nsubjects : 0) +
+                 PROTO_BIN_BONE_LEN * nb_all;
     return n > bin ? n : bin;
 }
 
@@ -253,18 +251,9 @@ void srv_enc_release(srv_enc *e)
     enc_unref(e);
 }
 
-const srv_enc_stats *srv_enc_stats_get(const srv_enc *e)
-{
-    return &e->stats;
-}
-size_t srv_enc_nbufs(const srv_enc *e)
-{
-    return e->nbufs;
-}
-size_t srv_enc_free_count(const srv_enc *e)
-{
-    return e->nfree;
-}
+const srv_enc_stats *srv_enc_stats_get(const srv_enc *e) { return &e->stats; }
+size_t srv_enc_nbufs(const srv_enc *e) { return e->nbufs; }
+size_t srv_enc_free_count(const srv_enc *e) { return e->nfree; }
 
 srv_buf *srv_enc_buf_get(srv_enc *e)
 {
@@ -288,10 +277,7 @@ srv_buf *srv_enc_buf_get(srv_enc *e)
     return b;
 }
 
-void srv_buf_hold(srv_buf *b)
-{
-    b->refs++;
-}
+void srv_buf_hold(srv_buf *b) { b->refs++; }
 
 void srv_buf_release(srv_buf *b)
 {
@@ -349,7 +335,8 @@ static uint64_t fnv1a(const char *s, size_t n)
 
 /* The longest canonical key: the fixed keys with their longest values,
  * then every name byte (NULs become commas). */
-static_assert(sizeof "format=binary&units=mm&axes=yup-left&subjects=&bones=" + SRV_SUBOPTS_TEXT_MAX <=
+static_assert(sizeof "format=binary&units=mm&axes=yup-left&subjects=&bones=" +
+                      SRV_SUBOPTS_TEXT_MAX <=
                   SRV_KEY_MAX,
               "SRV_KEY_MAX holds every canonical option string");
 
@@ -390,7 +377,8 @@ void srv_fmt_skeleton(srv_fmt *f, const srv_skeleton *sk)
             continue;
         }
         for (size_t b = 0; b < SRV_FMT_BONES_MAX; b++)
-            f->bone_mask[i][b] = b < m->nbones && in_list(m->bones[b].name, f->opts.bones, f->opts.nbones);
+            f->bone_mask[i][b] =
+                b < m->nbones && in_list(m->bones[b].name, f->opts.bones, f->opts.nbones);
         f->bone_ptr[i] = f->bone_mask[i];
     }
 }
@@ -562,8 +550,8 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
         return NULL;
     /* the subscriber's subset, minus the subjects this frame did not solve */
     for (size_t i = 0; i < pub->nsubjects; i++)
-        e->subj_tmp[i] = pub->subjects[i].solved &&
-                         (i >= f->nsubjects || f->skel_gen == 0 || f->subj_mask[i]);
+        e->subj_tmp[i] =
+            pub->subjects[i].solved && (i >= f->nsubjects || f->skel_gen == 0 || f->subj_mask[i]);
     const bool *bones[SRV_FMT_SUBJECTS_MAX];
     size_t nmask = pub->nsubjects < SRV_FMT_SUBJECTS_MAX ? pub->nsubjects : SRV_FMT_SUBJECTS_MAX;
     for (size_t i = 0; i < nmask; i++)
@@ -571,7 +559,8 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
     /* subjects past SRV_FMT_SUBJECTS_MAX cannot be addressed by a subset */
     for (size_t i = nmask; i < pub->nsubjects; i++)
         e->subj_tmp[i] = e->subj_tmp[i] && f->opts.nsubjects == 0 && f->opts.nbones == 0;
-    proto_view v = {f->opts.axes, e->subj_tmp, pub->nsubjects <= SRV_FMT_SUBJECTS_MAX ? bones : NULL};
+    proto_view v = {f->opts.axes, e->subj_tmp,
+                    pub->nsubjects <= SRV_FMT_SUBJECTS_MAX ? bones : NULL};
     proto_frame sel;
     proto_frame_extra x = {&e->live, NULL, NULL};
     e->live.axes = f->opts.axes;

@@ -46,28 +46,28 @@
 #include "server/output.h"
 #include "server/subopts.h"
 
-#define SRV_ENC_CACHE_MAX    64     /* distinct (key, kind) encodings per frame */
-#define SRV_KEY_MAX          1200   /* canonical option string */
-#define SRV_FMT_SUBJECTS_MAX 64     /* subjects a subset can address */
-#define SRV_FMT_BONES_MAX    256    /* bones per subject a subset can address */
-#define SRV_BUF_DGRAMS_MAX   64     /* datagrams in a UDP datagram set */
+#define SRV_ENC_CACHE_MAX 64    /* distinct (key, kind) encodings per frame */
+#define SRV_KEY_MAX 1200        /* canonical option string */
+#define SRV_FMT_SUBJECTS_MAX 64 /* subjects a subset can address */
+#define SRV_FMT_BONES_MAX 256   /* bones per subject a subset can address */
+#define SRV_BUF_DGRAMS_MAX 64   /* datagrams in a UDP datagram set */
 
 typedef struct srv_enc srv_enc;
 
 /* An encoded message or UDP datagram set. Read-only for holders. */
 typedef struct srv_buf {
-    srv_enc *enc;                 /* pool it returns to; NULL for a heap buffer */
+    srv_enc *enc; /* pool it returns to; NULL for a heap buffer */
     uint32_t refs;
-    bool binary;                  /* WebSocket opcode: binary (else text) */
-    bool skeleton;                /* a skeleton message (never dropped from a queue) */
-    size_t len;                   /* bytes used in data */
+    bool binary;   /* WebSocket opcode: binary (else text) */
+    bool skeleton; /* a skeleton message (never dropped from a queue) */
+    size_t len;    /* bytes used in data */
     size_t cap;
     uint8_t *data;
     /* UDP datagram sets: datagram i starts at data + i * SRV_BUF_DGRAM_STRIDE */
     uint16_t ndgrams;
     uint16_t dgram_len[SRV_BUF_DGRAMS_MAX];
-    struct srv_buf *next_free;    /* pool's */
-    void *slab;                   /* pool's: the slab holding data */
+    struct srv_buf *next_free; /* pool's */
+    void *slab;                /* pool's: the slab holding data */
 } srv_buf;
 
 #define SRV_BUF_DGRAM_STRIDE 1200
@@ -79,18 +79,18 @@ void srv_buf_hold(srv_buf *b);
 void srv_buf_release(srv_buf *b);
 
 typedef struct srv_enc_config {
-    size_t nbufs;       /* buffers in the pool, >= 1 */
-    size_t buf_size;    /* bytes each at start, >= 64 (UDP datagram sets need 1200 per
+    size_t nbufs;    /* buffers in the pool, >= 1 */
+    size_t buf_size; /* bytes each at start, >= 64 (UDP datagram sets need 1200 per
                            datagram) */
-    size_t max_size;    /* the most srv_enc_resize may give each; 0: buf_size */
+    size_t max_size; /* the most srv_enc_resize may give each; 0: buf_size */
 } srv_enc_config;
 
 typedef struct srv_enc_stats {
-    uint64_t encodes;       /* messages encoded (cache misses) */
-    uint64_t hits;          /* lookups served from the cache */
-    uint64_t pool_empty;    /* encodes failed: no free buffer */
-    uint64_t too_big;       /* encodes failed: message over buf_size */
-    uint64_t in_use;        /* buffers out of the free list now */
+    uint64_t encodes;    /* messages encoded (cache misses) */
+    uint64_t hits;       /* lookups served from the cache */
+    uint64_t pool_empty; /* encodes failed: no free buffer */
+    uint64_t too_big;    /* encodes failed: message over buf_size */
+    uint64_t in_use;     /* buffers out of the free list now */
     uint64_t in_use_max;
 } srv_enc_stats;
 

@@ -16,7 +16,7 @@
 #include "server/subopts.h"
 #include "server/ws.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
 #define URL_MAX 2048
 #define FIELD_MAX 64
@@ -30,7 +30,7 @@ typedef struct conn {
     srv_http *h;
     uv_tcp_t tcp;
     uv_timer_t timer;
-    int handles;            /* open handles; the slot is free when 0 */
+    int handles; /* open handles; the slot is free when 0 */
     bool closing, reject;
     conn_mode mode;
     uint64_t id;
@@ -38,7 +38,7 @@ typedef struct conn {
 
     http_parser parser;
     size_t req_bytes, nheaders;
-    int hstate;             /* 0 start, 1 in a field, 2 in a value */
+    int hstate; /* 0 start, 1 in a field, 2 in a value */
     char field[FIELD_MAX + 1];
     size_t field_len;
     char value[VALUE_MAX + 1];
@@ -56,11 +56,11 @@ typedef struct conn {
     srv_text resp;
 
     srv_ws ws;
-    srv_ws_entry *q;        /* this slot's part of the entry pool */
+    srv_ws_entry *q; /* this slot's part of the entry pool */
     srv_fmt fmt;
-    uint64_t nframes;       /* frames offered (decimation phase) */
+    uint64_t nframes; /* frames offered (decimation phase) */
     uint64_t enc_failed;
-    struct conn *next, *prev;   /* subscribers list */
+    struct conn *next, *prev; /* subscribers list */
     struct conn *next_free;
 } conn;
 
@@ -76,7 +76,7 @@ struct srv_http {
     conn *slots;
     srv_ws_entry *entries;
     conn *free_list;
-    conn *subs;             /* WebSocket subscribers */
+    conn *subs; /* WebSocket subscribers */
     uint64_t next_id;
     const srv_skeleton *sk;
     srv_http_stats stats;
@@ -297,10 +297,7 @@ static void timer_cb(uv_timer_t *t)
     conn_close(c);
 }
 
-static void ws_done_cb(srv_ws *w, void *arg)
-{
-    conn_close(arg);
-}
+static void ws_done_cb(srv_ws *w, void *arg) { conn_close(arg); }
 
 /* A subscriber whose close frame is queued (it sent a bad frame, or its
  * queue is stuck) but not yet written: cut it after close_timeout_ms, so a
@@ -510,7 +507,8 @@ static void header_done(conn *c)
     c->field[c->field_len] = 0;
     c->value[c->value_len] = 0;
     /* trim trailing blanks of the value */
-    while (c->value_len && (c->value[c->value_len - 1] == ' ' || c->value[c->value_len - 1] == '\t'))
+    while (c->value_len &&
+           (c->value[c->value_len - 1] == ' ' || c->value[c->value_len - 1] == '\t'))
         c->value[--c->value_len] = 0;
     if (strcasecmp(c->field, "upgrade") == 0)
         c->h_upgrade = has_token(c->value, "websocket");
@@ -851,18 +849,9 @@ void srv_http_close(srv_http *h, void (*done)(void *), void *arg)
     uv_close((uv_handle_t *)&h->listener, listener_closed);
 }
 
-int srv_http_port(const srv_http *h)
-{
-    return h->port;
-}
-const srv_http_stats *srv_http_stats_get(const srv_http *h)
-{
-    return &h->stats;
-}
-size_t srv_http_subscribers(const srv_http *h)
-{
-    return h->nws;
-}
+int srv_http_port(const srv_http *h) { return h->port; }
+const srv_http_stats *srv_http_stats_get(const srv_http *h) { return &h->stats; }
+size_t srv_http_subscribers(const srv_http *h) { return h->nws; }
 
 /* ---- publishing ---- */
 
@@ -901,13 +890,11 @@ void srv_http_publish(srv_http *h, const srv_pub *pub)
 void srv_http_health(srv_http *h, json_t *subs)
 {
     for (conn *c = h->subs; c; c = c->next) {
-        json_t *o = json_pack("{s:s,s:I,s:s,s:s,s:I,s:I,s:I,s:I,s:I}", "kind", "websocket", "id",
-                              (json_int_t)c->id, "peer", c->peer, "options", c->fmt.key,
-                              "decimate", (json_int_t)c->fmt.opts.decimate, "queued",
-                              (json_int_t)srv_ws_queued(&c->ws), "sent",
-                              (json_int_t)c->ws.stats.sent, "dropped",
-                              (json_int_t)c->ws.stats.dropped, "encode_failed",
-                              (json_int_t)c->enc_failed);
+        json_t *o = json_pack(
+            "{s:s,s:I,s:s,s:s,s:I,s:I,s:I,s:I,s:I}", "kind", "websocket", "id", (json_int_t)c->id,
+            "peer", c->peer, "options", c->fmt.key, "decimate", (json_int_t)c->fmt.opts.decimate,
+            "queued", (json_int_t)srv_ws_queued(&c->ws), "sent", (json_int_t)c->ws.stats.sent,
+            "dropped", (json_int_t)c->ws.stats.dropped, "encode_failed", (json_int_t)c->enc_failed);
         if (o)
             json_array_append_new(subs, o);
     }
@@ -916,13 +903,15 @@ void srv_http_health(srv_http *h, json_t *subs)
 void srv_http_metrics(srv_http *h, srv_text *out)
 {
     const srv_http_stats *s = &h->stats;
-    srv_text_printf(out, "# HELP bonecap_ws_subscribers WebSocket subscribers connected.\n"
-                         "# TYPE bonecap_ws_subscribers gauge\nbonecap_ws_subscribers %zu\n",
+    srv_text_printf(out,
+                    "# HELP bonecap_ws_subscribers WebSocket subscribers connected.\n"
+                    "# TYPE bonecap_ws_subscribers gauge\nbonecap_ws_subscribers %zu\n",
                     h->nws);
-    srv_text_printf(out, "# HELP bonecap_http_connections_total TCP connections by outcome.\n"
-                         "# TYPE bonecap_http_connections_total counter\n"
-                         "bonecap_http_connections_total{result=\"accepted\"} %llu\n"
-                         "bonecap_http_connections_total{result=\"rejected_full\"} %llu\n",
+    srv_text_printf(out,
+                    "# HELP bonecap_http_connections_total TCP connections by outcome.\n"
+                    "# TYPE bonecap_http_connections_total counter\n"
+                    "bonecap_http_connections_total{result=\"accepted\"} %llu\n"
+                    "bonecap_http_connections_total{result=\"rejected_full\"} %llu\n",
                     (unsigned long long)s->accepted, (unsigned long long)s->rejected_full);
     struct {
         const char *name;
@@ -940,24 +929,27 @@ void srv_http_metrics(srv_http *h, srv_text *out)
     uint64_t perr = s->ws_proto_errors, drop = s->ws_dropped;
     for (conn *c = h->subs; c; c = c->next)
         perr += c->ws.stats.proto_errors, drop += c->ws.stats.dropped;
+    srv_text_printf(
+        out,
+        "# HELP bonecap_ws_protocol_errors_total Bad WebSocket frames from clients.\n"
+        "# TYPE bonecap_ws_protocol_errors_total counter\n"
+        "bonecap_ws_protocol_errors_total %llu\n"
+        "# HELP bonecap_ws_dropped_total Frames dropped for slow WebSocket subscribers.\n"
+        "# TYPE bonecap_ws_dropped_total counter\nbonecap_ws_dropped_total %llu\n"
+        "# HELP bonecap_ws_encode_failed_total Frames not encoded (pool empty, too big).\n"
+        "# TYPE bonecap_ws_encode_failed_total counter\n"
+        "bonecap_ws_encode_failed_total %llu\n",
+        (unsigned long long)perr, (unsigned long long)drop, (unsigned long long)s->encode_failed);
     srv_text_printf(out,
-                    "# HELP bonecap_ws_protocol_errors_total Bad WebSocket frames from clients.\n"
-                    "# TYPE bonecap_ws_protocol_errors_total counter\n"
-                    "bonecap_ws_protocol_errors_total %llu\n"
-                    "# HELP bonecap_ws_dropped_total Frames dropped for slow WebSocket subscribers.\n"
-                    "# TYPE bonecap_ws_dropped_total counter\nbonecap_ws_dropped_total %llu\n"
-                    "# HELP bonecap_ws_encode_failed_total Frames not encoded (pool empty, too big).\n"
-                    "# TYPE bonecap_ws_encode_failed_total counter\n"
-                    "bonecap_ws_encode_failed_total %llu\n",
-                    (unsigned long long)perr, (unsigned long long)drop,
-                    (unsigned long long)s->encode_failed);
-    srv_text_printf(out, "# HELP bonecap_ws_subscriber_dropped_total Frames dropped per subscriber.\n"
-                         "# TYPE bonecap_ws_subscriber_dropped_total counter\n");
+                    "# HELP bonecap_ws_subscriber_dropped_total Frames dropped per subscriber.\n"
+                    "# TYPE bonecap_ws_subscriber_dropped_total counter\n");
     for (conn *c = h->subs; c; c = c->next)
         srv_text_printf(out, "bonecap_ws_subscriber_dropped_total{id=\"%llu\",peer=\"%s\"} %llu\n",
-                        (unsigned long long)c->id, c->peer, (unsigned long long)c->ws.stats.dropped);
-    srv_text_printf(out, "# HELP bonecap_ws_subscriber_sent_total Messages written per subscriber.\n"
-                         "# TYPE bonecap_ws_subscriber_sent_total counter\n");
+                        (unsigned long long)c->id, c->peer,
+                        (unsigned long long)c->ws.stats.dropped);
+    srv_text_printf(out,
+                    "# HELP bonecap_ws_subscriber_sent_total Messages written per subscriber.\n"
+                    "# TYPE bonecap_ws_subscriber_sent_total counter\n");
     for (conn *c = h->subs; c; c = c->next)
         srv_text_printf(out, "bonecap_ws_subscriber_sent_total{id=\"%llu\",peer=\"%s\"} %llu\n",
                         (unsigned long long)c->id, c->peer, (unsigned long long)c->ws.stats.sent);

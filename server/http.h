@@ -39,36 +39,36 @@
 #include "server/output.h"
 
 typedef struct srv_http_config {
-    srv_endpoint addr;            /* port 0: an ephemeral port (srv_http_port) */
-    char stream_path[64];         /* "/stream" */
-    size_t max_conns;             /* connections at once, HTTP and WebSocket */
-    size_t max_ws;                /* WebSocket subscribers at once (<= max_conns) */
-    size_t max_request;           /* bytes of request line + headers */
+    srv_endpoint addr;    /* port 0: an ephemeral port (srv_http_port) */
+    char stream_path[64]; /* "/stream" */
+    size_t max_conns;     /* connections at once, HTTP and WebSocket */
+    size_t max_ws;        /* WebSocket subscribers at once (<= max_conns) */
+    size_t max_request;   /* bytes of request line + headers */
     size_t max_headers;
-    uint64_t request_timeout_ms;  /* a request must be complete this soon */
-    uint64_t close_timeout_ms;    /* a closing WebSocket is cut after this */
-    size_t queue_depth;           /* messages queued per subscriber */
-    size_t ws_max_msg;            /* largest message a client may send */
+    uint64_t request_timeout_ms; /* a request must be complete this soon */
+    uint64_t close_timeout_ms;   /* a closing WebSocket is cut after this */
+    size_t queue_depth;          /* messages queued per subscriber */
+    size_t ws_max_msg;           /* largest message a client may send */
 } srv_http_config;
 
 /* The documented defaults over cfg's http section when cfg is non-NULL. */
 void srv_http_config_init(srv_http_config *hc, const srv_config *cfg);
 
 typedef struct srv_http_hooks {
-    json_t *(*health)(void *arg);               /* new reference, NULL: 500 */
-    int (*metrics)(void *arg, srv_text *out);   /* 0 or < 0: 500 */
+    json_t *(*health)(void *arg);             /* new reference, NULL: 500 */
+    int (*metrics)(void *arg, srv_text *out); /* 0 or < 0: 500 */
     void *arg;
 } srv_http_hooks;
 
 typedef struct srv_http_stats {
     uint64_t accepted, rejected_full, requests;
     uint64_t health, metrics, upgrades;
-    uint64_t bad_request;       /* 400: parse errors, bad headers, bad options */
+    uint64_t bad_request; /* 400: parse errors, bad headers, bad options */
     uint64_t not_found, bad_method, too_large, timeouts, bad_version, ws_full;
-    uint64_t ws_closed;         /* subscribers gone */
-    uint64_t ws_proto_errors;   /* of subscribers gone: their bad frames */
-    uint64_t ws_dropped;        /* of subscribers gone: frames dropped */
-    uint64_t encode_failed;     /* a frame for a subscriber could not be encoded */
+    uint64_t ws_closed;       /* subscribers gone */
+    uint64_t ws_proto_errors; /* of subscribers gone: their bad frames */
+    uint64_t ws_dropped;      /* of subscribers gone: frames dropped */
+    uint64_t encode_failed;   /* a frame for a subscriber could not be encoded */
 } srv_http_stats;
 
 typedef struct srv_http srv_http;
@@ -129,13 +129,13 @@ srv_enc *srv_ws_output_enc(srv_output *o);
  * sets, drop-oldest. Sent with uv_udp_try_send, uv_udp_send when the socket
  * is full. */
 typedef struct srv_udp_out_config {
-    srv_endpoint addr;            /* port 0: ephemeral (srv_udp_output_port) */
-    double lease_s;               /* default and longest lease */
-    size_t max_subscribers;       /* dynamic ones */
-    size_t queue_depth;           /* datagram sets queued per subscriber */
+    srv_endpoint addr;      /* port 0: ephemeral (srv_udp_output_port) */
+    double lease_s;         /* default and longest lease */
+    size_t max_subscribers; /* dynamic ones */
+    size_t queue_depth;     /* datagram sets queued per subscriber */
     size_t ntargets;
     srv_udp_target targets[SRV_TARGETS_MAX];
-    uint64_t sweep_ms;            /* lease check period */
+    uint64_t sweep_ms; /* lease check period */
 } srv_udp_out_config;
 
 void srv_udp_out_config_init(srv_udp_out_config *uc, const srv_config *cfg);
@@ -144,9 +144,9 @@ int srv_udp_output_port(srv_output *o);
 
 typedef struct srv_udp_out_stats {
     uint64_t subscribes, renewals, heartbeats, unsubscribes, expired;
-    uint64_t unknown;            /* heartbeats/unsubscribes from no subscriber */
-    uint64_t malformed;          /* datagrams that are not a control message */
-    uint64_t bad_options, full;  /* subscribe refused */
+    uint64_t unknown;           /* heartbeats/unsubscribes from no subscriber */
+    uint64_t malformed;         /* datagrams that are not a control message */
+    uint64_t bad_options, full; /* subscribe refused */
     uint64_t sent, dropped, send_errors, encode_failed;
 } srv_udp_out_stats;
 const srv_udp_out_stats *srv_udp_output_stats(srv_output *o);

@@ -10,15 +10,9 @@
 
 static _Atomic int log_level = SRV_LOG_INFO;
 
-void srv_log_set_level(srv_log_level l)
-{
-    atomic_store(&log_level, (int)l);
-}
+void srv_log_set_level(srv_log_level l) { atomic_store(&log_level, (int)l); }
 
-srv_log_level srv_log_get_level(void)
-{
-    return (srv_log_level)atomic_load(&log_level);
-}
+srv_log_level srv_log_get_level(void) { return (srv_log_level)atomic_load(&log_level); }
 
 uint64_t srv_now_ns(void)
 {
@@ -52,9 +46,10 @@ void srv_log(srv_log_level l, const char *mod, const char *fmt, ...)
     clock_gettime(CLOCK_REALTIME, &ts);
     struct tm tm;
     gmtime_r(&ts.tv_sec, &tm);
-    int n = snprintf(line, sizeof line, "%04d-%02d-%02dT%02d:%02d:%02d.%03ldZ %-5s %s: ",
-                     tm.tm_year + 1900, tm.tm_mon + 1, tm.tm_mday, tm.tm_hour, tm.tm_min,
-                     tm.tm_sec, ts.tv_nsec / 1000000, srv_log_level_name(l), mod ? mod : "-");
+    int n = snprintf(line, sizeof line,
+                     "%04d-%02d-%02dT%02d:%02d:%02d.%03ldZ %-5s %s: ", tm.tm_year + 1900,
+                     tm.tm_mon + 1, tm.tm_mday, tm.tm_hour, tm.tm_min, tm.tm_sec,
+                     ts.tv_nsec / 1000000, srv_log_level_name(l), mod ? mod : "-");
     if (n < 0)
         return;
     va_list ap;

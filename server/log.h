@@ -20,8 +20,8 @@ void srv_log(srv_log_level l, const char *mod, const char *fmt, ...)
     __attribute__((format(printf, 3, 4)));
 
 #define srv_log_debug(...) srv_log(SRV_LOG_DEBUG, __VA_ARGS__)
-#define srv_log_info(...)  srv_log(SRV_LOG_INFO, __VA_ARGS__)
-#define srv_log_warn(...)  srv_log(SRV_LOG_WARN, __VA_ARGS__)
+#define srv_log_info(...) srv_log(SRV_LOG_INFO, __VA_ARGS__)
+#define srv_log_warn(...) srv_log(SRV_LOG_WARN, __VA_ARGS__)
 #define srv_log_error(...) srv_log(SRV_LOG_ERROR, __VA_ARGS__)
 
 /* Rate limiter for warnings on the frame path: returns true at most once

@@ -12,17 +12,16 @@
 static void usage(int err)
 {
     FILE *f = err ? stderr : stdout;
-    fprintf(f,
-            "usage: bonecapd [--config FILE] [--subject FILE]... [--demo] [--version] [--help]\n"
-            "  --config FILE   configuration (docs/config.md); default: built-in defaults,\n"
-            "                  the same as configs/default.json. Re-read on SIGHUP.\n"
-            "  --subject FILE  subject JSON to serve (repeatable); replaces the config's\n"
-            "                  \"subjects\" list\n"
-            "  --demo          feed the pipeline from a built-in synthetic session of the\n"
-            "                  subjects instead of UDP ingest\n"
-            "  --version       print the version and exit\n"
-            "  --help          this text\n"
-            "Signals: SIGTERM/SIGINT shut down cleanly; SIGHUP reloads config and subjects.\n");
+    fprintf(f, "usage: bonecapd [--config FILE] [--subject FILE]... [--demo] [--version] [--help]\n"
+               "  --config FILE   configuration (docs/config.md); default: built-in defaults,\n"
+               "                  the same as configs/default.json. Re-read on SIGHUP.\n"
+               "  --subject FILE  subject JSON to serve (repeatable); replaces the config's\n"
+               "                  \"subjects\" list\n"
+               "  --demo          feed the pipeline from a built-in synthetic session of the\n"
+               "                  subjects instead of UDP ingest\n"
+               "  --version       print the version and exit\n"
+               "  --help          this text\n"
+               "Signals: SIGTERM/SIGINT shut down cleanly; SIGHUP reloads config and subjects.\n");
 }
 
 /* The shipped outputs; each is an addition here and in server/output.h. */
@@ -73,7 +72,7 @@ int main(int argc, char **argv)
         } else {
             fprintf(stderr, "bonecapd: %s: %s\n", a,
                     (!strcmp(a, "--config") || !strcmp(a, "--subject")) ? "needs a FILE"
-                                                                         : "unknown option");
+                                                                        : "unknown option");
             usage(1);
             return 2;
         }

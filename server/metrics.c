@@ -9,10 +9,7 @@
 
 /* ---- srv_text ---- */
 
-void srv_text_init(srv_text *t)
-{
-    memset(t, 0, sizeof *t);
-}
+void srv_text_init(srv_text *t) { memset(t, 0, sizeof *t); }
 
 void srv_text_fini(srv_text *t)
 {
@@ -118,8 +115,8 @@ void srv_hist_write(const srv_hist *h, const char *name, const char *help, srv_t
     }
     cum += ld(&h->bucket[SRV_HIST_NBUCKETS]);
     srv_text_printf(out, "%s_bucket{le=\"+Inf\"} %llu\n", name, (unsigned long long)cum);
-    srv_text_printf(out, "%s_sum %.9f\n%s_count %llu\n", name, (double)ld(&h->sum_ns) / 1e9,
-                    name, (unsigned long long)cum);
+    srv_text_printf(out, "%s_sum %.9f\n%s_count %llu\n", name, (double)ld(&h->sum_ns) / 1e9, name,
+                    (unsigned long long)cum);
 }
 
 void srv_counter_write(const srv_counter *c, const char *name, const char *help, srv_text *out)

@@ -21,10 +21,10 @@
 /* ---- srv_text: a growable NUL-terminated text buffer (not for the frame path) ---- */
 
 typedef struct srv_text {
-    char *buf;      /* NUL-terminated when len > 0 or after any append; owned */
-    size_t len;     /* bytes used, excluding the NUL */
-    size_t cap;     /* bytes allocated */
-    int err;        /* SRV_ENOMEM once an append failed; later appends do nothing */
+    char *buf;  /* NUL-terminated when len > 0 or after any append; owned */
+    size_t len; /* bytes used, excluding the NUL */
+    size_t cap; /* bytes allocated */
+    int err;    /* SRV_ENOMEM once an append failed; later appends do nothing */
 } srv_text;
 
 /* Caller storage. _init allocates nothing; _fini frees buf (accepts a
@@ -32,8 +32,7 @@ typedef struct srv_text {
 void srv_text_init(srv_text *t);
 void srv_text_fini(srv_text *t);
 /* Appends formatted text. Returns 0, or SRV_ENOMEM (also left in t->err). */
-int srv_text_printf(srv_text *t, const char *fmt, ...)
-    __attribute__((format(printf, 2, 3)));
+int srv_text_printf(srv_text *t, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
 int srv_text_vprintf(srv_text *t, const char *fmt, va_list ap);
 /* Appends len raw bytes. */
 int srv_text_append(srv_text *t, const char *s, size_t len);

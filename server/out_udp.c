@@ -10,7 +10,7 @@
 #include "server/http.h"
 #include "server/log.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
 /* A datagram set is at most PROTO_INGEST_FRAGS_MAX datagrams; buffers are
  * sized for the skeleton's largest frame (udp_skeleton). */
@@ -22,14 +22,14 @@ typedef struct udp_sub {
     uint64_t id;
     struct sockaddr_storage addr;
     char peer[64];
-    uint64_t session;           /* the subscriber's, from its datagrams */
-    uint64_t expires_ms;        /* uv_now; 0 for static targets */
+    uint64_t session;    /* the subscriber's, from its datagrams */
+    uint64_t expires_ms; /* uv_now; 0 for static targets */
     uint64_t lease_ms;
     srv_fmt fmt;
     uint64_t nframes;
-    srv_buf **q;                /* [cap] datagram sets */
+    srv_buf **q; /* [cap] datagram sets */
     size_t cap, head, count;
-    size_t next_dgram;          /* of q[head] */
+    size_t next_dgram; /* of q[head] */
     bool sending;
     uv_udp_send_t req;
     struct out_udp *o;
@@ -46,7 +46,7 @@ typedef struct out_udp {
     bool closing;
     srv_enc *enc;
     srv_daemon *d;
-    size_t nsubs;               /* slots: targets + dynamic */
+    size_t nsubs; /* slots: targets + dynamic */
     udp_sub *subs;
     srv_buf **qmem;
     uint8_t rbuf[PROTO_INGEST_DGRAM_MAX + 64];
@@ -139,7 +139,8 @@ static void sub_pump(udp_sub *s)
                                       b->dgram_len[s->next_dgram]);
             int r = uv_udp_try_send(&o->sock, &ub, 1, (const struct sockaddr *)&s->addr);
             if (r == UV_EAGAIN || r == UV_ENOSYS) {
-                if (uv_udp_send(&s->req, &o->sock, &ub, 1, (const struct sockaddr *)&s->addr, send_cb) == 0) {
+                if (uv_udp_send(&s->req, &o->sock, &ub, 1, (const struct sockaddr *)&s->addr,
+                                send_cb) == 0) {
                     s->sending = true;
                     return;
                 }
@@ -228,7 +229,8 @@ static void send_skeleton(out_udp *o, udp_sub *s)
             sub_push(s, d);
         srv_buf_release(d);
     } else {
-        srv_log_warn("udp_out", "skeleton of %zu bytes does not fit %d datagrams; %s gets frames only",
+        srv_log_warn("udp_out",
+                     "skeleton of %zu bytes does not fit %d datagrams; %s gets frames only",
                      msg->len, PROTO_INGEST_FRAGS_MAX, s->peer);
     }
     srv_buf_release(msg);
@@ -277,7 +279,8 @@ static int sub_start(out_udp *o, udp_sub *s, const struct sockaddr *sa, const sr
     s->used = true;
     s->removing = false;
     s->id = ++o->next_id;
-    memcpy(&s->addr, sa, sa->sa_family == AF_INET6 ? sizeof(struct sockaddr_in6) : sizeof(struct sockaddr_in));
+    memcpy(&s->addr, sa,
+           sa->sa_family == AF_INET6 ? sizeof(struct sockaddr_in6) : sizeof(struct sockaddr_in));
     peer_name(sa, s->peer, sizeof s->peer);
     s->nframes = 0;
     s->sent = s->dropped = s->errors = 0;
@@ -376,9 +379,7 @@ static void recv_cb(uv_udp_t *u, ssize_t nread, const uv_buf_t *buf, const struc
         return;
     }
     switch (h.type) {
-    case PROTO_INGEST_T_SUBSCRIBE:
-        on_subscribe(o, sa, &h);
-        break;
+    case PROTO_INGEST_T_SUBSCRIBE: on_subscribe(o, sa, &h); break;
     case PROTO_INGEST_T_HEARTBEAT:
     case PROTO_INGEST_T_UNSUBSCRIBE: {
         udp_sub *s = find_sub(o, sa, h.session);
@@ -396,9 +397,7 @@ static void recv_cb(uv_udp_t *u, ssize_t nread, const uv_buf_t *buf, const struc
         }
         break;
     }
-    default:
-        o->stats.malformed++;
-        break;
+    default: o->stats.malformed++; break;
     }
 }
 
@@ -426,8 +425,10 @@ static void udp_skeleton(srv_output *base, const srv_skeleton *sk)
     size_t need = srv_enc_frame_size(sk);
     int nd = proto_ingest_fragment_count(need, 0);
     if (nd < 0 || nd > SRV_BUF_DGRAMS_MAX) {
-        srv_log_warn("udp_out", "frames of this skeleton may reach %zu bytes; those over %d "
-                     "datagrams are not sent", need, PROTO_INGEST_FRAGS_MAX);
+        srv_log_warn("udp_out",
+                     "frames of this skeleton may reach %zu bytes; those over %d "
+                     "datagrams are not sent",
+                     need, PROTO_INGEST_FRAGS_MAX);
         nd = SRV_BUF_DGRAMS_MAX;
     }
     size_t size = (size_t)nd * SRV_BUF_DGRAM_STRIDE, old = srv_enc_buf_size(o->enc);
@@ -476,12 +477,11 @@ static void udp_health(srv_output *base, json_t *subs)
         udp_sub *s = &o->subs[i];
         if (!s->used || s->removing)
             continue;
-        json_t *j = json_pack("{s:s,s:I,s:s,s:b,s:s,s:I,s:I,s:I,s:I}", "kind", "udp", "id",
-                              (json_int_t)s->id, "peer", s->peer, "static", s->is_static,
-                              "options", s->fmt.key, "queued", (json_int_t)s->count, "sent",
-                              (json_int_t)s->sent, "dropped", (json_int_t)s->dropped,
-                              "lease_left_ms",
-                              (json_int_t)(s->is_static ? -1 : (int64_t)(s->expires_ms - now)));
+        json_t *j = json_pack(
+            "{s:s,s:I,s:s,s:b,s:s,s:I,s:I,s:I,s:I}", "kind", "udp", "id", (json_int_t)s->id, "peer",
+            s->peer, "static", s->is_static, "options", s->fmt.key, "queued", (json_int_t)s->count,
+            "sent", (json_int_t)s->sent, "dropped", (json_int_t)s->dropped, "lease_left_ms",
+            (json_int_t)(s->is_static ? -1 : (int64_t)(s->expires_ms - now)));
         if (j)
             json_array_append_new(subs, j);
     }
@@ -491,28 +491,37 @@ static void udp_metrics(srv_output *base, srv_text *out)
 {
     out_udp *o = container_of(base, out_udp, base);
     const srv_udp_out_stats *s = &o->stats;
-    srv_text_printf(out, "# HELP bonecap_udp_subscription_events_total UDP subscription datagrams and leases.\n"
-                         "# TYPE bonecap_udp_subscription_events_total counter\n");
+    srv_text_printf(
+        out, "# HELP bonecap_udp_subscription_events_total UDP subscription datagrams and leases.\n"
+             "# TYPE bonecap_udp_subscription_events_total counter\n");
     struct {
         const char *n;
         uint64_t v;
-    } ev[] = {{"subscribe", s->subscribes}, {"renew", s->renewals},     {"heartbeat", s->heartbeats},
-              {"unsubscribe", s->unsubscribes}, {"expired", s->expired}, {"unknown", s->unknown},
-              {"malformed", s->malformed},  {"bad_options", s->bad_options}, {"full", s->full}};
+    } ev[] = {{"subscribe", s->subscribes},
+              {"renew", s->renewals},
+              {"heartbeat", s->heartbeats},
+              {"unsubscribe", s->unsubscribes},
+              {"expired", s->expired},
+              {"unknown", s->unknown},
+              {"malformed", s->malformed},
+              {"bad_options", s->bad_options},
+              {"full", s->full}};
     for (size_t i = 0; i < sizeof ev / sizeof ev[0]; i++)
         srv_text_printf(out, "bonecap_udp_subscription_events_total{event=\"%s\"} %llu\n", ev[i].n,
                         (unsigned long long)ev[i].v);
-    srv_text_printf(out,
-                    "# HELP bonecap_udp_dropped_total Frames dropped for slow UDP subscribers.\n"
-                    "# TYPE bonecap_udp_dropped_total counter\nbonecap_udp_dropped_total %llu\n"
-                    "# HELP bonecap_udp_send_errors_total Datagrams the socket refused.\n"
-                    "# TYPE bonecap_udp_send_errors_total counter\nbonecap_udp_send_errors_total %llu\n"
-                    "# HELP bonecap_udp_subscriber_dropped_total Frames dropped per UDP subscriber.\n"
-                    "# TYPE bonecap_udp_subscriber_dropped_total counter\n",
-                    (unsigned long long)s->dropped, (unsigned long long)s->send_errors);
+    srv_text_printf(
+        out,
+        "# HELP bonecap_udp_dropped_total Frames dropped for slow UDP subscribers.\n"
+        "# TYPE bonecap_udp_dropped_total counter\nbonecap_udp_dropped_total %llu\n"
+        "# HELP bonecap_udp_send_errors_total Datagrams the socket refused.\n"
+        "# TYPE bonecap_udp_send_errors_total counter\nbonecap_udp_send_errors_total %llu\n"
+        "# HELP bonecap_udp_subscriber_dropped_total Frames dropped per UDP subscriber.\n"
+        "# TYPE bonecap_udp_subscriber_dropped_total counter\n",
+        (unsigned long long)s->dropped, (unsigned long long)s->send_errors);
     for (size_t i = 0; i < o->nsubs; i++)
         if (o->subs[i].used && !o->subs[i].removing)
-            srv_text_printf(out, "bonecap_udp_subscriber_dropped_total{id=\"%llu\",peer=\"%s\"} %llu\n",
+            srv_text_printf(out,
+                            "bonecap_udp_subscriber_dropped_total{id=\"%llu\",peer=\"%s\"} %llu\n",
                             (unsigned long long)o->subs[i].id, o->subs[i].peer,
                             (unsigned long long)o->subs[i].dropped);
 }
@@ -553,15 +562,9 @@ static const srv_udp_out_stats *stats_of(srv_output *base)
     return &container_of(base, out_udp, base)->stats;
 }
 
-const srv_udp_out_stats *srv_udp_output_stats(srv_output *o)
-{
-    return stats_of(o);
-}
+const srv_udp_out_stats *srv_udp_output_stats(srv_output *o) { return stats_of(o); }
 
-int srv_udp_output_port(srv_output *base)
-{
-    return container_of(base, out_udp, base)->port;
-}
+int srv_udp_output_port(srv_output *base) { return container_of(base, out_udp, base)->port; }
 
 static const srv_output_ops udp_ops = {
     "udp", udp_skeleton, udp_frame, udp_health, udp_metrics, udp_reconfig, udp_close,
@@ -630,7 +633,8 @@ int srv_udp_output_open(uv_loop_t *loop, const srv_udp_out_config *uc, srv_outpu
         char err[256];
         const srv_udp_target *t = &uc->targets[i];
         r = resolve(&t->addr, &ts);
-        if (r == 0 && srv_subopts_parse(t->options, strlen(t->options), &opts, err, sizeof err) < 0) {
+        if (r == 0 &&
+            srv_subopts_parse(t->options, strlen(t->options), &opts, err, sizeof err) < 0) {
             srv_log_error("udp_out", "udp_out.targets[%zu].options: %s", i, err);
             r = SRV_ECONFIG;
         }
@@ -652,8 +656,8 @@ int srv_udp_output_open(uv_loop_t *loop, const srv_udp_out_config *uc, srv_outpu
     o->port = ntohs(bound.ss_family == AF_INET6 ? ((struct sockaddr_in6 *)&bound)->sin6_port
                                                 : ((struct sockaddr_in *)&bound)->sin_port);
     uv_timer_start(&o->timer, sweep_cb, uc->sweep_ms, uc->sweep_ms);
-    srv_log_info("udp_out", "UDP subscriptions on %s:%d, %zu static targets", uc->addr.host, o->port,
-                 uc->ntargets);
+    srv_log_info("udp_out", "UDP subscriptions on %s:%d, %zu static targets", uc->addr.host,
+                 o->port, uc->ntargets);
     *out = &o->base;
     return 0;
 }

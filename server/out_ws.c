@@ -7,7 +7,7 @@
 #include "server/http.h"
 #include "server/log.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
 /* A frame must fit one buffer; a larger one is counted in encode_failed.
  * Buffers are sized for the skeleton's largest frame (srv_enc_frame_size,
@@ -18,8 +18,8 @@
 typedef struct out_ws {
     srv_output base;
     srv_http *http;
-    srv_enc *enc;           /* borrowed: the http server holds it */
-    srv_daemon *d;          /* NULL without a daemon */
+    srv_enc *enc;  /* borrowed: the http server holds it */
+    srv_daemon *d; /* NULL without a daemon */
     void (*done)(srv_output *o);
 } out_ws;
 
@@ -29,8 +29,10 @@ static void ws_skeleton(srv_output *o, const srv_skeleton *sk)
     size_t need = srv_enc_frame_size(sk);
     size_t size = (need + WS_BUF_ROUND - 1) / WS_BUF_ROUND * WS_BUF_ROUND;
     if (size > WS_BUF_MAX) {
-        srv_log_warn("websocket", "frames of this skeleton may reach %zu bytes; those over %zu are "
-                     "not sent (bonecap_ws_encode_failed_total)", need, WS_BUF_MAX);
+        srv_log_warn("websocket",
+                     "frames of this skeleton may reach %zu bytes; those over %zu are "
+                     "not sent (bonecap_ws_encode_failed_total)",
+                     need, WS_BUF_MAX);
         size = WS_BUF_MAX;
     }
     size_t old = srv_enc_buf_size(w->enc);
@@ -38,8 +40,8 @@ static void ws_skeleton(srv_output *o, const srv_skeleton *sk)
         srv_log_warn("websocket", "out of memory for %zu buffers of %zu bytes; keeping %zu",
                      srv_enc_nbufs(w->enc), size, old);
     else if (srv_enc_buf_size(w->enc) != old)
-        srv_log_info("websocket", "frame buffers: %zu x %zu bytes (%.1f MiB)", srv_enc_nbufs(w->enc),
-                     srv_enc_buf_size(w->enc),
+        srv_log_info("websocket", "frame buffers: %zu x %zu bytes (%.1f MiB)",
+                     srv_enc_nbufs(w->enc), srv_enc_buf_size(w->enc),
                      (double)srv_enc_nbufs(w->enc) * (double)srv_enc_buf_size(w->enc) / 1048576.0);
     srv_http_skeleton(w->http, sk);
 }
@@ -61,20 +63,21 @@ static void ws_metrics(srv_output *o, srv_text *out)
     out_ws *w = container_of(o, out_ws, base);
     srv_http_metrics(w->http, out);
     const srv_enc_stats *s = srv_enc_stats_get(w->enc);
-    srv_text_printf(out,
-                    "# HELP bonecap_encode_total Frame encodings made (once per format key).\n"
-                    "# TYPE bonecap_encode_total counter\nbonecap_encode_total{output=\"websocket\"} %llu\n"
-                    "# HELP bonecap_encode_cache_hits_total Encodings shared from the per-frame cache.\n"
-                    "# TYPE bonecap_encode_cache_hits_total counter\n"
-                    "bonecap_encode_cache_hits_total{output=\"websocket\"} %llu\n"
-                    "# HELP bonecap_encode_buffers_in_use Pool buffers referenced now.\n"
-                    "# TYPE bonecap_encode_buffers_in_use gauge\n"
-                    "bonecap_encode_buffers_in_use{output=\"websocket\"} %llu\n"
-                    "# HELP bonecap_encode_pool_empty_total Encodings failed for want of a buffer.\n"
-                    "# TYPE bonecap_encode_pool_empty_total counter\n"
-                    "bonecap_encode_pool_empty_total{output=\"websocket\"} %llu\n",
-                    (unsigned long long)s->encodes, (unsigned long long)s->hits,
-                    (unsigned long long)s->in_use, (unsigned long long)s->pool_empty);
+    srv_text_printf(
+        out,
+        "# HELP bonecap_encode_total Frame encodings made (once per format key).\n"
+        "# TYPE bonecap_encode_total counter\nbonecap_encode_total{output=\"websocket\"} %llu\n"
+        "# HELP bonecap_encode_cache_hits_total Encodings shared from the per-frame cache.\n"
+        "# TYPE bonecap_encode_cache_hits_total counter\n"
+        "bonecap_encode_cache_hits_total{output=\"websocket\"} %llu\n"
+        "# HELP bonecap_encode_buffers_in_use Pool buffers referenced now.\n"
+        "# TYPE bonecap_encode_buffers_in_use gauge\n"
+        "bonecap_encode_buffers_in_use{output=\"websocket\"} %llu\n"
+        "# HELP bonecap_encode_pool_empty_total Encodings failed for want of a buffer.\n"
+        "# TYPE bonecap_encode_pool_empty_total counter\n"
+        "bonecap_encode_pool_empty_total{output=\"websocket\"} %llu\n",
+        (unsigned long long)s->encodes, (unsigned long long)s->hits, (unsigned long long)s->in_use,
+        (unsigned long long)s->pool_empty);
 }
 
 static void http_done(void *arg)
@@ -130,25 +133,13 @@ int srv_ws_output_open(uv_loop_t *loop, const srv_http_config *hc, const srv_htt
     return 0;
 }
 
-srv_http *srv_ws_output_http(srv_output *o)
-{
-    return container_of(o, out_ws, base)->http;
-}
+srv_http *srv_ws_output_http(srv_output *o) { return container_of(o, out_ws, base)->http; }
 
-srv_enc *srv_ws_output_enc(srv_output *o)
-{
-    return container_of(o, out_ws, base)->enc;
-}
+srv_enc *srv_ws_output_enc(srv_output *o) { return container_of(o, out_ws, base)->enc; }
 
-static json_t *daemon_health(void *arg)
-{
-    return srv_health_json(arg);
-}
+static json_t *daemon_health(void *arg) { return srv_health_json(arg); }
 
-static int daemon_metrics(void *arg, srv_text *out)
-{
-    return srv_metrics_text(arg, out);
-}
+static int daemon_metrics(void *arg, srv_text *out) { return srv_metrics_text(arg, out); }
 
 int srv_http_output_new(srv_daemon *d, srv_output **out)
 {

@@ -36,71 +36,71 @@
 
 /* One subject as the daemon currently serves it. */
 typedef struct srv_subject_view {
-    const char *name;               /* == model->name */
-    const solver_subject *model;    /* bones (parents first), markers, rest pose */
-    uint32_t generation;            /* bumped each time this subject is (re)loaded */
-    size_t index;                   /* position in srv_skeleton.subjects */
+    const char *name;            /* == model->name */
+    const solver_subject *model; /* bones (parents first), markers, rest pose */
+    uint32_t generation;         /* bumped each time this subject is (re)loaded */
+    size_t index;                /* position in srv_skeleton.subjects */
 } srv_subject_view;
 
 /* Every subject served. Sent to each output when it is added (if the daemon
  * is running), at start, and whenever subjects change (SIGHUP reload). */
 typedef struct srv_skeleton {
-    uint32_t generation;            /* bumped on every change, starts at 1 */
+    uint32_t generation; /* bumped on every change, starts at 1 */
     size_t nsubjects;
-    const srv_subject_view *subjects;   /* [nsubjects] */
+    const srv_subject_view *subjects; /* [nsubjects] */
 } srv_skeleton;
 
 /* One subject's result in a published frame. */
 typedef struct srv_pub_subject {
     const srv_subject_view *subject;
-    const solver_pose *poses;       /* [subject->model->nbones]; NULL when !solved */
-    const double *gaps;             /* [nbones] mm, NaN for the root or when a bone is
+    const solver_pose *poses; /* [subject->model->nbones]; NULL when !solved */
+    const double *gaps;       /* [nbones] mm, NaN for the root or when a bone is
                                        lost (solver_solve's gaps); NULL when !solved */
-    bool solved;                    /* false: the subject's markers were missing from
+    bool solved;              /* false: the subject's markers were missing from
                                        the frame, dropped on a full ring, or its result
                                        did not come back before the frame timeout */
 } srv_pub_subject;
 
 /* SMPTE timecode standards (srv_pub.tc_std). */
-#define SRV_TC_NONE     0   /* the source sent none; timecode[] is derived from frame/rate */
-#define SRV_TC_24       1
-#define SRV_TC_25       2
-#define SRV_TC_30       3
-#define SRV_TC_30DF     4
-#define SRV_TC_OTHER    5
+#define SRV_TC_NONE 0 /* the source sent none; timecode[] is derived from frame/rate */
+#define SRV_TC_24 1
+#define SRV_TC_25 2
+#define SRV_TC_30 3
+#define SRV_TC_30DF 4
+#define SRV_TC_OTHER 5
 
 /* One solved frame, all subjects. Valid only during ops->frame(). */
 typedef struct srv_pub {
-    uint64_t session_id;            /* the source's stream id; changes when the sender restarts */
-    uint32_t seq;                   /* the daemon's publish counter, +1 per dispatched frame
+    uint64_t session_id;             /* the source's stream id; changes when the sender restarts */
+    uint32_t seq;                    /* the daemon's publish counter, +1 per dispatched frame
                                        (gaps never appear here; drops show in metrics) */
-    uint32_t frame;                 /* the source's frame number */
-    double rate;                    /* source frames per second */
-    uint8_t tc_h, tc_m, tc_s, tc_f; /* timecode hours, minutes, seconds, frames */
-    uint16_t tc_sub;                /* subframe */
-    uint8_t tc_std;                 /* SRV_TC_* */
-    char timecode[16];              /* "hh:mm:ss:ff", NUL-terminated (docs/stream.md) */
-    uint64_t capture_ns;            /* CLOCK_REALTIME ns, the source's capture time
+    uint32_t frame;                  /* the source's frame number */
+    double rate;                     /* source frames per second */
+    uint8_t tc_h, tc_m, tc_s, tc_f;  /* timecode hours, minutes, seconds, frames */
+    uint16_t tc_sub;                 /* subframe */
+    uint8_t tc_std;                  /* SRV_TC_* */
+    char timecode[16];               /* "hh:mm:ss:ff", NUL-terminated (docs/stream.md) */
+    uint64_t capture_ns;             /* CLOCK_REALTIME ns, the source's capture time
                                        (the receive time when the source sent none) */
-    uint64_t recv_ns;               /* CLOCK_REALTIME ns, when the daemon received the
+    uint64_t recv_ns;                /* CLOCK_REALTIME ns, when the daemon received the
                                        frame (its last fragment) */
-    uint64_t solved_ns;             /* CLOCK_REALTIME ns, when the last subject's result
+    uint64_t solved_ns;              /* CLOCK_REALTIME ns, when the last subject's result
                                        reached the loop thread */
-    uint64_t publish_ns;            /* CLOCK_REALTIME ns, dispatch start (same for every
+    uint64_t publish_ns;             /* CLOCK_REALTIME ns, dispatch start (same for every
                                        output) */
-    size_t nsubjects;               /* == the current skeleton's nsubjects */
-    const srv_pub_subject *subjects;/* [nsubjects], in skeleton order */
-    void *cache;                    /* the outputs side's per-frame encoding cache (see
+    size_t nsubjects;                /* == the current skeleton's nsubjects */
+    const srv_pub_subject *subjects; /* [nsubjects], in skeleton order */
+    void *cache;                     /* the outputs side's per-frame encoding cache (see
                                        srv_daemon_set_pub_cache in daemon.h), so a frame
                                        is encoded once per format across outputs; NULL if
                                        none was set */
 } srv_pub;
 
 typedef struct srv_output srv_output;
-typedef struct srv_daemon srv_daemon;   /* server/daemon.h */
+typedef struct srv_daemon srv_daemon; /* server/daemon.h */
 
 typedef struct srv_output_ops {
-    const char *kind;   /* "websocket", "udp": used in logs, /health and /metrics */
+    const char *kind; /* "websocket", "udp": used in logs, /health and /metrics */
 
     /* The current skeleton (see lifetime rules above). Required. */
     void (*skeleton)(srv_output *o, const srv_skeleton *sk);

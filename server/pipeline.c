@@ -12,7 +12,7 @@
 #include "server/ring.h"
 #include "solver/solve.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
 /* ---- subject sets ---- */
 
@@ -75,9 +75,9 @@ void srv_subject_set_free(srv_subject_set *set)
 typedef struct srv_job {
     srv_frame *frame;
     size_t subject;
-    bool reset;          /* solver_reset before solving (new session) */
-    int rc;              /* solver_solve's return, written by the worker */
-    uint64_t t0, t1;     /* worker's monotonic ns around the solve */
+    bool reset;      /* solver_reset before solving (new session) */
+    int rc;          /* solver_solve's return, written by the worker */
+    uint64_t t0, t1; /* worker's monotonic ns around the solve */
 } srv_job;
 
 typedef enum slot_state { SLOT_FREE = 0, SLOT_FILLING, SLOT_QUEUED, SLOT_PUBLISHED } slot_state;
@@ -85,24 +85,21 @@ typedef enum slot_state { SLOT_FREE = 0, SLOT_FILLING, SLOT_QUEUED, SLOT_PUBLISH
 struct srv_frame {
     srv_frame_hdr hdr;
     slot_state state;
-    size_t pending;                  /* jobs not yet back */
+    size_t pending; /* jobs not yet back */
     uint64_t submit_mono;
     uint64_t solved_ns;
-    uint64_t solved_mono;           /* the same instant, CLOCK_MONOTONIC */
-    bool *present;                   /* [nsubjects] */
-    bool *solved;                    /* [nsubjects] */
-    double **xyz;                    /* [nsubjects] -> [nmarkers*3] */
-    solver_pose **poses;             /* [nsubjects] -> [nbones] */
-    double **gaps;                   /* [nsubjects] -> [nbones] */
-    srv_job *jobs;                   /* [nsubjects] */
+    uint64_t solved_mono; /* the same instant, CLOCK_MONOTONIC */
+    bool *present;        /* [nsubjects] */
+    bool *solved;         /* [nsubjects] */
+    double **xyz;         /* [nsubjects] -> [nmarkers*3] */
+    solver_pose **poses;  /* [nsubjects] -> [nbones] */
+    double **gaps;        /* [nsubjects] -> [nbones] */
+    srv_job *jobs;        /* [nsubjects] */
     size_t nsubjects;
-    size_t *nmarkers;                /* borrowed from the pipeline */
+    size_t *nmarkers; /* borrowed from the pipeline */
 };
 
-srv_frame_hdr *srv_frame_header(srv_frame *f)
-{
-    return &f->hdr;
-}
+srv_frame_hdr *srv_frame_header(srv_frame *f) { return &f->hdr; }
 
 double *srv_frame_markers(srv_frame *f, size_t s)
 {
@@ -172,15 +169,15 @@ static srv_frame *frame_new(const srv_subject_set *set)
 /* ---- workers ---- */
 
 typedef struct srv_worker {
-    srv_ring work;                   /* loop -> worker */
-    srv_ring results;                /* worker -> loop */
+    srv_ring work;    /* loop -> worker */
+    srv_ring results; /* worker -> loop */
     alignas(SRV_CACHE_LINE) _Atomic int sleeping;
     _Atomic int stop;
     uv_sem_t sem;
     bool sem_ok;
     uv_thread_t thread;
     bool started;
-    bool wake;                       /* loop: pushed since the last wake-up */
+    bool wake; /* loop: pushed since the last wake-up */
     struct srv_pipeline *p;
     size_t index;
 } srv_worker;
@@ -191,30 +188,30 @@ struct srv_pipeline {
     srv_pipeline_stats *stats;
     size_t nsubjects;
     size_t nworkers;
-    srv_worker **workers;            /* [nworkers], each cache-line aligned */
-    solver **solvers;                /* [nsubjects]; solver s used only by worker s % nworkers */
-    size_t *nmarkers;                /* [nsubjects] */
-    bool *reset_pending;             /* [nsubjects]: the next job resets the solver */
+    srv_worker **workers; /* [nworkers], each cache-line aligned */
+    solver **solvers;     /* [nsubjects]; solver s used only by worker s % nworkers */
+    size_t *nmarkers;     /* [nsubjects] */
+    bool *reset_pending;  /* [nsubjects]: the next job resets the solver */
     uint64_t session;
     bool have_session;
 
-    srv_frame **slots;               /* [nslots] */
+    srv_frame **slots; /* [nslots] */
     size_t nslots;
-    srv_frame **free_stack;          /* [nslots] */
+    srv_frame **free_stack; /* [nslots] */
     size_t nfree;
-    srv_frame **fifo;                /* [nslots] ring of queued or published-waiting frames */
-    size_t fifo_head, fifo_count;    /* frames submitted, not yet published */
-    size_t outstanding;              /* jobs pushed, not yet back */
-    size_t in_flight;                /* slots not free */
+    srv_frame **fifo;             /* [nslots] ring of queued or published-waiting frames */
+    size_t fifo_head, fifo_count; /* frames submitted, not yet published */
+    size_t outstanding;           /* jobs pushed, not yet back */
+    size_t in_flight;             /* slots not free */
 
     srv_pub pub;
-    srv_pub_subject *pub_subjects;   /* [nsubjects] */
+    srv_pub_subject *pub_subjects; /* [nsubjects] */
     uint32_t seq;
 
     uv_loop_t *loop;
     uv_async_t async;
     uv_timer_t timer;
-    int handles;                     /* initialised handles not yet closed */
+    int handles; /* initialised handles not yet closed */
     bool started, closing, held;
     srv_publish_cb cb;
     void *cb_arg;
@@ -380,20 +377,11 @@ fail:
     return rc;
 }
 
-size_t srv_pipeline_in_flight(const srv_pipeline *p)
-{
-    return p->in_flight;
-}
+size_t srv_pipeline_in_flight(const srv_pipeline *p) { return p->in_flight; }
 
-size_t srv_pipeline_workers(const srv_pipeline *p)
-{
-    return p->nworkers;
-}
+size_t srv_pipeline_workers(const srv_pipeline *p) { return p->nworkers; }
 
-const srv_subject_set *srv_pipeline_subjects(const srv_pipeline *p)
-{
-    return p->set;
-}
+const srv_subject_set *srv_pipeline_subjects(const srv_pipeline *p) { return p->set; }
 
 /* ---- loop side ---- */
 
@@ -483,7 +471,7 @@ static void try_publish(srv_pipeline *p)
         p->fifo_count--;
         publish(p, f, timed_out);
         if (f->pending)
-            f->state = SLOT_PUBLISHED;   /* freed when its last job is back */
+            f->state = SLOT_PUBLISHED; /* freed when its last job is back */
         else
             slot_free(p, f);
     }
@@ -520,8 +508,7 @@ static void async_cb(uv_async_t *a)
             if (f->state == SLOT_QUEUED) {
                 f->solved_ns = now_rt;
                 f->solved_mono = now_mono;
-            }
-            else if (f->state == SLOT_PUBLISHED && f->pending == 0)
+            } else if (f->state == SLOT_PUBLISHED && f->pending == 0)
                 slot_free(p, f);
         }
     }

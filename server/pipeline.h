@@ -53,10 +53,10 @@
 /* ---- the subjects one pipeline serves ---- */
 
 typedef struct srv_subject_set {
-    srv_skeleton skeleton;          /* skeleton.subjects == views */
+    srv_skeleton skeleton; /* skeleton.subjects == views */
     size_t nsubjects;
-    srv_subject_view *views;        /* [nsubjects], owned */
-    solver_subject **models;        /* [nsubjects], owned */
+    srv_subject_view *views; /* [nsubjects], owned */
+    solver_subject **models; /* [nsubjects], owned */
 } srv_subject_set;
 
 /* Takes models[0..n) (each solver_subject and the array's contents; the
@@ -66,26 +66,26 @@ typedef struct srv_subject_set {
  * SRV_SUBJECTS_MAX, duplicate names) or SRV_ENOMEM. */
 int srv_subject_set_new(solver_subject **models, size_t n, uint32_t generation,
                         srv_subject_set **out);
-void srv_subject_set_free(srv_subject_set *set);   /* accepts NULL */
+void srv_subject_set_free(srv_subject_set *set); /* accepts NULL */
 
 /* ---- statistics (owned by the caller, so they outlive reloads) ---- */
 
 /* Single writer: the loop thread. Any thread may read. */
 typedef struct srv_pipeline_stats {
-    srv_counter frames_in;          /* submitted to a pipeline */
-    srv_counter frames_dropped;     /* refused: no free slot */
-    srv_counter jobs_dropped;       /* a subject dropped from a frame: work ring full */
-    srv_counter subjects_solved;    /* subject results back from the workers */
-    srv_counter solve_errors;       /* solver_solve returned an error */
-    srv_counter frames_solved;      /* published with every present subject solved */
-    srv_counter frames_incomplete;  /* published with a present subject unsolved */
-    srv_counter frames_timeout;     /* ... of which because the frame timed out */
+    srv_counter frames_in;         /* submitted to a pipeline */
+    srv_counter frames_dropped;    /* refused: no free slot */
+    srv_counter jobs_dropped;      /* a subject dropped from a frame: work ring full */
+    srv_counter subjects_solved;   /* subject results back from the workers */
+    srv_counter solve_errors;      /* solver_solve returned an error */
+    srv_counter frames_solved;     /* published with every present subject solved */
+    srv_counter frames_incomplete; /* published with a present subject unsolved */
+    srv_counter frames_timeout;    /* ... of which because the frame timed out */
     srv_counter frames_published;
-    srv_hist solve;                 /* one subject's solver_solve, on its worker */
-    srv_hist recv_to_solved;        /* receive -> last result on the loop */
-    srv_hist solved_to_publish;     /* last result -> dispatch start */
-    srv_hist recv_to_publish;       /* receive -> dispatch start */
-    srv_hist dispatch;              /* dispatch start -> every output's frame() returned */
+    srv_hist solve;             /* one subject's solver_solve, on its worker */
+    srv_hist recv_to_solved;    /* receive -> last result on the loop */
+    srv_hist solved_to_publish; /* last result -> dispatch start */
+    srv_hist recv_to_publish;   /* receive -> dispatch start */
+    srv_hist dispatch;          /* dispatch start -> every output's frame() returned */
 } srv_pipeline_stats;
 
 /* ---- frames ---- */
@@ -94,17 +94,17 @@ typedef struct srv_pipeline_stats {
 typedef struct srv_frame_hdr {
     uint64_t session_id;
     uint32_t frame;
-    double rate;                    /* > 0 */
+    double rate; /* > 0 */
     uint8_t tc_h, tc_m, tc_s, tc_f;
     uint16_t tc_sub;
-    uint8_t tc_std;                 /* SRV_TC_* */
+    uint8_t tc_std; /* SRV_TC_* */
     char timecode[16];
-    uint64_t capture_ns, recv_ns;   /* CLOCK_REALTIME (the wire and live fields) */
-    uint64_t recv_mono;             /* CLOCK_MONOTONIC ns of recv_ns, for the latency
+    uint64_t capture_ns, recv_ns; /* CLOCK_REALTIME (the wire and live fields) */
+    uint64_t recv_mono;           /* CLOCK_MONOTONIC ns of recv_ns, for the latency
                                        histograms; 0: the submit time is used */
 } srv_frame_hdr;
 
-typedef struct srv_frame srv_frame;   /* one slot; opaque */
+typedef struct srv_frame srv_frame; /* one slot; opaque */
 
 /* The header to fill (zeroed by acquire). */
 srv_frame_hdr *srv_frame_header(srv_frame *f);
@@ -118,10 +118,10 @@ void srv_frame_set_present(srv_frame *f, size_t s, bool present);
 /* ---- the pipeline ---- */
 
 typedef struct srv_pipeline_config {
-    size_t workers;                 /* >= 1; more than subjects are not started */
-    size_t ring_frames;             /* work ring capacity, power of two >= 2 */
-    size_t slots;                   /* frames in flight, >= 2 */
-    double frame_timeout_ms;        /* > 0 */
+    size_t workers;          /* >= 1; more than subjects are not started */
+    size_t ring_frames;      /* work ring capacity, power of two >= 2 */
+    size_t slots;            /* frames in flight, >= 2 */
+    double frame_timeout_ms; /* > 0 */
 } srv_pipeline_config;
 
 typedef struct srv_pipeline srv_pipeline;

@@ -36,10 +36,7 @@ size_t srv_ring_count(srv_ring *r)
     return t - h;
 }
 
-size_t srv_ring_capacity(const srv_ring *r)
-{
-    return r->cells ? r->mask + 1 : 0;
-}
+size_t srv_ring_capacity(const srv_ring *r) { return r->cells ? r->mask + 1 : 0; }
 
 size_t srv_pow2_ceil(size_t n)
 {

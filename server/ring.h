@@ -28,19 +28,19 @@
 #include <stdint.h>
 
 #define SRV_CACHE_LINE 64
-#define SRV_RING_MAX   ((size_t)1 << 24)
+#define SRV_RING_MAX ((size_t)1 << 24)
 
 typedef struct srv_ring {
     /* consumer's line */
     alignas(SRV_CACHE_LINE) _Atomic size_t head;
-    size_t tail_cache;            /* consumer's last view of tail */
+    size_t tail_cache; /* consumer's last view of tail */
     /* producer's line */
     alignas(SRV_CACHE_LINE) _Atomic size_t tail;
-    size_t head_cache;            /* producer's last view of head */
-    uint64_t dropped;             /* pushes refused because full; producer only */
+    size_t head_cache; /* producer's last view of head */
+    uint64_t dropped;  /* pushes refused because full; producer only */
     /* read-only after init */
     alignas(SRV_CACHE_LINE) size_t mask;
-    void **cells;                 /* [mask + 1], owned */
+    void **cells; /* [mask + 1], owned */
 } srv_ring;
 
 /* Caller storage (alignment: prefer srv_aligned_alloc for heap objects that

@@ -22,7 +22,7 @@
 typedef struct srv_source srv_source;
 
 typedef struct srv_source_ops {
-    const char *kind;                                  /* "udp", "demo" */
+    const char *kind; /* "udp", "demo" */
     /* Opens handles and begins producing. Returns 0 or < 0 (logged). */
     int (*start)(srv_source *s);
     /* The subjects changed (start, SIGHUP): recompute index maps. sk stays
@@ -41,17 +41,17 @@ typedef struct srv_source_ops {
 
 struct srv_source {
     const srv_source_ops *ops;
-    srv_source *next;      /* the daemon's list */
-    srv_daemon *daemon;    /* borrowed */
+    srv_source *next;   /* the daemon's list */
+    srv_daemon *daemon; /* borrowed */
 };
 
 /* Counters every source shares (single writer: the loop thread). */
 typedef struct srv_source_stats {
-    srv_counter datagrams;          /* UDP datagrams received */
-    srv_counter frames_received;    /* complete frame messages decoded (or demo frames made) */
-    srv_counter malformed;          /* datagrams or messages rejected by the decoder */
-    srv_counter no_layout;          /* frames without a matching description */
-    srv_counter no_buffer;          /* receive buffer pool empty (ENOBUFS) */
+    srv_counter datagrams;       /* UDP datagrams received */
+    srv_counter frames_received; /* complete frame messages decoded (or demo frames made) */
+    srv_counter malformed;       /* datagrams or messages rejected by the decoder */
+    srv_counter no_layout;       /* frames without a matching description */
+    srv_counter no_buffer;       /* receive buffer pool empty (ENOBUFS) */
 } srv_source_stats;
 
 /* ---- daemon services for sources (loop thread) ---- */

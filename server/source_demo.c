@@ -13,7 +13,7 @@
 #include "server/source.h"
 #include "solver/synth.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 #define DEMO_BURST 8
 
 typedef struct demo_source {
@@ -22,12 +22,12 @@ typedef struct demo_source {
     bool timer_init;
     const srv_skeleton *sk;
     size_t nsynth;
-    solver_synth **synth;            /* [nsynth], owned */
-    double **scratch;                /* [nsynth] markers for frames with no slot */
+    solver_synth **synth; /* [nsynth], owned */
+    double **scratch;     /* [nsynth] markers for frames with no slot */
     double rate;
     uint64_t session;
-    uint64_t t0;                     /* monotonic ns of frame 0's deadline */
-    uint64_t next;                   /* index of the next frame */
+    uint64_t t0;   /* monotonic ns of frame 0's deadline */
+    uint64_t next; /* index of the next frame */
     uint64_t skipped;
     void (*done)(srv_source *s);
 } demo_source;
@@ -97,7 +97,7 @@ static void emit(demo_source *ds)
         return;
     srv_frame_hdr *h = srv_frame_header(f);
     h->session_id = ds->session;
-    h->frame = (uint32_t)ds->next;   /* 1-based, as bonecap synth numbers frames */
+    h->frame = (uint32_t)ds->next; /* 1-based, as bonecap synth numbers frames */
     h->rate = ds->rate;
     h->tc_std = SRV_TC_NONE;
     proto_timecode((long)h->frame, 1, ds->rate, h->timecode);

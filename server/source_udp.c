@@ -28,25 +28,25 @@
 #include "server/log.h"
 #include "server/source.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
-#define UDP_CHUNK        (64 * 1024)   /* libuv's recvmmsg chunk size */
-#define UDP_SENDERS      4
-#define UDP_SENDER_IDLE_NS 2000000000ull  /* quiet this long before a new address may evict */
+#define UDP_CHUNK (64 * 1024) /* libuv's recvmmsg chunk size */
+#define UDP_SENDERS 4
+#define UDP_SENDER_IDLE_NS 2000000000ull /* quiet this long before a new address may evict */
 #define UDP_MAX_SUBJECTS 64
-#define UDP_MAX_MARKERS  4096
-#define UDP_MAX_UNLAB    4096
+#define UDP_MAX_MARKERS 4096
+#define UDP_MAX_UNLAB 4096
 
 typedef struct udp_sender {
     bool used;
     struct sockaddr_storage addr;
-    uint64_t last_seen;              /* CLOCK_MONOTONIC ns */
+    uint64_t last_seen; /* CLOCK_MONOTONIC ns */
     proto_reasm *reasm;
     proto_seqtrack seq;
     proto_ingest_layout *layout;
     bool have_layout;
     uint64_t layout_session;
-    int32_t *marker_map;             /* [UDP_MAX_MARKERS]: (subject << 16 | marker) or -1 */
+    int32_t *marker_map; /* [UDP_MAX_MARKERS]: (subject << 16 | marker) or -1 */
     int32_t subject_map[UDP_MAX_SUBJECTS];
     bool have_first;
     uint32_t first_frame;
@@ -58,16 +58,16 @@ typedef struct udp_source {
     uv_udp_t udp;
     bool udp_init;
     size_t nbuf, buf_len;
-    char **bufs;                     /* pool [nbuf] */
+    char **bufs; /* pool [nbuf] */
     char **free_bufs;
     size_t nfree;
     udp_sender senders[UDP_SENDERS];
-    proto_ingest_layout *scratch;    /* a description being decoded */
-    proto_ingest_frame *frame;       /* the frame being decoded */
+    proto_ingest_layout *scratch; /* a description being decoded */
+    proto_ingest_frame *frame;    /* the frame being decoded */
     const srv_skeleton *sk;
     char addr_text[80];
     uint64_t descriptions, frames, late_log, err_log, refused_log;
-    uint64_t senders_refused;        /* datagrams from a new address with the table busy */
+    uint64_t senders_refused; /* datagrams from a new address with the table busy */
     void (*done)(srv_source *s);
 } udp_source;
 
@@ -266,7 +266,7 @@ static void on_desc(udp_source *us, udp_sender *snd, const proto_ingest_msg *msg
     us->descriptions++;
     if (snd->have_layout && snd->layout_session == msg->session &&
         snd->layout->layout_id == us->scratch->layout_id)
-        return;   /* the periodic re-send of the layout in use */
+        return; /* the periodic re-send of the layout in use */
     proto_ingest_layout *t = snd->layout;
     snd->layout = us->scratch;
     us->scratch = t;
@@ -277,8 +277,7 @@ static void on_desc(udp_source *us, udp_sender *snd, const proto_ingest_msg *msg
     for (size_t i = 0; i < snd->layout->nsubjects && i < UDP_MAX_SUBJECTS; i++)
         matched += snd->subject_map[i] >= 0;
     srv_log_info("ingest", "description %u: %zu subject(s), %zu served, %zu markers",
-                 snd->layout->layout_id, snd->layout->nsubjects, matched,
-                 snd->layout->nmarkers);
+                 snd->layout->layout_id, snd->layout->nsubjects, matched, snd->layout->nmarkers);
 }
 
 static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const struct sockaddr *addr)
@@ -290,8 +289,10 @@ static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const stru
     if (!snd) {
         us->senders_refused++;
         if (srv_log_every(&us->refused_log, 1000000000u))
-            srv_log_warn("ingest", "datagram from a new sender dropped: %d senders active "
-                         "(%llu so far)", UDP_SENDERS, (unsigned long long)us->senders_refused);
+            srv_log_warn("ingest",
+                         "datagram from a new sender dropped: %d senders active "
+                         "(%llu so far)",
+                         UDP_SENDERS, (unsigned long long)us->senders_refused);
         return;
     }
     snd->last_seen = now_mono;
@@ -301,8 +302,7 @@ static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const stru
     if (rc < 0) {
         srv_counter_add(&st->malformed, 1);
         if (srv_log_every(&us->err_log, 1000000000u))
-            srv_log_warn("ingest", "datagram rejected at byte %ld: %s", (long)err.offset,
-                         err.msg);
+            srv_log_warn("ingest", "datagram rejected at byte %ld: %s", (long)err.offset, err.msg);
         return;
     }
     if (rc == 0)
@@ -313,7 +313,7 @@ static void on_datagram(udp_source *us, const uint8_t *p, size_t len, const stru
     else if (msg.type == PROTO_INGEST_T_FRAME)
         on_frame(us, snd, &msg, now, now_mono);
     else
-        srv_counter_add(&st->malformed, 1);   /* not for the ingest port */
+        srv_counter_add(&st->malformed, 1); /* not for the ingest port */
 }
 
 static void alloc_cb(uv_handle_t *h, size_t suggested, uv_buf_t *buf)
@@ -426,8 +426,8 @@ static void udp_health(srv_source *s, json_t *obj)
         char sess[24];
         snprintf(sess, sizeof sess, "%016llx", (unsigned long long)snd->seq.session);
         json_object_set_new(o, "session", json_string(sess));
-        json_object_set_new(o, "layout", snd->have_layout ? json_integer(snd->layout->layout_id)
-                                                          : json_null());
+        json_object_set_new(o, "layout",
+                            snd->have_layout ? json_integer(snd->layout->layout_id) : json_null());
         json_object_set_new(o, "messages", json_integer((json_int_t)rs->messages));
         json_object_set_new(o, "lost", json_integer((json_int_t)snd->seq.lost));
         json_object_set_new(o, "reordered", json_integer((json_int_t)snd->seq.reordered));
@@ -454,25 +454,26 @@ static void udp_metrics(srv_source *s, srv_text *out)
         dup += snd->seq.duplicates + rs->duplicates;
         incomplete += rs->dropped;
     }
-    srv_text_printf(out,
-                    "# HELP bonecap_ingest_messages_lost_total Messages missing from the sequence\n"
-                    "# TYPE bonecap_ingest_messages_lost_total counter\n"
-                    "bonecap_ingest_messages_lost_total %llu\n"
-                    "# HELP bonecap_ingest_messages_reordered_total Messages arriving out of order\n"
-                    "# TYPE bonecap_ingest_messages_reordered_total counter\n"
-                    "bonecap_ingest_messages_reordered_total %llu\n"
-                    "# HELP bonecap_ingest_duplicates_total Duplicate datagrams or messages ignored\n"
-                    "# TYPE bonecap_ingest_duplicates_total counter\n"
-                    "bonecap_ingest_duplicates_total %llu\n"
-                    "# HELP bonecap_ingest_incomplete_total Fragmented messages never completed\n"
-                    "# TYPE bonecap_ingest_incomplete_total counter\n"
-                    "bonecap_ingest_incomplete_total %llu\n"
-                    "# HELP bonecap_ingest_senders_refused_total Datagrams dropped from a new "
-                    "sender while every sender entry was in recent use\n"
-                    "# TYPE bonecap_ingest_senders_refused_total counter\n"
-                    "bonecap_ingest_senders_refused_total %llu\n",
-                    (unsigned long long)lost, (unsigned long long)reord, (unsigned long long)dup,
-                    (unsigned long long)incomplete, (unsigned long long)us->senders_refused);
+    srv_text_printf(
+        out,
+        "# HELP bonecap_ingest_messages_lost_total Messages missing from the sequence\n"
+        "# TYPE bonecap_ingest_messages_lost_total counter\n"
+        "bonecap_ingest_messages_lost_total %llu\n"
+        "# HELP bonecap_ingest_messages_reordered_total Messages arriving out of order\n"
+        "# TYPE bonecap_ingest_messages_reordered_total counter\n"
+        "bonecap_ingest_messages_reordered_total %llu\n"
+        "# HELP bonecap_ingest_duplicates_total Duplicate datagrams or messages ignored\n"
+        "# TYPE bonecap_ingest_duplicates_total counter\n"
+        "bonecap_ingest_duplicates_total %llu\n"
+        "# HELP bonecap_ingest_incomplete_total Fragmented messages never completed\n"
+        "# TYPE bonecap_ingest_incomplete_total counter\n"
+        "bonecap_ingest_incomplete_total %llu\n"
+        "# HELP bonecap_ingest_senders_refused_total Datagrams dropped from a new "
+        "sender while every sender entry was in recent use\n"
+        "# TYPE bonecap_ingest_senders_refused_total counter\n"
+        "bonecap_ingest_senders_refused_total %llu\n",
+        (unsigned long long)lost, (unsigned long long)reord, (unsigned long long)dup,
+        (unsigned long long)incomplete, (unsigned long long)us->senders_refused);
 }
 
 static void udp_close_cb(uv_handle_t *h)

@@ -131,11 +131,10 @@ int srv_subopts_parse(const char *q, size_t len, srv_subopts *out, char *err, si
         if (!eq)
             val[0] = 0;
         if (vl == -1)
-            return fail(err, errsize, "%s: bad percent-escape or control character%s", key,
-                        "");
+            return fail(err, errsize, "%s: bad percent-escape or control character%s", key, "");
         if (vl == -2)
             return fail(err, errsize, "%s: value longer than %s bytes", key, "1023");
-        static const char *const keys[] = {"format", "units",    "axes",  "decimate",
+        static const char *const keys[] = {"format",   "units", "axes",  "decimate",
                                            "subjects", "bones", "filter"};
         int k = -1;
         for (int i = 0; i < 7; i++)

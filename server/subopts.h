@@ -22,9 +22,9 @@
 
 #include "protocol/stream.h"
 
-#define SRV_SUBOPTS_NAMES_MAX  32    /* names in subjects= or bones= */
-#define SRV_SUBOPTS_TEXT_MAX   1024  /* bytes of all names, NUL separated */
-#define SRV_DECIMATE_MAX       1000
+#define SRV_SUBOPTS_NAMES_MAX 32  /* names in subjects= or bones= */
+#define SRV_SUBOPTS_TEXT_MAX 1024 /* bytes of all names, NUL separated */
+#define SRV_DECIMATE_MAX 1000
 
 typedef enum srv_format { SRV_FORMAT_JSON = 0, SRV_FORMAT_BINARY = 1 } srv_format;
 
@@ -32,10 +32,10 @@ typedef struct srv_subopts {
     srv_format format;
     proto_units units;
     proto_axes axes;
-    unsigned decimate;                          /* >= 1 */
-    size_t nsubjects;                           /* 0: all */
-    const char *subjects[SRV_SUBOPTS_NAMES_MAX];/* point into text */
-    size_t nbones;                              /* 0: all */
+    unsigned decimate;                           /* >= 1 */
+    size_t nsubjects;                            /* 0: all */
+    const char *subjects[SRV_SUBOPTS_NAMES_MAX]; /* point into text */
+    size_t nbones;                               /* 0: all */
     const char *bones[SRV_SUBOPTS_NAMES_MAX];
     char text[SRV_SUBOPTS_TEXT_MAX];
 } srv_subopts;

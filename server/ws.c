@@ -6,7 +6,7 @@
 #include "server/config.h"
 #include "server/ws.h"
 
-#define container_of(ptr, type, member) ((type *)((char *)(ptr) - offsetof(type, member)))
+#define container_of(ptr, type, member) ((type *)((char *)(ptr)-offsetof(type, member)))
 
 static ssize_t send_cb(const uint8_t *data, size_t len, int flags, void *ud)
 {
@@ -84,10 +84,7 @@ void srv_ws_fini(srv_ws *w)
     w->fc = NULL;
 }
 
-size_t srv_ws_queued(const srv_ws *w)
-{
-    return w->count;
-}
+size_t srv_ws_queued(const srv_ws *w) { return w->count; }
 
 static void finish(srv_ws *w)
 {
@@ -261,8 +258,8 @@ int srv_ws_send(srv_ws *w, srv_buf *b, bool droppable)
     e->droppable = droppable;
     w->cur = e;
     w->cur_payload = b->data;
-    struct wslay_frame_iocb io = {1, 0, b->binary ? WSLAY_BINARY_FRAME : WSLAY_TEXT_FRAME,
-                                  b->len, 0, b->data, b->len};
+    struct wslay_frame_iocb io = {
+        1, 0, b->binary ? WSLAY_BINARY_FRAME : WSLAY_TEXT_FRAME, b->len, 0, b->data, b->len};
     ssize_t r = wslay_frame_send(w->fc, &io);
     w->cur = NULL;
     if (r < 0 || (size_t)r != b->len) {
@@ -349,7 +346,8 @@ static void on_chunk(srv_ws *w, const struct wslay_frame_iocb *io)
                 ws_fail(w, 1002);
                 return;
             }
-            if (io->payload_length > w->max_msg || w->rx_msg_len + io->payload_length > w->max_msg) {
+            if (io->payload_length > w->max_msg ||
+                w->rx_msg_len + io->payload_length > w->max_msg) {
                 w->stats.proto_errors++;
                 w->stats.too_big++;
                 srv_ws_close(w, 1009);
@@ -390,8 +388,7 @@ static void on_chunk(srv_ws *w, const struct wslay_frame_iocb *io)
         srv_ws_close(w, status);
         break;
     }
-    case WSLAY_PONG:
-        break;
+    case WSLAY_PONG: break;
     default:
         if (!w->rx_in_msg)
             w->stats.rx_msgs++;

@@ -40,29 +40,29 @@
 #include "server/encode.h"
 
 #define SRV_WS_CTRL_MAX 125
-#define SRV_WS_TRY_BUFS 64   /* buffers per uv_try_write */
-#define SRV_WS_WRITE_BUFS 4  /* buffers per uv_write (libuv's inline array) */
+#define SRV_WS_TRY_BUFS 64  /* buffers per uv_try_write */
+#define SRV_WS_WRITE_BUFS 4 /* buffers per uv_write (libuv's inline array) */
 
 /* One queued outgoing frame (or raw bytes: the handshake response). */
 typedef struct srv_ws_entry {
-    srv_buf *buf;                 /* payload reference, or NULL (inline) */
+    srv_buf *buf; /* payload reference, or NULL (inline) */
     bool droppable;
-    uint8_t hlen;                 /* header bytes in inl */
-    uint8_t ilen;                 /* inline payload bytes after the header */
+    uint8_t hlen; /* header bytes in inl */
+    uint8_t ilen; /* inline payload bytes after the header */
     uint8_t inl[14 + SRV_WS_CTRL_MAX];
 } srv_ws_entry;
 
 typedef struct srv_ws_stats {
-    uint64_t queued;          /* messages accepted into the queue */
-    uint64_t sent;            /* messages fully written */
-    uint64_t dropped;         /* messages dropped (queue full, oldest first) */
-    uint64_t bytes;           /* bytes written */
-    uint64_t rx_frames;       /* frames received */
-    uint64_t rx_msgs;         /* data messages received (ignored) */
-    uint64_t pings;           /* pings answered */
-    uint64_t proto_errors;    /* bad frames (incl. unmasked and too big) */
-    uint64_t unmasked;        /* ... of which unmasked */
-    uint64_t too_big;         /* ... of which over max_msg */
+    uint64_t queued;       /* messages accepted into the queue */
+    uint64_t sent;         /* messages fully written */
+    uint64_t dropped;      /* messages dropped (queue full, oldest first) */
+    uint64_t bytes;        /* bytes written */
+    uint64_t rx_frames;    /* frames received */
+    uint64_t rx_msgs;      /* data messages received (ignored) */
+    uint64_t pings;        /* pings answered */
+    uint64_t proto_errors; /* bad frames (incl. unmasked and too big) */
+    uint64_t unmasked;     /* ... of which unmasked */
+    uint64_t too_big;      /* ... of which over max_msg */
 } srv_ws_stats;
 
 typedef struct srv_ws srv_ws;
@@ -74,20 +74,20 @@ typedef struct srv_ws srv_ws;
 typedef void (*srv_ws_close_cb)(srv_ws *w, void *arg);
 
 struct srv_ws {
-    uv_stream_t *stream;          /* borrowed: the connection's TCP handle */
+    uv_stream_t *stream; /* borrowed: the connection's TCP handle */
     wslay_frame_context_ptr fc;
     size_t max_msg;
     srv_ws_close_cb on_close;
     void *arg;
 
     /* outgoing queue (ring of cap entries) */
-    srv_ws_entry *q;              /* caller storage [cap] */
+    srv_ws_entry *q; /* caller storage [cap] */
     size_t cap, head, count;
-    size_t head_off;              /* bytes of q[head] already written */
-    size_t inflight;              /* entries covered by the uv_write in flight */
+    size_t head_off; /* bytes of q[head] already written */
+    size_t inflight; /* entries covered by the uv_write in flight */
     bool writing;
     uv_write_t wreq;
-    srv_ws_entry *cur;            /* entry wslay's send callback fills */
+    srv_ws_entry *cur; /* entry wslay's send callback fills */
     const uint8_t *cur_payload;
 
     /* incoming */
@@ -96,7 +96,7 @@ struct srv_ws {
     bool rx_in_frame;
     uint8_t rx_opcode;
     uint64_t rx_len, rx_got;
-    bool rx_in_msg;               /* a fragmented data message is open */
+    bool rx_in_msg; /* a fragmented data message is open */
     uint64_t rx_msg_len;
     uint8_t ctrl[SRV_WS_CTRL_MAX];
 

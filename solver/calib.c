@@ -114,10 +114,7 @@ double calib_axis_angle(const double axis[3], const double u[3], const double v[
     return atan2(vm_dot(x, a), vm_dot(pu, pv)) * 180.0 / 3.14159265358979323846;
 }
 
-double calib_asis_troc_estimate(double leg_length)
-{
-    return ATD_SLOPE * leg_length - ATD_OFFSET;
-}
+double calib_asis_troc_estimate(double leg_length) { return ATD_SLOPE * leg_length - ATD_OFFSET; }
 
 void calib_hip_regression(double mean_leg, double asis_troc, double inter_asis,
                           double marker_radius, int side, double out[3])
@@ -228,24 +225,54 @@ typedef struct marker_def {
 #define BONY_WEIGHT 10.0
 
 static const marker_def pig_markers[] = {
-    {"LASI", "pelvis", 1.0},    {"RASI", "pelvis", 1.0},    {"LPSI", "pelvis", 1.0},    {"RPSI", "pelvis", 1.0},
-    {"SACR", "pelvis", 1.0},    {"LTHI", "femur_l", 1.0},   {"LKNE", "femur_l", BONY_WEIGHT},   {"LTIB", "tibia_l", 1.0},
-    {"LANK", "tibia_l", BONY_WEIGHT},   {"LHEE", "talus_l", 1.0},   {"LTOE", "talus_l", 1.0},   {"RTHI", "femur_r", 1.0},
-    {"RKNE", "femur_r", BONY_WEIGHT},   {"RTIB", "tibia_r", 1.0},   {"RANK", "tibia_r", BONY_WEIGHT},   {"RHEE", "talus_r", 1.0},
-    {"RTOE", "talus_r", 1.0},   {"C7", "torso", 1.0},       {"T10", "torso", 1.0},      {"CLAV", "torso", 1.0},
-    {"STRN", "torso", 1.0},     {"RBAK", "torso", 1.0},     {"LSHO", "torso", 1.0},     {"RSHO", "torso", 1.0},
-    {"LFHD", "head", 1.0},      {"RFHD", "head", 1.0},      {"LBHD", "head", 1.0},      {"RBHD", "head", 1.0},
-    {"LUPA", "humerus_l", 1.0}, {"LELB", "humerus_l", 1.0}, {"LWRB", "ulna_l", 1.0},    {"LFRM", "radius_l", 1.0},
-    {"LWRA", "radius_l", 1.0},  {"LFIN", "hand_l", 1.0},    {"RUPA", "humerus_r", 1.0}, {"RELB", "humerus_r", 1.0},
-    {"RWRB", "ulna_r", 1.0},    {"RFRM", "radius_r", 1.0},  {"RWRA", "radius_r", 1.0},  {"RFIN", "hand_r", 1.0},
+    {"LASI", "pelvis", 1.0},
+    {"RASI", "pelvis", 1.0},
+    {"LPSI", "pelvis", 1.0},
+    {"RPSI", "pelvis", 1.0},
+    {"SACR", "pelvis", 1.0},
+    {"LTHI", "femur_l", 1.0},
+    {"LKNE", "femur_l", BONY_WEIGHT},
+    {"LTIB", "tibia_l", 1.0},
+    {"LANK", "tibia_l", BONY_WEIGHT},
+    {"LHEE", "talus_l", 1.0},
+    {"LTOE", "talus_l", 1.0},
+    {"RTHI", "femur_r", 1.0},
+    {"RKNE", "femur_r", BONY_WEIGHT},
+    {"RTIB", "tibia_r", 1.0},
+    {"RANK", "tibia_r", BONY_WEIGHT},
+    {"RHEE", "talus_r", 1.0},
+    {"RTOE", "talus_r", 1.0},
+    {"C7", "torso", 1.0},
+    {"T10", "torso", 1.0},
+    {"CLAV", "torso", 1.0},
+    {"STRN", "torso", 1.0},
+    {"RBAK", "torso", 1.0},
+    {"LSHO", "torso", 1.0},
+    {"RSHO", "torso", 1.0},
+    {"LFHD", "head", 1.0},
+    {"RFHD", "head", 1.0},
+    {"LBHD", "head", 1.0},
+    {"RBHD", "head", 1.0},
+    {"LUPA", "humerus_l", 1.0},
+    {"LELB", "humerus_l", 1.0},
+    {"LWRB", "ulna_l", 1.0},
+    {"LFRM", "radius_l", 1.0},
+    {"LWRA", "radius_l", 1.0},
+    {"LFIN", "hand_l", 1.0},
+    {"RUPA", "humerus_r", 1.0},
+    {"RELB", "humerus_r", 1.0},
+    {"RWRB", "ulna_r", 1.0},
+    {"RFRM", "radius_r", 1.0},
+    {"RWRA", "radius_r", 1.0},
+    {"RFIN", "hand_r", 1.0},
 };
 #define NPIG_MARKERS (sizeof pig_markers / sizeof pig_markers[0])
 
 /* Markers the rules need, per group. The pelvis also needs LPSI+RPSI or SACR. */
-static const char *const req_lower[] = {"LASI", "RASI", "LTHI", "LKNE", "LTIB", "LANK", "LTOE",
-                                        "RTHI", "RKNE", "RTIB", "RANK", "RTOE"};
-static const char *const req_upper[] = {"C7",   "T10",  "CLAV", "STRN", "LSHO", "RSHO", "LELB",
-                                        "RELB", "LWRA", "LWRB", "RWRA", "RWRB"};
+static const char *const req_lower[] = {"LASI", "RASI", "LTHI", "LKNE", "LTIB", "LANK",
+                                        "LTOE", "RTHI", "RKNE", "RTIB", "RANK", "RTOE"};
+static const char *const req_upper[] = {"C7",   "T10",  "CLAV", "STRN", "LSHO", "RSHO",
+                                        "LELB", "RELB", "LWRA", "LWRB", "RWRA", "RWRB"};
 /* Markers whose presence means "this trial has a Plug-in Gait upper body"
  * (C7 alone does not: lower-body sets often carry it). */
 static const char *const trig_upper[] = {"CLAV", "STRN", "T10",  "LSHO", "RSHO",
@@ -491,9 +518,9 @@ static double dist_to_segment(const double p[3], const double a[3], const double
 /* Where the rules put each bone. */
 typedef struct bone_geo {
     bool ok;
-    double o[3];   /* origin, world */
-    double R[9];   /* local -> world */
-    double d[3];   /* distal point, world */
+    double o[3]; /* origin, world */
+    double R[9]; /* local -> world */
+    double d[3]; /* distal point, world */
 } bone_geo;
 
 typedef struct geo {
@@ -553,14 +580,11 @@ static void set_meas(calib_meas *m, double v, const char *src)
     copy_name(m->source, sizeof m->source, src);
 }
 
-static bool have(const calib_meas *m)
-{
-    return isfinite(m->value) && m->value != 0;
-}
+static bool have(const calib_meas *m) { return isfinite(m->value) && m->value != 0; }
 
 static const char *const knee_medial[] = {"KNEin", "KNEM", "MKNE", "KNM", NULL};
-static const char *const ankle_medial[] = {"ANKin", "ANKM", "MANK", "MMAL", "MAL", "MED", "MMA",
-                                           NULL};
+static const char *const ankle_medial[] = {"ANKin", "ANKM", "MANK", "MMAL",
+                                           "MAL",   "MED",  "MMA",  NULL};
 /* The Knee Alignment Device's markers (Plug-in Gait names, after the side letter). */
 static const char *const kad_names[] = {"KAX", "KD1", "KD2"};
 
@@ -627,7 +651,8 @@ static void complete_measurements(ctx *c, calib_meas *m, bool upper)
             const char *const *medial;
             bool upper;
         } w[] = {
-            {s ? CALIB_R_KNEE_WIDTH : CALIB_L_KNEE_WIDTH, EST_KNEE_WIDTH, "KNE", knee_medial, false},
+            {s ? CALIB_R_KNEE_WIDTH : CALIB_L_KNEE_WIDTH, EST_KNEE_WIDTH, "KNE", knee_medial,
+             false},
             {s ? CALIB_R_ANKLE_WIDTH : CALIB_L_ANKLE_WIDTH, EST_ANKLE_WIDTH, "ANK", ankle_medial,
              false},
             {s ? CALIB_R_SHOULDER_OFFSET : CALIB_L_SHOULDER_OFFSET, EST_SHOULDER_OFFSET, NULL, NULL,
@@ -642,8 +667,8 @@ static void complete_measurements(ctx *c, calib_meas *m, bool upper)
                 continue;
             double v;
             char src[64];
-            if (w[k].medial && medial_width(c, sides[s], w[k].lateral, w[k].medial, &v, src,
-                                            sizeof src)) {
+            if (w[k].medial &&
+                medial_width(c, sides[s], w[k].lateral, w[k].medial, &v, src, sizeof src)) {
                 set_meas(&m[w[k].id], v, src);
             } else {
                 snprintf(src, sizeof src, "estimated: %.3g x mean leg length", w[k].frac);
@@ -654,8 +679,7 @@ static void complete_measurements(ctx *c, calib_meas *m, bool upper)
 }
 
 /* Computes every joint centre and bone frame. */
-static int compute_geometry(ctx *c, const calib_meas *m, bool upper, bool head, bool hands,
-                            geo *g)
+static int compute_geometry(ctx *c, const calib_meas *m, bool upper, bool head, bool hands, geo *g)
 {
     const double r = c->r;
     int rc;
@@ -707,11 +731,11 @@ static int compute_geometry(ctx *c, const calib_meas *m, bool upper, bool head, 
          * virtual KNE and KAX, which contains the knee flexion axis; the
          * thigh wand plane gives the thigh rotation offset. */
         const double *plane = c->kad[s] ? mk(c, kax) : mk(c, thi);
-        if (!c->in->use_model_outputs &&
-            calib_chord(plane, hjc[s], c->kne[s], dk, NULL, w) != 0) {
-            set_err(c, c->kad[s] ? "knee rule degenerate (%s, KAD and hip collinear or too close)"
-                                 : "knee rule degenerate (%s, thigh marker and hip collinear or "
-                                   "too close)",
+        if (!c->in->use_model_outputs && calib_chord(plane, hjc[s], c->kne[s], dk, NULL, w) != 0) {
+            set_err(c,
+                    c->kad[s] ? "knee rule degenerate (%s, KAD and hip collinear or too close)"
+                              : "knee rule degenerate (%s, thigh marker and hip collinear or "
+                                "too close)",
                     kne);
             return SOLVER_ESINGULAR;
         }
@@ -1085,7 +1109,7 @@ static bool looks_like_output(const char *n)
                 return true;
     if (!n[0] || n[0] == '*' || n[0] == '#')
         return true;
-    static const char *const words[] = {"Angle", "Force", "Moment", "Power",
+    static const char *const words[] = {"Angle",        "Force",  "Moment", "Power",
                                         "CentreOfMass", "Center", "Centre"};
     for (size_t i = 0; i < sizeof words / sizeof *words; i++)
         if (strstr(n, words[i]))
@@ -1105,8 +1129,7 @@ static bool is_required(const char *name)
     return false;
 }
 
-int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
-                 solver_error *err)
+int calib_static(const calib_input *in, solver_subject **out, calib_report *rep, solver_error *err)
 {
     calib_report local_rep;
     if (!rep)
@@ -1183,9 +1206,9 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
     rep->mal[1] = c.mal[1] != NULL;
     if (!(mk(&c, "LPSI") && mk(&c, "RPSI")) && !mk(&c, "SACR")) {
         /* Name the marker the user most likely lacks. */
-        const char *miss = marker_state(&c, "SACR") != 0 ? "SACR"
+        const char *miss = marker_state(&c, "SACR") != 0   ? "SACR"
                            : marker_state(&c, "LPSI") != 1 ? "LPSI"
-                                                            : "RPSI";
+                                                           : "RPSI";
         rc = need(&c, miss);
         goto fail;
     }
@@ -1371,7 +1394,8 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
             if (strcmp(mm.bones[k].name, s->bones[i].name))
                 continue;
             for (size_t j = 0; j < s->nmarkers; j++) {
-                if (mm.bones[k].roll_ref[0] && !strcasecmp(s->markers[j].name, mm.bones[k].roll_ref))
+                if (mm.bones[k].roll_ref[0] &&
+                    !strcasecmp(s->markers[j].name, mm.bones[k].roll_ref))
                     s->bones[i].roll_ref = (int)j;
                 if (mm.bones[k].anchor_marker[0] &&
                     !strcasecmp(s->markers[j].name, mm.bones[k].anchor_marker) &&

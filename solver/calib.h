@@ -83,14 +83,22 @@ typedef enum calib_meas_id {
     CALIB_BODYMASS = 0,
     CALIB_HEIGHT,
     CALIB_INTER_ASIS,
-    CALIB_L_LEG, CALIB_R_LEG,
-    CALIB_L_ASIS_TROC, CALIB_R_ASIS_TROC,
-    CALIB_L_KNEE_WIDTH, CALIB_R_KNEE_WIDTH,
-    CALIB_L_ANKLE_WIDTH, CALIB_R_ANKLE_WIDTH,
-    CALIB_L_SHOULDER_OFFSET, CALIB_R_SHOULDER_OFFSET,
-    CALIB_L_ELBOW_WIDTH, CALIB_R_ELBOW_WIDTH,
-    CALIB_L_WRIST_WIDTH, CALIB_R_WRIST_WIDTH,
-    CALIB_L_HAND_THICKNESS, CALIB_R_HAND_THICKNESS,
+    CALIB_L_LEG,
+    CALIB_R_LEG,
+    CALIB_L_ASIS_TROC,
+    CALIB_R_ASIS_TROC,
+    CALIB_L_KNEE_WIDTH,
+    CALIB_R_KNEE_WIDTH,
+    CALIB_L_ANKLE_WIDTH,
+    CALIB_R_ANKLE_WIDTH,
+    CALIB_L_SHOULDER_OFFSET,
+    CALIB_R_SHOULDER_OFFSET,
+    CALIB_L_ELBOW_WIDTH,
+    CALIB_R_ELBOW_WIDTH,
+    CALIB_L_WRIST_WIDTH,
+    CALIB_R_WRIST_WIDTH,
+    CALIB_L_HAND_THICKNESS,
+    CALIB_R_HAND_THICKNESS,
     CALIB_NMEAS
 } calib_meas_id;
 
@@ -103,8 +111,8 @@ const char *calib_meas_name(calib_meas_id id);
 int calib_meas_find(const char *name);
 
 typedef struct calib_meas {
-    double value;        /* mm (kg for Bodymass); NaN = absent */
-    char source[64];     /* where it came from, e.g. "vsk", "c3d PROCESSING",
+    double value;    /* mm (kg for Bodymass); NaN = absent */
+    char source[64]; /* where it came from, e.g. "vsk", "c3d PROCESSING",
                             "option", "estimated: marker path" */
 } calib_meas;
 
@@ -118,7 +126,7 @@ typedef struct calib_point {
 } calib_point;
 
 typedef struct calib_input {
-    const calib_point *markers;   /* borrowed; un-prefixed names */
+    const calib_point *markers; /* borrowed; un-prefixed names */
     size_t nmarkers;
     calib_meas meas[CALIB_NMEAS]; /* caller fills what it has; NaN = absent */
     double marker_diameter;       /* mm, > 0 */
@@ -138,27 +146,27 @@ void calib_input_init(calib_input *in);
 
 /* What the calibration did, for the report and the tests. */
 typedef struct calib_report {
-    calib_meas meas[CALIB_NMEAS];          /* values used, with sources */
+    calib_meas meas[CALIB_NMEAS]; /* values used, with sources */
     size_t njoints;
     struct {
-        char name[24];                     /* "hip_l", "knee_r", "shoulder_l" ... */
-        double p[3];                       /* world mm */
-        char vicon[8];                     /* the Vicon output it corresponds to */
-        bool from_outputs;                 /* taken from the Vicon outputs */
+        char name[24];     /* "hip_l", "knee_r", "shoulder_l" ... */
+        double p[3];       /* world mm */
+        char vicon[8];     /* the Vicon output it corresponds to */
+        bool from_outputs; /* taken from the Vicon outputs */
     } joints[CALIB_MAX_JOINTS];
     bool upper_body, head, hands;
-    size_t nextra;                         /* markers beyond the model */
+    size_t nextra; /* markers beyond the model */
     struct {
         char marker[SOLVER_NAME_MAX];
-        char bone[SOLVER_NAME_MAX];        /* "" when left out */
-        double dist;                       /* to the bone's segment, mm */
-        bool by_assign;                    /* chosen by the model's assign map */
+        char bone[SOLVER_NAME_MAX]; /* "" when left out */
+        double dist;                /* to the bone's segment, mm */
+        bool by_assign;             /* chosen by the model's assign map */
     } extra[CALIB_MAX_NOTES];
-    size_t ndropped;                       /* optional model markers absent */
+    size_t ndropped; /* optional model markers absent */
     char dropped[CALIB_MAX_NOTES][SOLVER_NAME_MAX];
-    char missing[SOLVER_NAME_MAX];         /* on SOLVER_EMISSING: the marker
+    char missing[SOLVER_NAME_MAX]; /* on SOLVER_EMISSING: the marker
                                               or output that was missing */
-    bool missing_empty;                    /* it is labelled but never seen */
+    bool missing_empty;            /* it is labelled but never seen */
     /* Per side (0 left, 1 right): which optional calibration markers the
      * rules used, and the angles they measured (degrees, NaN when not
      * measured). kad: KAX KD1 KD2 seen, the knee flexion axis came from the
@@ -184,8 +192,7 @@ typedef struct calib_report {
  * Vicon output missing with use_model_outputs; rep->missing names it),
  * SOLVER_ESINGULAR (degenerate geometry), SOLVER_EINVAL (bad input or a
  * model bone without a rule) or SOLVER_ENOMEM. err (optional) says why. */
-int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
-                 solver_error *err);
+int calib_static(const calib_input *in, solver_subject **out, calib_report *rep, solver_error *err);
 
 /* ---- the generic model ---- */
 
@@ -195,7 +202,7 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
  * Fills up to cap points into pts and the measurements into meas (sources
  * "generic"). Returns the number of points, or SOLVER_EINVAL when cap is too
  * small. */
-int calib_generic_markers(double height, double marker_diameter, calib_point *pts,
-                          size_t cap, calib_meas meas[CALIB_NMEAS]);
+int calib_generic_markers(double height, double marker_diameter, calib_point *pts, size_t cap,
+                          calib_meas meas[CALIB_NMEAS]);
 
 #endif

@@ -45,8 +45,8 @@ static void meas(calib_meas *m, double v)
     snprintf(m->source, sizeof m->source, "generic adult proportions");
 }
 
-int calib_generic_markers(double height, double marker_diameter, calib_point *pts,
-                          size_t cap, calib_meas mm[CALIB_NMEAS])
+int calib_generic_markers(double height, double marker_diameter, calib_point *pts, size_t cap,
+                          calib_meas mm[CALIB_NMEAS])
 {
     const double H = height, r = marker_diameter / 2;
     if (!(H > 0) || !(r > 0) || !pts || !mm)

@@ -14,16 +14,16 @@
 #include <lapacke.h>
 
 /* Layout of the caller's work array, in doubles. */
-#define RIGID_A      0   /* 3x3 column-major H (overwritten by LAPACK) */
-#define RIGID_S      9   /* singular values */
-#define RIGID_U      12  /* 3x3 column-major U */
-#define RIGID_VT     21  /* 3x3 column-major V^T */
-#define RIGID_LWORK0 30  /* start of LAPACK's own work */
+#define RIGID_A 0       /* 3x3 column-major H (overwritten by LAPACK) */
+#define RIGID_S 9       /* singular values */
+#define RIGID_U 12      /* 3x3 column-major U */
+#define RIGID_VT 21     /* 3x3 column-major V^T */
+#define RIGID_LWORK0 30 /* start of LAPACK's own work */
 /* dgesvd needs at least 5 * 3 = 15 doubles for 3x3 with full U and V^T; the
  * blocked optimum reported by a workspace query is well below this (the test
  * suite checks the query against it). */
-#define RIGID_LWORK  480
-#define RIGID_WORK   (RIGID_LWORK0 + RIGID_LWORK)
+#define RIGID_LWORK 480
+#define RIGID_WORK (RIGID_LWORK0 + RIGID_LWORK)
 
 /* Relative and absolute floors on the second singular value: below them the
  * points are collinear or coincident and the roll about their line is
@@ -31,10 +31,7 @@
 #define RIGID_REL_TOL 1e-6
 #define RIGID_ABS_TOL 1e-9
 
-size_t solver_rigid_work_size(void)
-{
-    return RIGID_WORK;
-}
+size_t solver_rigid_work_size(void) { return RIGID_WORK; }
 
 static double det_colmajor(const double *m)
 {
@@ -43,8 +40,8 @@ static double det_colmajor(const double *m)
     return vm_mat_det(m);
 }
 
-int solver_rigid_fit(const double *a, const double *b, const double *w, size_t n,
-                     double R[9], double t[3], double *work)
+int solver_rigid_fit(const double *a, const double *b, const double *w, size_t n, double R[9],
+                     double t[3], double *work)
 {
     if (!a || !b || !w || !R || !t || !work || n < 3)
         return SOLVER_EINVAL;
@@ -80,8 +77,8 @@ int solver_rigid_fit(const double *a, const double *b, const double *w, size_t n
             return SOLVER_EINVAL;
 
     double *S = work + RIGID_S, *U = work + RIGID_U, *VT = work + RIGID_VT;
-    lapack_int info = LAPACKE_dgesvd_work(LAPACK_COL_MAJOR, 'A', 'A', 3, 3, A, 3, S, U, 3,
-                                          VT, 3, work + RIGID_LWORK0, RIGID_LWORK);
+    lapack_int info = LAPACKE_dgesvd_work(LAPACK_COL_MAJOR, 'A', 'A', 3, 3, A, 3, S, U, 3, VT, 3,
+                                          work + RIGID_LWORK0, RIGID_LWORK);
     if (info < 0)
         return SOLVER_EINVAL;
     if (info > 0)

@@ -41,42 +41,42 @@
 #define SOLVE_PREDICT_MAX_ANGLE (0.5 * M_PI)
 
 typedef struct solver_hist {
-    int n;              /* tracked poses stored, 0..2; [1] is the newest */
+    int n; /* tracked poses stored, 0..2; [1] is the newest */
     double t[2];
     double p[2][3];
     double q[2][4];
 } solver_hist;
 
 struct solver {
-    const solver_subject *subj;   /* borrowed */
+    const solver_subject *subj; /* borrowed */
     size_t nb, nm;
 
-    int *mstart, *mcount, *midx;  /* own markers of bone i: midx[mstart[i]..+mcount[i]) */
-    int *cstart, *ccount, *cidx;  /* children of bone i, the same way */
-    double *roll_rest;            /* [nb][3] roll_ref marker at rest, bone-local */
-    bool *roll_hinge;             /* roll_ref rides a descendant bone */
-    double *roll_axis;            /* [nb][3] flexion axis of the joint below
+    int *mstart, *mcount, *midx; /* own markers of bone i: midx[mstart[i]..+mcount[i]) */
+    int *cstart, *ccount, *cidx; /* children of bone i, the same way */
+    double *roll_rest;           /* [nb][3] roll_ref marker at rest, bone-local */
+    bool *roll_hinge;            /* roll_ref rides a descendant bone */
+    double *roll_axis;           /* [nb][3] flexion axis of the joint below
                                      on the way to it, bone-local */
-    double *rest_R;               /* [nb][9] rest rotation */
-    double *rel_R;                /* [nb][9] rest rotation relative to the parent */
+    double *rest_R;              /* [nb][9] rest rotation */
+    double *rel_R;               /* [nb][9] rest rotation relative to the parent */
 
     /* Current (after a frame: last) pose of every bone. */
-    double *R;                    /* [nb][9] */
-    double *p;                    /* [nb][3] */
-    double *q;                    /* [nb][4] canonical */
+    double *R; /* [nb][9] */
+    double *p; /* [nb][3] */
+    double *q; /* [nb][4] canonical */
     solver_state *st;
     double *err;
     int *used;
     solver_hist *hist;
     double last_t;
     bool have_t;
-    const double *xyz;            /* this frame's markers, during solver_solve */
+    const double *xyz; /* this frame's markers, during solver_solve */
 
     /* Per-bone scratch, maxpts points. */
     size_t maxpts;
     double *pa, *pb, *pw;
-    int *pidx;                    /* marker index, -1 for the anchor */
-    double *work;                 /* solver_rigid_work_size() doubles */
+    int *pidx;    /* marker index, -1 for the anchor */
+    double *work; /* solver_rigid_work_size() doubles */
 };
 
 const char *solver_state_name(solver_state s)
@@ -185,8 +185,8 @@ int solver_new(const solver_subject *subject, solver **out)
     s->hist = calloc(nb, sizeof *s->hist);
     s->work = calloc(solver_rigid_work_size(), sizeof *s->work);
     if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
-        !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R || !s->p || !s->q || !s->st ||
-        !s->err || !s->used || !s->hist || !s->work)
+        !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R ||
+        !s->p || !s->q || !s->st || !s->err || !s->used || !s->hist || !s->work)
         goto fail;
 
     /* Own markers, grouped by bone in marker order (counting sort). */
@@ -253,7 +253,7 @@ int solver_new(const solver_subject *subject, solver **out)
             }
     }
 
-    s->maxpts = maxm + 2;   /* own markers, a rigid roll_ref, the anchor */
+    s->maxpts = maxm + 2; /* own markers, a rigid roll_ref, the anchor */
     s->pa = calloc(3 * s->maxpts, sizeof *s->pa);
     s->pb = calloc(3 * s->maxpts, sizeof *s->pb);
     s->pw = calloc(s->maxpts, sizeof *s->pw);
@@ -393,7 +393,7 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
                 vm_quat_axis_angle(q, uw, phi0 + k * d);
                 vm_quat_to_mat(Q, q);
                 vm_mat_mul(Rn, Q, R);
-                vm_mat_tmul(D, Rn, prior);   /* trace grows as the angle shrinks */
+                vm_mat_tmul(D, Rn, prior); /* trace grows as the angle shrinks */
                 double tr = D[0] + D[4] + D[8];
                 if (tr > best_tr) {
                     best_tr = tr;
@@ -517,7 +517,7 @@ static void predict(solver *s, size_t i, double t, bool par_ok)
         double span = h->t[1] - h->t[0];
         double qc[4], dq[4];
         vm_quat_conj(qc, h->q[0]);
-        vm_quat_mul(dq, h->q[1], qc);   /* world-frame step from [0] to [1] */
+        vm_quat_mul(dq, h->q[1], qc); /* world-frame step from [0] to [1] */
         vm_quat_canon(dq);
         double sn = sqrt(dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
         double ang = 2 * atan2(sn, dq[3]);

@@ -26,16 +26,16 @@ typedef enum solver_state {
     SOLVER_LOST = 2
 } solver_state;
 
-const char *solver_state_name(solver_state s);   /* "tracked", ... */
+const char *solver_state_name(solver_state s); /* "tracked", ... */
 
 typedef struct solver_pose {
-    double p[3];        /* origin (proximal joint centre), world mm */
-    double q[4];        /* local -> world, (x, y, z, w) */
-    double q_rel[4];    /* relative to the parent bone (q for the root) */
+    double p[3];     /* origin (proximal joint centre), world mm */
+    double q[4];     /* local -> world, (x, y, z, w) */
+    double q_rel[4]; /* relative to the parent bone (q for the root) */
     solver_state state;
-    double err_mm;      /* RMS residual of the bone's own markers used, mm
+    double err_mm; /* RMS residual of the bone's own markers used, mm
                            (0 when none used) */
-    int markers;        /* own markers used this frame */
+    int markers;   /* own markers used this frame */
 } solver_pose;
 
 typedef struct solver solver;
@@ -43,7 +43,7 @@ typedef struct solver solver;
 /* subject is borrowed and must outlive the solver. On success *out is new
  * (free with solver_free). */
 int solver_new(const solver_subject *subject, solver **out);
-void solver_free(solver *s);   /* accepts NULL */
+void solver_free(solver *s); /* accepts NULL */
 
 /* Forgets history (prediction), e.g. when a stream restarts. */
 void solver_reset(solver *s);
@@ -57,8 +57,7 @@ void solver_reset(solver *s);
  *          parent's fit places this bone's proximal joint and this bone's
  *          origin; NaN for the root or when either bone is lost
  * Returns 0, or SOLVER_EINVAL on bad arguments. Never allocates. */
-int solver_solve(solver *s, const double *xyz, double t_s,
-                 solver_pose *poses, double *gaps);
+int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, double *gaps);
 
 /* Weighted rigid fit (exposed for calibration and tests): finds R, t
  * minimising sum w_i |R a_i + t - b_i|^2 over n >= 3 points (a: local,
@@ -66,7 +65,7 @@ int solver_solve(solver *s, const double *xyz, double t_s,
  * Returns 0, SOLVER_ESINGULAR when the points are collinear/coincident,
  * SOLVER_EINVAL on LAPACK misuse. R is row-major. */
 size_t solver_rigid_work_size(void);
-int solver_rigid_fit(const double *a, const double *b, const double *w, size_t n,
-                     double R[9], double t[3], double *work);
+int solver_rigid_fit(const double *a, const double *b, const double *w, size_t n, double R[9],
+                     double t[3], double *work);
 
 #endif

@@ -20,8 +20,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define SUBJECT_QUAT_TOL 1e-3     /* allowed | |q| - 1 | before normalising */
-#define SUBJECT_POS_MAX 1e5       /* mm; any coordinate beyond is an error */
+#define SUBJECT_QUAT_TOL 1e-3 /* allowed | |q| - 1 | before normalising */
+#define SUBJECT_POS_MAX 1e5   /* mm; any coordinate beyond is an error */
 
 const char *solver_strerror(int code)
 {
@@ -38,8 +38,7 @@ const char *solver_strerror(int code)
 }
 
 /* Fills err (if any) unless it already holds an error: the first one wins. */
-static void err_set(solver_error *err, int line, int column, const char *path,
-                    const char *fmt, ...)
+static void err_set(solver_error *err, int line, int column, const char *path, const char *fmt, ...)
 {
     if (!err || err->msg[0])
         return;
@@ -184,8 +183,8 @@ static int subject_check(solver_subject *s, solver_error *err)
                 return SOLVER_ESCHEMA;
             }
         if (b->parent >= (int)i || b->parent < -1) {
-            err_set(err, 0, 0, path, "bone '%s': parent index %d does not come before it",
-                    b->name, b->parent);
+            err_set(err, 0, 0, path, "bone '%s': parent index %d does not come before it", b->name,
+                    b->parent);
             return SOLVER_ESCHEMA;
         }
         if (!quat_fix(b->rest_q)) {
@@ -261,8 +260,8 @@ static int subject_check(solver_subject *s, solver_error *err)
     for (size_t i = 0; i < s->nassign; i++) {
         solver_assign *a = &s->assign[i];
         snprintf(path, sizeof path, "$.assign[%zu]", i);
-        if (!a->marker[0] || memchr(a->marker, 0, sizeof a->marker) == NULL ||
-            a->bone < 0 || a->bone >= (int)s->nbones) {
+        if (!a->marker[0] || memchr(a->marker, 0, sizeof a->marker) == NULL || a->bone < 0 ||
+            a->bone >= (int)s->nbones) {
             err_set(err, 0, 0, path, "assignment with empty name or bad bone index");
             return SOLVER_ESCHEMA;
         }
@@ -276,7 +275,6 @@ int solver_subject_finish(solver_subject *s, solver_error *err)
         memset(err, 0, sizeof *err);
     return subject_check(s, err);
 }
-
 
 /* ------------------------------------------------------------------------
  * JSON reader.
@@ -295,7 +293,7 @@ int solver_subject_finish(solver_subject *s, solver_error *err)
 #define SUBJECT_MAX_DEPTH 8
 
 typedef struct pstep {
-    const char *key;   /* object member (borrowed from the tree), or NULL for an array element */
+    const char *key; /* object member (borrowed from the tree), or NULL for an array element */
     size_t index;
 } pstep;
 
@@ -305,7 +303,7 @@ typedef struct pctx {
     solver_error *err;
     pstep st[SUBJECT_MAX_DEPTH];
     int depth;
-    double scale;      /* file units -> mm */
+    double scale; /* file units -> mm */
 } pctx;
 
 enum { AT_VALUE, AT_KEY };
@@ -328,10 +326,7 @@ static void push_index(pctx *c, size_t index)
     c->depth++;
 }
 
-static void pop(pctx *c)
-{
-    c->depth--;
-}
+static void pop(pctx *c) { c->depth--; }
 
 static int depth_used(const pctx *c)
 {
@@ -402,9 +397,12 @@ static size_t tk_value(const char *b, size_t n, size_t i)
 
 static int hexval(char ch)
 {
-    if (ch >= '0' && ch <= '9') return ch - '0';
-    if (ch >= 'a' && ch <= 'f') return ch - 'a' + 10;
-    if (ch >= 'A' && ch <= 'F') return ch - 'A' + 10;
+    if (ch >= '0' && ch <= '9')
+        return ch - '0';
+    if (ch >= 'a' && ch <= 'f')
+        return ch - 'a' + 10;
+    if (ch >= 'A' && ch <= 'F')
+        return ch - 'A' + 10;
     return -1;
 }
 
@@ -509,7 +507,7 @@ static void offset_to_linecol(const char *b, size_t n, size_t off, int *line, in
             l++;
             cc = 1;
         } else if ((ch & 0xC0) != 0x80) {
-            cc++;   /* count characters, as Jansson does, not UTF-8 bytes */
+            cc++; /* count characters, as Jansson does, not UTF-8 bytes */
         }
     }
     *line = l;
@@ -553,11 +551,11 @@ static const char *type_name(const json_t *v)
 
 /* --- typed readers: each checks the value at the top of the path --- */
 
-#define TRY(x)                 \
-    do {                       \
-        int rc_ = (x);         \
-        if (rc_ < 0)           \
-            return rc_;        \
+#define TRY(x)                                                                                     \
+    do {                                                                                           \
+        int rc_ = (x);                                                                             \
+        if (rc_ < 0)                                                                               \
+            return rc_;                                                                            \
     } while (0)
 
 static size_t edit_distance(const char *a, const char *b)
@@ -573,8 +571,10 @@ static size_t edit_distance(const char *a, const char *b)
         for (size_t j = 1; j <= lb; j++) {
             size_t up = row[j];
             size_t best = diag + (a[i - 1] != b[j - 1]);
-            if (up + 1 < best) best = up + 1;
-            if (row[j - 1] + 1 < best) best = row[j - 1] + 1;
+            if (up + 1 < best)
+                best = up + 1;
+            if (row[j - 1] + 1 < best)
+                best = row[j - 1] + 1;
             row[j] = best;
             diag = up;
         }
@@ -587,7 +587,8 @@ static int check_keys(pctx *c, json_t *obj, const char *const *allowed)
 {
     const char *key;
     json_t *v;
-    json_object_foreach(obj, key, v) {
+    json_object_foreach(obj, key, v)
+    {
         const char *close = NULL;
         bool ok = false;
         for (const char *const *a = allowed; *a; a++) {
@@ -687,8 +688,8 @@ static int rd_range(pctx *c, json_t *v, double *out, double lo, bool lo_open, do
     double x;
     TRY(rd_number(c, v, &x));
     if (!(lo_open ? x > lo : x >= lo) || !(x <= hi))
-        return perr(c, AT_VALUE, "%g%s out of range %c%g, %g]", x, unit, lo_open ? '(' : '[',
-                    lo, hi);
+        return perr(c, AT_VALUE, "%g%s out of range %c%g, %g]", x, unit, lo_open ? '(' : '[', lo,
+                    hi);
     *out = x;
     return 0;
 }
@@ -760,20 +761,61 @@ static int key_need(pctx *c, json_t *obj, const char *key, const char *hint, jso
 
 /* Unity's HumanBodyBones names (LastBone is a count, not a bone). */
 static const char *const unity_bones[] = {
-    "Hips", "LeftUpperLeg", "RightUpperLeg", "LeftLowerLeg", "RightLowerLeg", "LeftFoot",
-    "RightFoot", "Spine", "Chest", "UpperChest", "Neck", "Head", "LeftShoulder", "RightShoulder",
-    "LeftUpperArm", "RightUpperArm", "LeftLowerArm", "RightLowerArm", "LeftHand", "RightHand",
-    "LeftToes", "RightToes", "LeftEye", "RightEye", "Jaw",
-    "LeftThumbProximal", "LeftThumbIntermediate", "LeftThumbDistal",
-    "LeftIndexProximal", "LeftIndexIntermediate", "LeftIndexDistal",
-    "LeftMiddleProximal", "LeftMiddleIntermediate", "LeftMiddleDistal",
-    "LeftRingProximal", "LeftRingIntermediate", "LeftRingDistal",
-    "LeftLittleProximal", "LeftLittleIntermediate", "LeftLittleDistal",
-    "RightThumbProximal", "RightThumbIntermediate", "RightThumbDistal",
-    "RightIndexProximal", "RightIndexIntermediate", "RightIndexDistal",
-    "RightMiddleProximal", "RightMiddleIntermediate", "RightMiddleDistal",
-    "RightRingProximal", "RightRingIntermediate", "RightRingDistal",
-    "RightLittleProximal", "RightLittleIntermediate", "RightLittleDistal",
+    "Hips",
+    "LeftUpperLeg",
+    "RightUpperLeg",
+    "LeftLowerLeg",
+    "RightLowerLeg",
+    "LeftFoot",
+    "RightFoot",
+    "Spine",
+    "Chest",
+    "UpperChest",
+    "Neck",
+    "Head",
+    "LeftShoulder",
+    "RightShoulder",
+    "LeftUpperArm",
+    "RightUpperArm",
+    "LeftLowerArm",
+    "RightLowerArm",
+    "LeftHand",
+    "RightHand",
+    "LeftToes",
+    "RightToes",
+    "LeftEye",
+    "RightEye",
+    "Jaw",
+    "LeftThumbProximal",
+    "LeftThumbIntermediate",
+    "LeftThumbDistal",
+    "LeftIndexProximal",
+    "LeftIndexIntermediate",
+    "LeftIndexDistal",
+    "LeftMiddleProximal",
+    "LeftMiddleIntermediate",
+    "LeftMiddleDistal",
+    "LeftRingProximal",
+    "LeftRingIntermediate",
+    "LeftRingDistal",
+    "LeftLittleProximal",
+    "LeftLittleIntermediate",
+    "LeftLittleDistal",
+    "RightThumbProximal",
+    "RightThumbIntermediate",
+    "RightThumbDistal",
+    "RightIndexProximal",
+    "RightIndexIntermediate",
+    "RightIndexDistal",
+    "RightMiddleProximal",
+    "RightMiddleIntermediate",
+    "RightMiddleDistal",
+    "RightRingProximal",
+    "RightRingIntermediate",
+    "RightRingDistal",
+    "RightLittleProximal",
+    "RightLittleIntermediate",
+    "RightLittleDistal",
     NULL,
 };
 
@@ -781,17 +823,17 @@ static const char *const axes_convention[3] = {"anterior", "proximal", "right"};
 
 /* Per-bone facts that only the parser needs (names resolved later). */
 typedef struct pbone {
-    const char *parent;    /* borrowed from the tree, NULL for a root */
-    const char *roll_ref;  /* borrowed, NULL if none */
+    const char *parent;        /* borrowed from the tree, NULL for a root */
+    const char *roll_ref;      /* borrowed, NULL if none */
     const char *anchor_marker; /* borrowed, NULL if none */
-    int resolved;          /* parent file index, -1 for a root */
+    int resolved;              /* parent file index, -1 for a root */
 } pbone;
 
 static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
 {
-    static const char *const keys[] = {"name", "parent", "rest", "proximal", "distal", "length",
-                                       "axes", "unity", "mesh", "roll_ref", "anchor_marker",
-                                       "joint_weight", "models", NULL};
+    static const char *const keys[] = {
+        "name",  "parent", "rest",     "proximal",      "distal",       "length", "axes",
+        "unity", "mesh",   "roll_ref", "anchor_marker", "joint_weight", "models", NULL};
     static const char *const rest_keys[] = {"p", "q", NULL};
     json_t *v;
 
@@ -837,9 +879,10 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
         TRY(rd_number(c, v, &len));
         len *= c->scale;
         if (!(fabs(len - b->length) <= 1.0))
-            return perr(c, AT_VALUE,
-                        "length %.6g mm does not match |distal - proximal| = %.6g mm (tolerance 1 mm)",
-                        len, b->length);
+            return perr(
+                c, AT_VALUE,
+                "length %.6g mm does not match |distal - proximal| = %.6g mm (tolerance 1 mm)", len,
+                b->length);
     }
     pop(c);
 
@@ -987,9 +1030,9 @@ static int order_bones(pctx *c, const solver_bone *fb, pbone *pb, size_t n, size
 
 static int parse_root(pctx *c, json_t *root, solver_subject **out)
 {
-    static const char *const keys[] = {"bonecap_subject", "name", "model", "units", "mode",
-                                       "marker_diameter", "predict_max_s", "bones", "markers",
-                                       "assign", "calibration", NULL};
+    static const char *const keys[] = {
+        "bonecap_subject", "name",  "model",   "units",  "mode",        "marker_diameter",
+        "predict_max_s",   "bones", "markers", "assign", "calibration", NULL};
     solver_subject *s = NULL;
     solver_bone *fb = NULL;
     pbone *pb = NULL;
@@ -1000,10 +1043,10 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     size_t nb, nm;
     int rc;
 
-#define CHECK(x)           \
-    do {                   \
-        if ((rc = (x)) < 0) \
-            goto fail;     \
+#define CHECK(x)                                                                                   \
+    do {                                                                                           \
+        if ((rc = (x)) < 0)                                                                        \
+            goto fail;                                                                             \
     } while (0)
 
     if (!json_is_object(root))
@@ -1185,7 +1228,8 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
         rc = SOLVER_ENOMEM;
         if (na && !(s->assign = calloc(na, sizeof *s->assign)))
             goto fail;
-        json_object_foreach(v, key, jv) {
+        json_object_foreach(v, key, jv)
+        {
             solver_assign *a = &s->assign[s->nassign];
             char tmp[SOLVER_NAME_MAX];
             push_key(c, key);
@@ -1248,7 +1292,7 @@ static void syntax_path(const char *b, size_t n, size_t pos, char *out, size_t s
 {
     struct {
         bool obj;
-        size_t index, ks, kl;   /* element index, or key start and length */
+        size_t index, ks, kl; /* element index, or key start and length */
     } st[SUBJECT_MAX_DEPTH];
     int depth = 0;
     bool expect_key = false;
@@ -1297,8 +1341,8 @@ static void syntax_path(const char *b, size_t n, size_t pos, char *out, size_t s
     }
 }
 
-int solver_subject_parse(const char *buf, size_t len, const char *source,
-                         solver_subject **out, solver_error *err)
+int solver_subject_parse(const char *buf, size_t len, const char *source, solver_subject **out,
+                         solver_error *err)
 {
     solver_error dummy;
     json_error_t je;

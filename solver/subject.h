@@ -13,13 +13,13 @@
 #include <stdbool.h>
 #include <stddef.h>
 
-#define SOLVER_OK          0
-#define SOLVER_EINVAL     -1   /* bad argument or internal misuse (LAPACK info < 0) */
-#define SOLVER_ESINGULAR  -2   /* genuinely singular / degenerate geometry */
-#define SOLVER_ENOMEM     -3
-#define SOLVER_EPARSE     -4   /* not valid JSON */
-#define SOLVER_ESCHEMA    -5   /* valid JSON, invalid subject */
-#define SOLVER_EMISSING   -6   /* required marker or measurement absent */
+#define SOLVER_OK 0
+#define SOLVER_EINVAL -1    /* bad argument or internal misuse (LAPACK info < 0) */
+#define SOLVER_ESINGULAR -2 /* genuinely singular / degenerate geometry */
+#define SOLVER_ENOMEM -3
+#define SOLVER_EPARSE -4   /* not valid JSON */
+#define SOLVER_ESCHEMA -5  /* valid JSON, invalid subject */
+#define SOLVER_EMISSING -6 /* required marker or measurement absent */
 
 const char *solver_strerror(int code);
 
@@ -27,41 +27,41 @@ const char *solver_strerror(int code);
 
 /* First error of a load or a computation. */
 typedef struct solver_error {
-    char source[128];  /* file name given by the caller, or "" */
-    int line, column;  /* 1-based position in the JSON text, 0 when unknown */
-    char path[128];    /* JSON path, e.g. "$.bones[3].parent" */
+    char source[128]; /* file name given by the caller, or "" */
+    int line, column; /* 1-based position in the JSON text, 0 when unknown */
+    char path[128];   /* JSON path, e.g. "$.bones[3].parent" */
     char msg[200];
 } solver_error;
 
 typedef struct solver_bone {
     char name[SOLVER_NAME_MAX];
-    int parent;              /* index into bones, -1 for the root */
-    double rest_p[3];        /* rest position of the origin, world mm */
-    double rest_q[4];        /* rest orientation, local -> world */
-    double proximal[3];      /* proximal joint centre, bone-local (normally 0) */
-    double distal[3];        /* distal joint centre, bone-local */
-    double length;           /* |distal - proximal| mm */
-    char mesh[256];          /* optional mesh file, "" if none */
-    char unity[32];          /* Unity HumanBodyBones name, "" if none */
-    int roll_ref;            /* marker index used for axial roll when the bone
+    int parent;          /* index into bones, -1 for the root */
+    double rest_p[3];    /* rest position of the origin, world mm */
+    double rest_q[4];    /* rest orientation, local -> world */
+    double proximal[3];  /* proximal joint centre, bone-local (normally 0) */
+    double distal[3];    /* distal joint centre, bone-local */
+    double length;       /* |distal - proximal| mm */
+    char mesh[256];      /* optional mesh file, "" if none */
+    char unity[32];      /* Unity HumanBodyBones name, "" if none */
+    int roll_ref;        /* marker index used for axial roll when the bone
                                 has only two points, -1 if none */
-    double joint_weight;     /* weight of the parent joint anchor */
-    int anchor_marker;       /* marker index (riding the parent) whose deviation
+    double joint_weight; /* weight of the parent joint anchor */
+    int anchor_marker;   /* marker index (riding the parent) whose deviation
                                 from the parent's fit the joint anchor follows,
                                 -1 if none (e.g. the shoulder follows SHO) */
-    char *models_json;       /* per-bone models (twist, skid...) kept verbatim
+    char *models_json;   /* per-bone models (twist, skid...) kept verbatim
                                 as compact JSON text, NULL if none; owned */
 
     /* derived at load (not stored in the file) */
-    double joint_in_parent[3];  /* this origin in the parent's frame */
-    double rest_q_rel[4];       /* rest rotation relative to the parent */
+    double joint_in_parent[3]; /* this origin in the parent's frame */
+    double rest_q_rel[4];      /* rest rotation relative to the parent */
 } solver_bone;
 
 typedef struct solver_marker {
     char name[SOLVER_NAME_MAX];
-    int bone;                /* index into bones */
-    double pos[3];           /* bone-local position, mm */
-    double weight;           /* > 0 */
+    int bone;      /* index into bones */
+    double pos[3]; /* bone-local position, mm */
+    double weight; /* > 0 */
 } solver_marker;
 
 /* Marker-to-bone override for markers not in the marker list (models only). */
@@ -72,17 +72,17 @@ typedef struct solver_assign {
 
 typedef struct solver_subject {
     char name[64];
-    char model[64];            /* model it was calibrated from, or "" */
-    char mode[16];             /* "local" (foundation); "global" later */
-    double marker_diameter;    /* mm */
-    double predict_max_s;      /* how long a bone may be predicted before lost */
+    char model[64];         /* model it was calibrated from, or "" */
+    char mode[16];          /* "local" (foundation); "global" later */
+    double marker_diameter; /* mm */
+    double predict_max_s;   /* how long a bone may be predicted before lost */
     size_t nbones;
     solver_bone *bones;
     size_t nmarkers;
     solver_marker *markers;
     size_t nassign;
     solver_assign *assign;
-    char *calibration_json;    /* how it was calibrated (measurements, method),
+    char *calibration_json; /* how it was calibrated (measurements, method),
                                   compact JSON kept verbatim; NULL if none; owned */
 } solver_subject;
 
@@ -90,8 +90,8 @@ typedef struct solver_subject {
  * errors (file name). On success *out is new (free with solver_subject_free).
  * On failure returns < 0 and fills err (optional) with line:column and the
  * JSON path of the first problem. */
-int solver_subject_parse(const char *buf, size_t len, const char *source,
-                         solver_subject **out, solver_error *err);
+int solver_subject_parse(const char *buf, size_t len, const char *source, solver_subject **out,
+                         solver_error *err);
 
 /* Serialises to indented JSON text, newline-terminated. Returns a malloc'd
  * string the caller frees with free(), or NULL on allocation failure. */

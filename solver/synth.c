@@ -38,27 +38,27 @@ static const char *const role_names[ROLE_COUNT] = {
 
 /* Skin mobility per role: the k_role factor of the skid law (synth.h). */
 static const double role_skid[ROLE_COUNT] = {
-    [ROLE_OTHER] = 0.5, [ROLE_PELVIS] = 0.5, [ROLE_TRUNK] = 0.5,   [ROLE_NECK] = 0.2,
-    [ROLE_HEAD] = 0.2,  [ROLE_CLAVICLE] = 0.3, [ROLE_HUMERUS] = 0.8, [ROLE_ULNA] = 0.6,
-    [ROLE_RADIUS] = 0.6, [ROLE_HAND] = 0.3,  [ROLE_FEMUR] = 1.0,   [ROLE_TIBIA] = 0.6,
-    [ROLE_FOOT] = 0.3,  [ROLE_TOES] = 0.3,
+    [ROLE_OTHER] = 0.5,  [ROLE_PELVIS] = 0.5,   [ROLE_TRUNK] = 0.5,   [ROLE_NECK] = 0.2,
+    [ROLE_HEAD] = 0.2,   [ROLE_CLAVICLE] = 0.3, [ROLE_HUMERUS] = 0.8, [ROLE_ULNA] = 0.6,
+    [ROLE_RADIUS] = 0.6, [ROLE_HAND] = 0.3,     [ROLE_FEMUR] = 1.0,   [ROLE_TIBIA] = 0.6,
+    [ROLE_FOOT] = 0.3,   [ROLE_TOES] = 0.3,
 };
 
 typedef struct synth_bone {
     role role;
-    int side;          /* -1 left, +1 right, 0 midline */
-    double share;      /* fraction of a distributed chain angle (trunk, neck+head) */
-    bool twist_only;   /* radius hanging off an ulna: it only pronates */
+    int side;             /* -1 left, +1 right, 0 midline */
+    double share;         /* fraction of a distributed chain angle (trunk, neck+head) */
+    bool twist_only;      /* radius hanging off an ulna: it only pronates */
     double twist_axis[3]; /* bone-local axis of that pronation */
 } synth_bone;
 
 typedef struct synth_marker {
-    double u[3];       /* skid direction, bone-local unit */
-    double a[3];       /* skid sensitivity axis, bone-local unit */
-    double k;          /* skid_mm * k_role */
+    double u[3]; /* skid direction, bone-local unit */
+    double a[3]; /* skid sensitivity axis, bone-local unit */
+    double k;    /* skid_mm * k_role */
     int njoints;
-    int joint[SKID_MAX_JOINTS];   /* bone whose own joint moves this skin */
-    double w[SKID_MAX_JOINTS];    /* normalised weights */
+    int joint[SKID_MAX_JOINTS]; /* bone whose own joint moves this skin */
+    double w[SKID_MAX_JOINTS];  /* normalised weights */
 } synth_marker;
 
 typedef struct rng {
@@ -70,18 +70,18 @@ typedef struct rng {
 struct solver_synth {
     const solver_subject *subject;
     solver_synth_config cfg;
-    synth_bone *bones;       /* [nbones] */
-    synth_marker *markers;   /* [nmarkers] */
-    double fwd[3];           /* horizontal walking direction, world */
-    double lat[3];           /* horizontal right, world */
-    double occ_enter;        /* P(visible -> missing) per frame */
-    double occ_stay;         /* P(missing -> missing) per frame */
+    synth_bone *bones;     /* [nbones] */
+    synth_marker *markers; /* [nmarkers] */
+    double fwd[3];         /* horizontal walking direction, world */
+    double lat[3];         /* horizontal right, world */
+    double occ_enter;      /* P(visible -> missing) per frame */
+    double occ_stay;       /* P(missing -> missing) per frame */
     /* per-frame state */
     size_t frame;
     rng rng;
-    bool *missing;           /* [nmarkers] occlusion chain state */
-    double (*rotvec)[3];     /* [nbones] joint rotation vectors of this frame */
-    solver_pose *poses;      /* [nbones] scratch when the caller passes no truth */
+    bool *missing;       /* [nmarkers] occlusion chain state */
+    double (*rotvec)[3]; /* [nbones] joint rotation vectors of this frame */
+    solver_pose *poses;  /* [nbones] scratch when the caller passes no truth */
 };
 
 /* ---------------------------------------------------------------- PRNG --- */
@@ -218,7 +218,7 @@ typedef struct angles {
 /* Root path and orientation change. */
 typedef struct root_motion {
     double fwd_mm, lat_mm, up_mm;
-    angles a;   /* pelvis-local: tilt about z, obliquity about x, rotation about y */
+    angles a; /* pelvis-local: tilt about z, obliquity about x, rotation about y */
 } root_motion;
 
 static double wrap01(double x) { return x - floor(x); }
@@ -237,17 +237,43 @@ typedef struct gait {
 } gait;
 
 static const gait gait_walk = {
-    .stride_s = 1.1, .speed_mm_s = 1300, .bob_mm = 12, .sway_mm = 20,
-    .hip_mean = 5, .hip_amp = 22, .knee_base = 3, .knee_load = 14, .knee_swing = 57,
-    .knee_swing_c = 0.72, .ankle_amp = 15, .shoulder_amp = 15, .elbow_mean = 25,
-    .elbow_amp = 10, .pelvis_rot = 5, .pelvis_obl = 4, .trunk_lean = 3,
+    .stride_s = 1.1,
+    .speed_mm_s = 1300,
+    .bob_mm = 12,
+    .sway_mm = 20,
+    .hip_mean = 5,
+    .hip_amp = 22,
+    .knee_base = 3,
+    .knee_load = 14,
+    .knee_swing = 57,
+    .knee_swing_c = 0.72,
+    .ankle_amp = 15,
+    .shoulder_amp = 15,
+    .elbow_mean = 25,
+    .elbow_amp = 10,
+    .pelvis_rot = 5,
+    .pelvis_obl = 4,
+    .trunk_lean = 3,
 };
 
 static const gait gait_run = {
-    .stride_s = 0.7, .speed_mm_s = 3500, .bob_mm = 35, .sway_mm = 10,
-    .hip_mean = 12, .hip_amp = 35, .knee_base = 10, .knee_load = 25, .knee_swing = 95,
-    .knee_swing_c = 0.68, .ankle_amp = 20, .shoulder_amp = 30, .elbow_mean = 85,
-    .elbow_amp = 12, .pelvis_rot = 8, .pelvis_obl = 5, .trunk_lean = 10,
+    .stride_s = 0.7,
+    .speed_mm_s = 3500,
+    .bob_mm = 35,
+    .sway_mm = 10,
+    .hip_mean = 12,
+    .hip_amp = 35,
+    .knee_base = 10,
+    .knee_load = 25,
+    .knee_swing = 95,
+    .knee_swing_c = 0.68,
+    .ankle_amp = 20,
+    .shoulder_amp = 30,
+    .elbow_mean = 85,
+    .elbow_amp = 12,
+    .pelvis_rot = 8,
+    .pelvis_obl = 5,
+    .trunk_lean = 10,
 };
 
 /* Angles of a bone of role r and side s at time t in a gait (walk, run).
@@ -256,10 +282,10 @@ static angles gait_angles(const gait *g, role r, int side, double t)
 {
     angles a = {0, 0, 0};
     double phl = wrap01(t / g->stride_s);
-    double ph = side > 0 ? wrap01(phl + 0.5) : phl;       /* own leg */
-    double pho = wrap01(ph + 0.5);                           /* opposite leg */
+    double ph = side > 0 ? wrap01(phl + 0.5) : phl; /* own leg */
+    double pho = wrap01(ph + 0.5);                  /* opposite leg */
     double c = cos(2 * M_PI * ph), sn = sin(2 * M_PI * ph);
-    double sgn = side < 0 ? 1.0 : -1.0;  /* abduction of a left limb is +x */
+    double sgn = side < 0 ? 1.0 : -1.0; /* abduction of a left limb is +x */
     switch (r) {
     case ROLE_FEMUR:
         a.flex = (g->hip_mean + g->hip_amp * cos(2 * M_PI * ph + 0.3)) * DEG;
@@ -272,12 +298,8 @@ static angles gait_angles(const gait *g, role r, int side, double t)
         a.flex = -knee * DEG;
         break;
     }
-    case ROLE_FOOT:
-        a.flex = g->ankle_amp * sin(2 * M_PI * (ph - 0.1)) * DEG;
-        break;
-    case ROLE_TOES:
-        a.flex = 20 * bump(ph, 0.6, 0.06) * DEG;
-        break;
+    case ROLE_FOOT: a.flex = g->ankle_amp * sin(2 * M_PI * (ph - 0.1)) * DEG; break;
+    case ROLE_TOES: a.flex = 20 * bump(ph, 0.6, 0.06) * DEG; break;
     case ROLE_HUMERUS: /* swings with the opposite leg */
         a.flex = g->shoulder_amp * cos(2 * M_PI * pho + 0.3) * DEG;
         a.abd = sgn * 8 * DEG;
@@ -288,9 +310,7 @@ static angles gait_angles(const gait *g, role r, int side, double t)
         if (r == ROLE_RADIUS) /* the forearm hangs a little pronated */
             a.axial = sgn * 10 * DEG;
         break;
-    case ROLE_HAND:
-        a.flex = 5 * c * DEG;
-        break;
+    case ROLE_HAND: a.flex = 5 * c * DEG; break;
     case ROLE_TRUNK:
         a.flex = -g->trunk_lean * DEG;
         a.axial = -4 * sin(2 * M_PI * phl) * DEG;
@@ -301,8 +321,7 @@ static angles gait_angles(const gait *g, role r, int side, double t)
         a.flex = 3 * sin(4 * M_PI * phl) * DEG;
         a.axial = 4 * sin(2 * M_PI * phl) * DEG;
         break;
-    default:
-        break;
+    default: break;
     }
     return a;
 }
@@ -345,14 +364,9 @@ static angles twist_angles(role r, int side, double t)
         a.flex = 30 * osc(t, 1.7, o) * DEG;
         a.abd = sgn * 15 * osc(t, 2.3, o) * DEG;
         break;
-    case ROLE_CLAVICLE:
-        a.abd = sgn * 5 * osc(t, 5.0, o + 0.5) * DEG;
-        break;
-    case ROLE_TRUNK:
-        a.axial = 5 * osc(t, 6.0, 0) * DEG;
-        break;
-    default:
-        break;
+    case ROLE_CLAVICLE: a.abd = sgn * 5 * osc(t, 5.0, o + 0.5) * DEG; break;
+    case ROLE_TRUNK: a.axial = 5 * osc(t, 6.0, 0) * DEG; break;
+    default: break;
     }
     return a;
 }
@@ -375,9 +389,7 @@ static angles rom_angles(role r, int side, double t)
         a.flex = 25 * osc(t, 2.2, o) * DEG;
         a.abd = sgn * 15 * osc(t, 2.9, o) * DEG;
         break;
-    case ROLE_TOES:
-        a.flex = 20 * osc(t, 1.9, o) * DEG;
-        break;
+    case ROLE_TOES: a.flex = 20 * osc(t, 1.9, o) * DEG; break;
     case ROLE_HUMERUS: /* shoulder circles */
         a.flex = (40 + 60 * osc(t, 4.5, o)) * DEG;
         a.abd = sgn * (50 + 40 * osc(t, 4.5, o + M_PI / 2)) * DEG;
@@ -393,9 +405,7 @@ static angles rom_angles(role r, int side, double t)
         a.flex = 40 * osc(t, 2.1, o) * DEG;
         a.abd = sgn * 20 * osc(t, 2.6, o) * DEG;
         break;
-    case ROLE_CLAVICLE:
-        a.abd = sgn * 10 * osc(t, 4.5, o) * DEG;
-        break;
+    case ROLE_CLAVICLE: a.abd = sgn * 10 * osc(t, 4.5, o) * DEG; break;
     case ROLE_TRUNK: /* forward bending 0..40, side bending, axial twist */
         a.flex = -(20 - 20 * cos(2 * M_PI * t / 7.0)) * DEG;
         a.abd = 20 * osc(t, 5.5, 0) * DEG;
@@ -406,8 +416,7 @@ static angles rom_angles(role r, int side, double t)
         a.flex = 30 * osc(t, 3.5, 0) * DEG;
         a.axial = 45 * osc(t, 5.0, 0) * DEG;
         break;
-    default:
-        break;
+    default: break;
     }
     return a;
 }
@@ -457,7 +466,7 @@ static void joint_quat(const solver_synth *sy, size_t b, double t, double q[4])
     if (sy->subject->bones[b].parent < 0) {
         root_motion m = (sy->cfg.motion == SOLVER_SYNTH_WALK)  ? gait_root(&gait_walk, t)
                         : (sy->cfg.motion == SOLVER_SYNTH_RUN) ? gait_root(&gait_run, t)
-                                                                : still_root(&sy->cfg, t);
+                                                               : still_root(&sy->cfg, t);
         a = m.a;
     } else {
         switch (sy->cfg.motion) {
@@ -483,7 +492,7 @@ static void root_path(const solver_synth *sy, const solver_bone *root, double t,
 {
     root_motion m = (sy->cfg.motion == SOLVER_SYNTH_WALK)  ? gait_root(&gait_walk, t)
                     : (sy->cfg.motion == SOLVER_SYNTH_RUN) ? gait_root(&gait_run, t)
-                                                            : still_root(&sy->cfg, t);
+                                                           : still_root(&sy->cfg, t);
     const double up[3] = {0, 0, 1};
     vm_copy(p, root->rest_p);
     vm_axpy(p, p, m.fwd_mm, sy->fwd);
@@ -540,11 +549,11 @@ static role role_from_unity(const char *u)
         const char *name;
         role r;
     } map[] = {
-        {"Hips", ROLE_PELVIS},      {"Spine", ROLE_TRUNK},      {"Chest", ROLE_TRUNK},
-        {"UpperChest", ROLE_TRUNK}, {"Neck", ROLE_NECK},        {"Head", ROLE_HEAD},
+        {"Hips", ROLE_PELVIS},       {"Spine", ROLE_TRUNK},      {"Chest", ROLE_TRUNK},
+        {"UpperChest", ROLE_TRUNK},  {"Neck", ROLE_NECK},        {"Head", ROLE_HEAD},
         {"Shoulder", ROLE_CLAVICLE}, {"UpperArm", ROLE_HUMERUS}, {"LowerArm", ROLE_RADIUS},
-        {"Hand", ROLE_HAND},        {"UpperLeg", ROLE_FEMUR},   {"LowerLeg", ROLE_TIBIA},
-        {"Foot", ROLE_FOOT},        {"Toes", ROLE_TOES},
+        {"Hand", ROLE_HAND},         {"UpperLeg", ROLE_FEMUR},   {"LowerLeg", ROLE_TIBIA},
+        {"Foot", ROLE_FOOT},         {"Toes", ROLE_TOES},
     };
     for (size_t i = 0; i < sizeof map / sizeof map[0]; i++)
         if (!strcmp(n, map[i].name))
@@ -560,8 +569,8 @@ static int side_from_name(const char *name, const char *lower)
         return -1;
     if (has(lower, "right"))
         return 1;
-    if (n >= 2 && (lower[0] == 'l' || lower[0] == 'r') && (lower[1] == '_' || lower[1] == '.' ||
-                                                            lower[1] == '-' || lower[1] == ' '))
+    if (n >= 2 && (lower[0] == 'l' || lower[0] == 'r') &&
+        (lower[1] == '_' || lower[1] == '.' || lower[1] == '-' || lower[1] == ' '))
         return lower[0] == 'l' ? -1 : 1;
     if (n >= 2 && (lower[n - 1] == 'l' || lower[n - 1] == 'r') &&
         (lower[n - 2] == '_' || lower[n - 2] == '.' || lower[n - 2] == '-' || lower[n - 2] == ' '))
@@ -578,21 +587,21 @@ static role role_from_name(const char *lower)
         role r;
     } words[] = {
         /* order matters: "forearm" before "arm", "toe" before "foot" */
-        {"radius", ROLE_RADIUS},   {"ulna", ROLE_ULNA},        {"forearm", ROLE_RADIUS},
-        {"lowerarm", ROLE_RADIUS}, {"lower_arm", ROLE_RADIUS}, {"humer", ROLE_HUMERUS},
+        {"radius", ROLE_RADIUS},    {"ulna", ROLE_ULNA},         {"forearm", ROLE_RADIUS},
+        {"lowerarm", ROLE_RADIUS},  {"lower_arm", ROLE_RADIUS},  {"humer", ROLE_HUMERUS},
         {"upperarm", ROLE_HUMERUS}, {"upper_arm", ROLE_HUMERUS}, {"clavic", ROLE_CLAVICLE},
-        {"scapul", ROLE_CLAVICLE}, {"shoulder", ROLE_CLAVICLE}, {"hand", ROLE_HAND},
-        {"carp", ROLE_HAND},       {"finger", ROLE_HAND},      {"femur", ROLE_FEMUR},
-        {"thigh", ROLE_FEMUR},     {"upperleg", ROLE_FEMUR},   {"upper_leg", ROLE_FEMUR},
-        {"tibia", ROLE_TIBIA},     {"fibula", ROLE_TIBIA},     {"shank", ROLE_TIBIA},
-        {"shin", ROLE_TIBIA},      {"lowerleg", ROLE_TIBIA},   {"lower_leg", ROLE_TIBIA},
-        {"toe", ROLE_TOES},        {"phalan", ROLE_TOES},      {"foot", ROLE_FOOT},
-        {"calcan", ROLE_FOOT},     {"talus", ROLE_FOOT},       {"pelvis", ROLE_PELVIS},
-        {"sacrum", ROLE_PELVIS},   {"hips", ROLE_PELVIS},      {"thorax", ROLE_TRUNK},
-        {"chest", ROLE_TRUNK},     {"spine", ROLE_TRUNK},      {"torso", ROLE_TRUNK},
-        {"trunk", ROLE_TRUNK},     {"lumbar", ROLE_TRUNK},     {"abdomen", ROLE_TRUNK},
-        {"neck", ROLE_NECK},       {"cervic", ROLE_NECK},      {"head", ROLE_HEAD},
-        {"skull", ROLE_HEAD},      {"arm", ROLE_HUMERUS},      {"leg", ROLE_FEMUR},
+        {"scapul", ROLE_CLAVICLE},  {"shoulder", ROLE_CLAVICLE}, {"hand", ROLE_HAND},
+        {"carp", ROLE_HAND},        {"finger", ROLE_HAND},       {"femur", ROLE_FEMUR},
+        {"thigh", ROLE_FEMUR},      {"upperleg", ROLE_FEMUR},    {"upper_leg", ROLE_FEMUR},
+        {"tibia", ROLE_TIBIA},      {"fibula", ROLE_TIBIA},      {"shank", ROLE_TIBIA},
+        {"shin", ROLE_TIBIA},       {"lowerleg", ROLE_TIBIA},    {"lower_leg", ROLE_TIBIA},
+        {"toe", ROLE_TOES},         {"phalan", ROLE_TOES},       {"foot", ROLE_FOOT},
+        {"calcan", ROLE_FOOT},      {"talus", ROLE_FOOT},        {"pelvis", ROLE_PELVIS},
+        {"sacrum", ROLE_PELVIS},    {"hips", ROLE_PELVIS},       {"thorax", ROLE_TRUNK},
+        {"chest", ROLE_TRUNK},      {"spine", ROLE_TRUNK},       {"torso", ROLE_TRUNK},
+        {"trunk", ROLE_TRUNK},      {"lumbar", ROLE_TRUNK},      {"abdomen", ROLE_TRUNK},
+        {"neck", ROLE_NECK},        {"cervic", ROLE_NECK},       {"head", ROLE_HEAD},
+        {"skull", ROLE_HEAD},       {"arm", ROLE_HUMERUS},       {"leg", ROLE_FEMUR},
     };
     for (size_t i = 0; i < sizeof words / sizeof words[0]; i++)
         if (has(lower, words[i].word))
@@ -677,8 +686,8 @@ static void classify(solver_synth *sy)
             side = 1;
         else
             side = side_from_name(bn->name, lower);
-        if (side == 0 && r != ROLE_PELVIS && r != ROLE_TRUNK && r != ROLE_NECK &&
-            r != ROLE_HEAD && r != ROLE_OTHER) {
+        if (side == 0 && r != ROLE_PELVIS && r != ROLE_TRUNK && r != ROLE_NECK && r != ROLE_HEAD &&
+            r != ROLE_OTHER) {
             /* limb bone with a neutral name: where does it lie? */
             double mid[3], d[3];
             vm_quat_rotate(mid, bn->rest_q, bn->distal);
@@ -711,8 +720,8 @@ static void classify(solver_synth *sy)
      * elbow); a radius beside the ulna, or a single forearm bone, does both. */
     for (size_t b = 0; b < s->nbones; b++) {
         int par = s->bones[b].parent;
-        sy->bones[b].twist_only = sy->bones[b].role == ROLE_RADIUS && par >= 0 &&
-                                  sy->bones[par].role == ROLE_ULNA;
+        sy->bones[b].twist_only =
+            sy->bones[b].role == ROLE_RADIUS && par >= 0 && sy->bones[par].role == ROLE_ULNA;
         if (sy->bones[b].twist_only)
             twist_axis(s, b, par, sy->bones[b].twist_axis);
     }

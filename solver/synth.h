@@ -54,10 +54,10 @@
 #include "subject.h"
 
 typedef enum solver_synth_motion {
-    SOLVER_SYNTH_WALK = 0,   /* gait at 1.3 m/s, stride 1.1 s */
-    SOLVER_SYNTH_TWIST = 1,  /* forearm pronation/supination +-80 deg, arm motion */
-    SOLVER_SYNTH_ROM = 2,    /* range of motion: hip/shoulder circles, knee to 100 deg */
-    SOLVER_SYNTH_RUN = 3     /* running at 3.5 m/s, stride 0.7 s */
+    SOLVER_SYNTH_WALK = 0,  /* gait at 1.3 m/s, stride 1.1 s */
+    SOLVER_SYNTH_TWIST = 1, /* forearm pronation/supination +-80 deg, arm motion */
+    SOLVER_SYNTH_ROM = 2,   /* range of motion: hip/shoulder circles, knee to 100 deg */
+    SOLVER_SYNTH_RUN = 3    /* running at 3.5 m/s, stride 0.7 s */
 } solver_synth_motion;
 
 /* "walk", "twist", "rom", "run"; "?" for an unknown value. */
@@ -68,11 +68,11 @@ int solver_synth_motion_parse(const char *name, solver_synth_motion *out);
 /* Configuration, filled by the caller (start from solver_synth_config_init). */
 typedef struct solver_synth_config {
     solver_synth_motion motion;
-    double rate;          /* frames per second, (0, 2000] */
-    double noise_mm;      /* Gaussian sigma per coordinate, >= 0 */
-    double skid_mm;       /* maximum soft-tissue displacement, >= 0 */
-    double occlude;       /* probability that a sample is missing, [0, 1) */
-    double occlude_run;   /* mean missing-run length in frames, >= 0 (0: independent) */
+    double rate;        /* frames per second, (0, 2000] */
+    double noise_mm;    /* Gaussian sigma per coordinate, >= 0 */
+    double skid_mm;     /* maximum soft-tissue displacement, >= 0 */
+    double occlude;     /* probability that a sample is missing, [0, 1) */
+    double occlude_run; /* mean missing-run length in frames, >= 0 (0: independent) */
     uint64_t seed;
 } solver_synth_config;
 
@@ -90,7 +90,7 @@ typedef struct solver_synth solver_synth;
  * SOLVER_EINVAL (bad config, subject without bones) or SOLVER_ENOMEM. */
 int solver_synth_new(const solver_subject *subject, const solver_synth_config *cfg,
                      solver_synth **out);
-void solver_synth_free(solver_synth *sy);   /* accepts NULL */
+void solver_synth_free(solver_synth *sy); /* accepts NULL */
 
 /* Rewinds to frame 0 and reseeds: the next frames repeat the first ones. */
 void solver_synth_reset(solver_synth *sy);

@@ -56,10 +56,7 @@ static int fz_uv_write(uv_write_t *req, uv_stream_t *s, const uv_buf_t *bufs, un
     return 0;
 }
 
-static int fz_uv_read_stop(uv_stream_t *s)
-{
-    return 0;
-}
+static int fz_uv_read_stop(uv_stream_t *s) { return 0; }
 
 static void fz_uv_close(uv_handle_t *h, uv_close_cb cb)
 {
@@ -67,15 +64,9 @@ static void fz_uv_close(uv_handle_t *h, uv_close_cb cb)
         cb(h);
 }
 
-static int fz_uv_timer_start(uv_timer_t *t, uv_timer_cb cb, uint64_t a, uint64_t b)
-{
-    return 0;
-}
+static int fz_uv_timer_start(uv_timer_t *t, uv_timer_cb cb, uint64_t a, uint64_t b) { return 0; }
 
-static int fz_uv_timer_stop(uv_timer_t *t)
-{
-    return 0;
-}
+static int fz_uv_timer_stop(uv_timer_t *t) { return 0; }
 
 #define uv_try_write fz_uv_try_write
 #define uv_write fz_uv_write
@@ -91,15 +82,9 @@ static int fz_uv_timer_stop(uv_timer_t *t)
 #undef container_of
 #include "server/http.c"
 
-static json_t *fz_health(void *arg)
-{
-    return json_pack("{s:s}", "status", "ok");
-}
+static json_t *fz_health(void *arg) { return json_pack("{s:s}", "status", "ok"); }
 
-static int fz_metrics(void *arg, srv_text *out)
-{
-    return srv_text_printf(out, "bonecap_x 1\n");
-}
+static int fz_metrics(void *arg, srv_text *out) { return srv_text_printf(out, "bonecap_x 1\n"); }
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {

@@ -45,9 +45,8 @@ static bool tc_equal(const proto_ingest_timecode *a, const proto_ingest_timecode
 
 static bool frames_equal(const proto_ingest_frame *a, const proto_ingest_frame *b)
 {
-    if (a->layout_id != b->layout_id || a->frame_number != b->frame_number ||
-        a->rate != b->rate || !tc_equal(&a->tc, &b->tc) ||
-        a->capture_ns != b->capture_ns || a->nstages != b->nstages ||
+    if (a->layout_id != b->layout_id || a->frame_number != b->frame_number || a->rate != b->rate ||
+        !tc_equal(&a->tc, &b->tc) || a->capture_ns != b->capture_ns || a->nstages != b->nstages ||
         a->nsubjects != b->nsubjects || a->nmarkers != b->nmarkers ||
         a->nunlabelled != b->nunlabelled)
         return false;
@@ -165,8 +164,8 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         off += n;
     }
     const proto_reasm_stats *s = proto_reasm_stats_get(r);
-    if (s->datagrams != s->fragments + s->duplicates + s->late + s->malformed + s->too_big +
-                            s->stale_session)
+    if (s->datagrams !=
+        s->fragments + s->duplicates + s->late + s->malformed + s->too_big + s->stale_session)
         __builtin_trap();
     return 0;
 }

@@ -67,13 +67,13 @@ typedef struct file_fact {
     double rate;
     long first;
     size_t nframes, npoints;
-    int label_width;          /* POINT:LABELS dims[0], 0 for TRC */
+    int label_width; /* POINT:LABELS dims[0], 0 for TRC */
     const char *units;
     size_t nevents, analog;
-    const char *marker;       /* a point and its coordinates at frame index fi */
+    const char *marker; /* a point and its coordinates at frame index fi */
     size_t fi;
     double x, y, z;
-    size_t missing;           /* NaN samples over the whole file */
+    size_t missing; /* NaN samples over the whole file */
 } file_fact;
 
 /* Figures from SOURCES.md (rate, frames, first frame, points, label width,
@@ -82,38 +82,70 @@ typedef struct file_fact {
  * agrees with its _nan and 2players copies, gait-pig LASI is within 6 mm
  * of gait-raw LASI, TRC values equal the text. */
 static const file_fact facts[] = {
-    {"c3d/BTKData/FunctionalStatic.c3d", 85, 1, 120, 16, 655, 116, 30, "mm", 0, 36, "LASI", 0, 596.881, 669.851, 927.962, 20960},
-    {"c3d/BTKData/FunctionalWalk.c3d", 84, 1, 120, 480, 438, 146, 21, "mm", 11, 36, "LASI", 0, -1686.453, 697.767, 900.730, 16671},
-    {"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d", 84, 1, 100, 30, 94, 137, 30, "mm", 0, 38, "LASI", 0, 13.406, 163.245, 909.362, 0},
-    {"c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 84, 1, 100, 148, 315, 193, 21, "mm", 12, 38, "LASI", 0, -1923.979, 372.746, 900.998, 6048},
-    {"c3d/BTKData/shd01.c3d", 84, 1, 250, 91, 237, 27, 16, "mm", 0, 6, "LASI", 0, 472.082, 404.324, 1019.924, 0},
-    {"c3d/c3d.org/sample00/pyCGM2_lower_limb_CGM24_Walking01.c3d", 84, 1, 100, 63, 493, 171, 30, "mm", 18, 6, "LASI", 0, 276.517, 3589.433, 953.359, 10563},
-    {"c3d/c3d.org/sample01/Eb015pi.c3d", 84, 0, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583, 226.833, 37.417, 226},
-    {"c3d/c3d.org/sample01/Eb015pr.c3d", 84, 1, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583, 226.833, 37.417, 226},
-    {"c3d/c3d.org/sample01/Eb015si.c3d", 86, 0, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583, 226.833, 37.417, 226},
-    {"c3d/c3d.org/sample01/Eb015sr.c3d", 86, 1, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583, 226.833, 37.417, 226},
-    {"c3d/c3d.org/sample01/Eb015vi.c3d", 85, 0, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583, 226.833, 37.417, 226},
-    {"c3d/c3d.org/sample01/Eb015vr.c3d", 85, 1, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583, 226.833, 37.417, 226},
-    {"c3d/c3d.org/sample03/gait-pig.c3d", 85, 0, 50, 1, 142, 77, 30, "mm", 9, 30, "LASI", 0, -307.400, 685.975, 930.279, 2355},
-    {"c3d/c3d.org/sample03/gait-raw.c3d", 85, 0, 50, 1, 142, 27, 30, "mm", 0, 30, "LASI", 0, -301.627, 683.500, 930.240, 2089},
-    {"c3d/c3d.org/sample04/sub_labels.c3d", 85, 0, 60, 1, 333, 114, 30, "mm", 8, 36, "LASI", 6, 2200.944, 200.518, 723.666, 20815},
-    {"c3d/c3d.org/sample32/vicon_zerowire.c3d", 84, 1, 100, 306, 306, 55, 30, "mm", 10, 13, "LASI", 0, 1839.424, 137.296, 854.721, 4655},
-    {"c3d/c3d.org/sample33/bigparlove.c3d", 84, 1, 200, 1, 323, 205, 30, "mm", 0, 30, "Lasi", 0, -1267.821, 582.292, 1125.458, 1798},
-    {"c3d/kineticstoolkit/kinematics_racing_probing_acromion_R.c3d", 84, 1, 69.5, 1, 140, 41, 18, "m", 0, 0, "Probe1", 0, -723.255, 1196.694, 110.039, 2},
-    {"c3d/kineticstoolkit/kinematics_racing_probing_medial_epicondyle_R.c3d", 84, 1, 69.5, 1, 140, 41, 18, "m", 0, 0, "Probe1", 0, -702.243, 707.060, 161.442, 0},
-    {"c3d/kineticstoolkit/kinematics_racing_probing_olecrane_R.c3d", 84, 1, 69.5, 1, 140, 41, 18, "m", 0, 0, "Probe1", 0, -747.718, 710.835, 136.925, 140},
-    {"c3d/kineticstoolkit/kinematics_racing_probing_radial_styloid_R.c3d", 84, 1, 69.5, 1, 140, 41, 18, "m", 0, 0, "Probe1", 0, -340.478, 732.109, 12.137, 250},
-    {"c3d/kineticstoolkit/kinematics_racing_probing_ulnar_styloid_R.c3d", 84, 1, 69.5, 1, 140, 41, 18, "m", 0, 0, "Probe1", 0, -372.300, 699.870, 95.167, 0},
-    {"c3d/kineticstoolkit/kinematics_racing_propulsion.c3d", 84, 1, 69.993, 1, 700, 41, 18, "m", 0, 0, "WheelchairRearR", 0, -937.529, 846.170, -293.362, 6384},
-    {"c3d/kineticstoolkit/kinematics_racing_static.c3d", 84, 1, 69.9, 1, 700, 41, 18, "m", 0, 0, "WheelchairRearR", 0, -933.778, 847.671, -291.162, 5883},
-    {"c3d/kineticstoolkit/kinematics_tennis_serve.c3d", 84, 1, 50, 1, 1092, 39, 12, "m", 0, 0, "LASI", 0, -297.654, 1928.545, 894.852, 0},
-    {"c3d/kineticstoolkit/kinematics_tennis_serve_2players.c3d", 84, 1, 50, 52, 599, 78, 12, "m", 0, 0, "LASI", 0, -292.260, 1947.105, 895.763, 0},
-    {"c3d/kineticstoolkit/kinematics_tennis_serve_nan.c3d", 84, 1, 50, 1, 1092, 39, 12, "m", 0, 0, "LASI", 0, -297.654, 1928.545, 894.852, 145},
-    {"c3d/pyCGM/Movement_trial.c3d", 84, 1, 120, 695, 323, 239, 30, "mm", 0, 69, "LASI", 0, 1036.808, 56.717, 1696.679, 2735},
-    {"c3d/pyCGM/Sample_Static.c3d", 84, 1, 100, 1, 275, 141, 30, "mm", 0, 10, "LASI", 0, 138.629, 362.258, 1029.949, 0},
-    {"c3d/pyCGM/Static_trial.c3d", 84, 1, 120, 1, 498, 179, 30, "mm", 0, 69, "LASI", 0, -588.351, 427.002, 767.183, 493},
-    {"c3d/trc/opensim-models/subject02_running.trc", 0, 1, 60, 1, 600, 41, 0, "mm", 0, 0, "R.ASIS", 0, 809.009, 1034.518, -64.611, 0},
-    {"c3d/trc/opensim-models/subject02_static.trc", 0, 1, 60, 1, 300, 49, 0, "mm", 0, 0, "R.ASIS", 0, 623.996, 1069.763, 164.409, 0},
+    {"c3d/BTKData/FunctionalStatic.c3d", 85, 1, 120, 16, 655, 116, 30, "mm", 0, 36, "LASI", 0,
+     596.881, 669.851, 927.962, 20960},
+    {"c3d/BTKData/FunctionalWalk.c3d", 84, 1, 120, 480, 438, 146, 21, "mm", 11, 36, "LASI", 0,
+     -1686.453, 697.767, 900.730, 16671},
+    {"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d", 84, 1, 100, 30, 94, 137, 30, "mm", 0, 38,
+     "LASI", 0, 13.406, 163.245, 909.362, 0},
+    {"c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 84, 1, 100, 148, 315, 193, 21, "mm", 12, 38,
+     "LASI", 0, -1923.979, 372.746, 900.998, 6048},
+    {"c3d/BTKData/shd01.c3d", 84, 1, 250, 91, 237, 27, 16, "mm", 0, 6, "LASI", 0, 472.082, 404.324,
+     1019.924, 0},
+    {"c3d/c3d.org/sample00/pyCGM2_lower_limb_CGM24_Walking01.c3d", 84, 1, 100, 63, 493, 171, 30,
+     "mm", 18, 6, "LASI", 0, 276.517, 3589.433, 953.359, 10563},
+    {"c3d/c3d.org/sample01/Eb015pi.c3d", 84, 0, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583,
+     226.833, 37.417, 226},
+    {"c3d/c3d.org/sample01/Eb015pr.c3d", 84, 1, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583,
+     226.833, 37.417, 226},
+    {"c3d/c3d.org/sample01/Eb015si.c3d", 86, 0, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583,
+     226.833, 37.417, 226},
+    {"c3d/c3d.org/sample01/Eb015sr.c3d", 86, 1, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583,
+     226.833, 37.417, 226},
+    {"c3d/c3d.org/sample01/Eb015vi.c3d", 85, 0, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583,
+     226.833, 37.417, 226},
+    {"c3d/c3d.org/sample01/Eb015vr.c3d", 85, 1, 50, 1, 450, 26, 4, "mm", 3, 16, "RFT1", 0, 248.583,
+     226.833, 37.417, 226},
+    {"c3d/c3d.org/sample03/gait-pig.c3d", 85, 0, 50, 1, 142, 77, 30, "mm", 9, 30, "LASI", 0,
+     -307.400, 685.975, 930.279, 2355},
+    {"c3d/c3d.org/sample03/gait-raw.c3d", 85, 0, 50, 1, 142, 27, 30, "mm", 0, 30, "LASI", 0,
+     -301.627, 683.500, 930.240, 2089},
+    {"c3d/c3d.org/sample04/sub_labels.c3d", 85, 0, 60, 1, 333, 114, 30, "mm", 8, 36, "LASI", 6,
+     2200.944, 200.518, 723.666, 20815},
+    {"c3d/c3d.org/sample32/vicon_zerowire.c3d", 84, 1, 100, 306, 306, 55, 30, "mm", 10, 13, "LASI",
+     0, 1839.424, 137.296, 854.721, 4655},
+    {"c3d/c3d.org/sample33/bigparlove.c3d", 84, 1, 200, 1, 323, 205, 30, "mm", 0, 30, "Lasi", 0,
+     -1267.821, 582.292, 1125.458, 1798},
+    {"c3d/kineticstoolkit/kinematics_racing_probing_acromion_R.c3d", 84, 1, 69.5, 1, 140, 41, 18,
+     "m", 0, 0, "Probe1", 0, -723.255, 1196.694, 110.039, 2},
+    {"c3d/kineticstoolkit/kinematics_racing_probing_medial_epicondyle_R.c3d", 84, 1, 69.5, 1, 140,
+     41, 18, "m", 0, 0, "Probe1", 0, -702.243, 707.060, 161.442, 0},
+    {"c3d/kineticstoolkit/kinematics_racing_probing_olecrane_R.c3d", 84, 1, 69.5, 1, 140, 41, 18,
+     "m", 0, 0, "Probe1", 0, -747.718, 710.835, 136.925, 140},
+    {"c3d/kineticstoolkit/kinematics_racing_probing_radial_styloid_R.c3d", 84, 1, 69.5, 1, 140, 41,
+     18, "m", 0, 0, "Probe1", 0, -340.478, 732.109, 12.137, 250},
+    {"c3d/kineticstoolkit/kinematics_racing_probing_ulnar_styloid_R.c3d", 84, 1, 69.5, 1, 140, 41,
+     18, "m", 0, 0, "Probe1", 0, -372.300, 699.870, 95.167, 0},
+    {"c3d/kineticstoolkit/kinematics_racing_propulsion.c3d", 84, 1, 69.993, 1, 700, 41, 18, "m", 0,
+     0, "WheelchairRearR", 0, -937.529, 846.170, -293.362, 6384},
+    {"c3d/kineticstoolkit/kinematics_racing_static.c3d", 84, 1, 69.9, 1, 700, 41, 18, "m", 0, 0,
+     "WheelchairRearR", 0, -933.778, 847.671, -291.162, 5883},
+    {"c3d/kineticstoolkit/kinematics_tennis_serve.c3d", 84, 1, 50, 1, 1092, 39, 12, "m", 0, 0,
+     "LASI", 0, -297.654, 1928.545, 894.852, 0},
+    {"c3d/kineticstoolkit/kinematics_tennis_serve_2players.c3d", 84, 1, 50, 52, 599, 78, 12, "m", 0,
+     0, "LASI", 0, -292.260, 1947.105, 895.763, 0},
+    {"c3d/kineticstoolkit/kinematics_tennis_serve_nan.c3d", 84, 1, 50, 1, 1092, 39, 12, "m", 0, 0,
+     "LASI", 0, -297.654, 1928.545, 894.852, 145},
+    {"c3d/pyCGM/Movement_trial.c3d", 84, 1, 120, 695, 323, 239, 30, "mm", 0, 69, "LASI", 0,
+     1036.808, 56.717, 1696.679, 2735},
+    {"c3d/pyCGM/Sample_Static.c3d", 84, 1, 100, 1, 275, 141, 30, "mm", 0, 10, "LASI", 0, 138.629,
+     362.258, 1029.949, 0},
+    {"c3d/pyCGM/Static_trial.c3d", 84, 1, 120, 1, 498, 179, 30, "mm", 0, 69, "LASI", 0, -588.351,
+     427.002, 767.183, 493},
+    {"c3d/trc/opensim-models/subject02_running.trc", 0, 1, 60, 1, 600, 41, 0, "mm", 0, 0, "R.ASIS",
+     0, 809.009, 1034.518, -64.611, 0},
+    {"c3d/trc/opensim-models/subject02_static.trc", 0, 1, 60, 1, 300, 49, 0, "mm", 0, 0, "R.ASIS",
+     0, 623.996, 1069.763, 164.409, 0},
 };
 
 static void test_every_real_file_matches_its_documented_facts(void **state)
@@ -220,7 +252,8 @@ static void test_dec_real_65535_residual_is_missing(void **state)
     size_t len;
     uint8_t *b = (uint8_t *)tu_slurp(td_dir(), "c3d/BTKData/FunctionalStatic.c3d", &len);
     const uint8_t *w = b + ((size_t)block - 1) * 512 + (size_t)lfhd * 16 + 12;
-    uint32_t bits = (uint32_t)w[2] | (uint32_t)w[3] << 8 | (uint32_t)w[0] << 16 | (uint32_t)w[1] << 24;
+    uint32_t bits =
+        (uint32_t)w[2] | (uint32_t)w[3] << 8 | (uint32_t)w[0] << 16 | (uint32_t)w[1] << 24;
     float f;
     memcpy(&f, &bits, sizeof f);
     assert_near(f / 4, 65535.0, 0, "raw residual");
@@ -375,7 +408,8 @@ static void test_point_kinds_from_type_groups(void **state)
     assert_int_equal(count_kind(t, PROTO_POINT_POWER), 16);
     assert_int_equal(count_kind(t, PROTO_POINT_OTHER), 42); /* *NN */
     assert_int_equal(t->kinds[proto_trial_point_find(t, NULL, "LFEO")], PROTO_POINT_MODELED);
-    assert_int_equal(t->kinds[proto_trial_point_find(t, NULL, "CentreOfMass")], PROTO_POINT_MODELED);
+    assert_int_equal(t->kinds[proto_trial_point_find(t, NULL, "CentreOfMass")],
+                     PROTO_POINT_MODELED);
     assert_string_equal(t->software, "Vicon Nexus 2.6.1.101432h");
     proto_trial_free(t);
     /* Old DEC file without MODELED_MARKERS: PiG names still classify. */
@@ -425,7 +459,8 @@ static void test_trc_units_gaps_and_errors(void **state)
 {
     (void)state;
     const char *ok = "PathFileType\t4\t(X/Y/Z)\tx.trc\n"
-                     "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames\n"
+                     "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataSta"
+                     "rtFrame\tOrigNumFrames\n"
                      "100\t100\t2\t2\tm\t100\t7\t2\n"
                      "Frame#\tTime\tA\t\t\tB\t\t\n"
                      "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n"
@@ -731,14 +766,14 @@ static void test_hand_made_corruptions_report_offset_and_cause(void **state)
     proto_error e;
 
 #define RESET() memcpy(b, good, len)
-#define EXPECT(code, needle)                                                    \
-    do {                                                                        \
-        memset(&e, 0, sizeof e);                                                \
-        t = (proto_trial *)0x1;                                                 \
-        assert_int_equal(proto_c3d_read(b, len, 0, &t, &e), code);              \
-        assert_ptr_equal(t, (proto_trial *)0x1);                                \
-        if (!strstr(e.msg, needle))                                             \
-            fail_msg("message '%s' lacks '%s'", e.msg, needle);                 \
+#define EXPECT(code, needle)                                                                       \
+    do {                                                                                           \
+        memset(&e, 0, sizeof e);                                                                   \
+        t = (proto_trial *)0x1;                                                                    \
+        assert_int_equal(proto_c3d_read(b, len, 0, &t, &e), code);                                 \
+        assert_ptr_equal(t, (proto_trial *)0x1);                                                   \
+        if (!strstr(e.msg, needle))                                                                \
+            fail_msg("message '%s' lacks '%s'", e.msg, needle);                                    \
     } while (0)
 
     /* DATA_START past the end of the file (header and parameter). */

@@ -246,17 +246,17 @@ static long find_point(const proto_trial *t, const char *name)
 
 typedef struct static_case {
     const char *trial, *vsk;
-    double diameter;   /* 0 = default 14 */
-    long frame;        /* file frame to calibrate on, 0 = all frames */
+    double diameter; /* 0 = default 14 */
+    long frame;      /* file frame to calibrate on, 0 = all frames */
     bool upper;
     double lim_hip, lim_knee, lim_ankle, lim_upper;
 } static_case;
 
 /* Joint name, Vicon output. */
 static const char *const compare_pairs[][2] = {
-    {"hip_l", "LFEP"},      {"hip_r", "RFEP"},      {"knee_l", "LFEO"},   {"knee_r", "RFEO"},
-    {"ankle_l", "LTIO"},    {"ankle_r", "RTIO"},    {"shoulder_l", "LCLO"}, {"shoulder_r", "RCLO"},
-    {"elbow_l", "LHUO"},    {"elbow_r", "RHUO"},    {"wrist_l", "LRAO"},  {"wrist_r", "RRAO"},
+    {"hip_l", "LFEP"},   {"hip_r", "RFEP"},   {"knee_l", "LFEO"},     {"knee_r", "RFEO"},
+    {"ankle_l", "LTIO"}, {"ankle_r", "RTIO"}, {"shoulder_l", "LCLO"}, {"shoulder_r", "RCLO"},
+    {"elbow_l", "LHUO"}, {"elbow_r", "RHUO"}, {"wrist_l", "LRAO"},    {"wrist_r", "RRAO"},
 };
 
 /* Calibrates through the command line; returns the subject. */
@@ -362,10 +362,10 @@ static void test_static_joint_centres_on_gait_trials_with_estimated_measurements
      * the thigh-wand plane - a thigh-rotation offset from a knee-alignment
      * static that the file does not store - so the markers alone cannot give
      * them; its bounds are what the rules achieve, as a regression guard. */
-    static const static_case s03 = {"c3d/c3d.org/sample03/gait-pig.c3d", NULL, 0, 51, false,
-                                    15, 10, 10, 0};
-    static const static_case s04 = {"c3d/c3d.org/sample04/sub_labels.c3d", NULL, 0, 101, false,
-                                    35, 55, 45, 0};
+    static const static_case s03 = {
+        "c3d/c3d.org/sample03/gait-pig.c3d", NULL, 0, 51, false, 15, 10, 10, 0};
+    static const static_case s04 = {
+        "c3d/c3d.org/sample04/sub_labels.c3d", NULL, 0, 101, false, 35, 55, 45, 0};
     fprintf(stderr, "static joint centre - Vicon (mm), estimated measurements:\n");
     check_static(&s03);
     check_static(&s04);
@@ -379,14 +379,14 @@ static void test_static_joint_centres_on_gait_trials_with_estimated_measurements
  * bound: Vicon re-applies its rules every frame, so its elbow moves with
  * flexion and twist while a calibrated bone does not - see the notes). */
 #define NJ 12
-static const char *const jbone[NJ] = {"femur_l", "femur_r", "tibia_l", "tibia_r",
+static const char *const jbone[NJ] = {"femur_l", "femur_r", "tibia_l",   "tibia_r",
                                       "talus_l", "talus_r", "humerus_l", "humerus_r",
-                                      "ulna_l", "ulna_r", "hand_l", "hand_r"};
+                                      "ulna_l",  "ulna_r",  "hand_l",    "hand_r"};
 static const char *const jvicon[NJ] = {"LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO",
                                        "LCLO", "RCLO", "LHUO", "RHUO", "LRAO", "RRAO"};
-static const char *const jname[NJ] = {"hip_l",      "hip_r",      "knee_l",  "knee_r",
-                                      "ankle_l",    "ankle_r",    "shoulder_l", "shoulder_r",
-                                      "elbow_l",    "elbow_r",    "wrist_l", "wrist_r"};
+static const char *const jname[NJ] = {"hip_l",   "hip_r",   "knee_l",     "knee_r",
+                                      "ankle_l", "ankle_r", "shoulder_l", "shoulder_r",
+                                      "elbow_l", "elbow_r", "wrist_l",    "wrist_r"};
 
 typedef struct dyn_result {
     double mean[NJ];
@@ -481,9 +481,17 @@ static void test_solved_joint_centres_follow_vicon_on_dynamic_trials(void **stat
     /* The criterion: knee and ankle within 10 mm mean, hips 15 mm. */
     static const dyn_case cases[] = {
         {{"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d", NULL, 16, 0, true, 0, 0, 0, 0},
-         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 15, 10, 10, 15},
+         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d",
+         15,
+         10,
+         10,
+         15},
         {{"c3d/c3d.org/sample03/gait-pig.c3d", NULL, 0, 51, false, 0, 0, 0, 0},
-         "c3d/c3d.org/sample03/gait-pig.c3d", 15, 10, 10, 1000},
+         "c3d/c3d.org/sample03/gait-pig.c3d",
+         15,
+         10,
+         10,
+         1000},
     };
     fprintf(stderr, "solved joint centre - Vicon, mean over frames (mm) (frames):\n");
     for (size_t i = 0; i < sizeof cases / sizeof *cases; i++)
@@ -501,7 +509,11 @@ static void test_solved_joint_centres_on_movement_trial_are_bounded(void **state
      * No rigid shank can be within 10 mm of both ends; the rigid solve splits
      * the difference. These bounds guard against regressions. */
     static const dyn_case c = {{"c3d/pyCGM/Static_trial.c3d", NULL, 0, 0, true, 0, 0, 0, 0},
-                               "c3d/pyCGM/Movement_trial.c3d", 15, 30, 30, 50};
+                               "c3d/pyCGM/Movement_trial.c3d",
+                               15,
+                               30,
+                               30,
+                               50};
     fprintf(stderr, "solved joint centre - Vicon on Movement_trial (mm):\n");
     check_dynamic(&c);
 }
@@ -513,9 +525,13 @@ static void test_solved_joint_centres_on_sample04_are_bounded(void **state)
     /* See the static sample04 case: Vicon's knee/ankle there come from an
      * unstored thigh-rotation offset, so these bounds are regression guards,
      * not the criterion. */
-    static const dyn_case c = {{"c3d/c3d.org/sample04/sub_labels.c3d", NULL, 0, 101, false, 0, 0,
-                                0, 0},
-                               "c3d/c3d.org/sample04/sub_labels.c3d", 40, 60, 50, 1000};
+    static const dyn_case c = {
+        {"c3d/c3d.org/sample04/sub_labels.c3d", NULL, 0, 101, false, 0, 0, 0, 0},
+        "c3d/c3d.org/sample04/sub_labels.c3d",
+        40,
+        60,
+        50,
+        1000};
     fprintf(stderr, "solved joint centre - Vicon on sample04 (mm):\n");
     check_dynamic(&c);
 }
@@ -652,8 +668,13 @@ static void test_command_line_names_a_marker_missing_from_every_frame(void **sta
             for (int c = 0; c < 3; c++)
                 xyz[(f * np + k) * 3 + c] =
                     (long)src[k] == rk ? NAN : proto_trial_xyz(t, f, src[k])[c];
-    proto_c3d_spec spec = {.rate = t->rate, .first_frame = 1, .nframes = t->nframes,
-                           .npoints = np, .labels = labels, .xyz = xyz, .subject = "Test"};
+    proto_c3d_spec spec = {.rate = t->rate,
+                           .first_frame = 1,
+                           .nframes = t->nframes,
+                           .npoints = np,
+                           .labels = labels,
+                           .xyz = xyz,
+                           .subject = "Test"};
     uint8_t *buf;
     size_t len;
     assert_int_equal(proto_c3d_write(&spec, &buf, &len, NULL), 0);
@@ -674,8 +695,8 @@ static void test_command_line_names_a_marker_missing_from_every_frame(void **sta
              strrchr(path, '/') + 1, t->nframes);
     assert_string_equal(msg, want);
 
-    char *argv2[] = {"calibrate", "static", path, "--frames", "10:20", "-o",
-                     "build/tests/never.json", NULL};
+    char *argv2[] = {
+        "calibrate", "static", path, "--frames", "10:20", "-o", "build/tests/never.json", NULL};
     msg = capture_stderr(cmd_calibrate, 7, argv2, &status);
     snprintf(want, sizeof want, "bonecap: marker RKNE missing from every frame of %s 10:20\n",
              strrchr(path, '/') + 1);
@@ -701,10 +722,10 @@ static void test_lower_body_trial_gives_lower_body_subject(void **state)
     calib_report rf, rl;
     solver_error err;
     assert_int_equal(calib_static(&f.si.in, &full, &rf, &err), 0);
-    static const char *const upper[] = {"LFHD", "RFHD", "LBHD", "RBHD", "C7",   "T10",  "CLAV",
-                                        "STRN", "RBAK", "LSHO", "LUPA", "LELB", "LFRM", "LWRA",
-                                        "LWRB", "LFIN", "RSHO", "RUPA", "RELB", "RFRM", "RWRA",
-                                        "RWRB", "RFIN"};
+    static const char *const upper[] = {"LFHD", "RFHD", "LBHD", "RBHD", "C7",   "T10",
+                                        "CLAV", "STRN", "RBAK", "LSHO", "LUPA", "LELB",
+                                        "LFRM", "LWRA", "LWRB", "LFIN", "RSHO", "RUPA",
+                                        "RELB", "RFRM", "RWRA", "RWRB", "RFIN"};
     for (size_t i = 0; i < sizeof upper / sizeof *upper; i++)
         drop_point(&f, upper[i]);
     assert_int_equal(calib_static(&f.si.in, &low, &rl, &err), 0);
@@ -743,7 +764,8 @@ static void test_sacr_replaces_the_posterior_pelvis_markers(void **state)
     drop_point(&f, "RPSI");
     assert_int_equal(calib_static(&f.si.in, &sacr, &rs, &err), 0);
     for (size_t k = 0; k < 6; k++) {
-        const double *a = joint_of(&rp, compare_pairs[k][0]), *b = joint_of(&rs, compare_pairs[k][0]);
+        const double *a = joint_of(&rp, compare_pairs[k][0]),
+                     *b = joint_of(&rs, compare_pairs[k][0]);
         assert_near(vm_dist(a, b), 0, 1e-9);
     }
     int m = solver_subject_marker_find(sacr, "SACR");
@@ -937,10 +959,17 @@ static void test_generic_model_is_the_calibration_of_generic_markers(void **stat
     assert_int_equal(s->nbones, 19);
     assert_string_equal(s->model, "pig_fullbody");
     static const char *const unity[][2] = {
-        {"pelvis", "Hips"},       {"femur_l", "LeftUpperLeg"}, {"tibia_r", "RightLowerLeg"},
-        {"talus_l", "LeftFoot"},  {"toes_r", "RightToes"},     {"torso", "Spine"},
-        {"head", "Head"},         {"humerus_l", "LeftUpperArm"}, {"ulna_l", ""},
-        {"radius_r", "RightLowerArm"}, {"hand_l", "LeftHand"},
+        {"pelvis", "Hips"},
+        {"femur_l", "LeftUpperLeg"},
+        {"tibia_r", "RightLowerLeg"},
+        {"talus_l", "LeftFoot"},
+        {"toes_r", "RightToes"},
+        {"torso", "Spine"},
+        {"head", "Head"},
+        {"humerus_l", "LeftUpperArm"},
+        {"ulna_l", ""},
+        {"radius_r", "RightLowerArm"},
+        {"hand_l", "LeftHand"},
     };
     for (size_t i = 0; i < sizeof unity / sizeof *unity; i++) {
         int k = solver_subject_bone_find(s, unity[i][0]);
@@ -968,7 +997,7 @@ static void test_generic_model_is_the_calibration_of_generic_markers(void **stat
             assert_true(z[1] < -0.8);
     }
     /* All markers, including the Ai extras and SACR. */
-    static const char *const want[] = {"LASI", "SACR", "LTHI", "RHEE", "C7", "RBAK",
+    static const char *const want[] = {"LASI", "SACR", "LTHI", "RHEE", "C7",  "RBAK",
                                        "LFHD", "LUPA", "LFRM", "RWRB", "RFIN"};
     for (size_t i = 0; i < sizeof want / sizeof *want; i++)
         assert_true(solver_subject_marker_find(s, want[i]) >= 0);

@@ -63,8 +63,8 @@ static void add_pt(calib_point *pts, size_t *n, const char *name, const double p
 }
 
 /* Rotates p about the line through o along unit axis by angle (radians). */
-static void rotate_about(double out[3], const double p[3], const double o[3],
-                         const double axis[3], double angle)
+static void rotate_about(double out[3], const double p[3], const double o[3], const double axis[3],
+                         double angle)
 {
     double q[4], d[3], r[3];
     vm_quat_axis_angle(q, axis, angle);
@@ -156,8 +156,8 @@ static void test_kad_vertex_is_the_corner_of_the_device(void **state)
     assert_near(vm_dist(got, k), 0, 1e-9);
     assert_int_equal(calib_kad_vertex(kd2, kax, kd1, ref, got), 0); /* any marker order */
     assert_near(vm_dist(got, k), 0, 1e-9);
-    double far[3], mirror[3], n[3] = {e1[0] + e2[0] + e3[0], e1[1] + e2[1] + e3[1],
-                                      e1[2] + e2[2] + e3[2]};
+    double far[3], mirror[3],
+        n[3] = {e1[0] + e2[0] + e3[0], e1[1] + e2[1] + e3[1], e1[2] + e2[2] + e3[2]};
     vm_normalize(n);
     vm_axpy(far, k, 400, n);
     assert_int_equal(calib_kad_vertex(kax, kd1, kd2, far, got), 0);
@@ -236,8 +236,8 @@ static void test_kad_fixes_the_knee_axis_whatever_the_thigh_wand(void **state)
     static vsubject plain;
     plain = v;
     plain.in.markers = plain.pts;
-    for (const char *const *n = (const char *const[]){"LKAX", "LKD1", "LKD2", "RKAX", "RKD1",
-                                                       "RKD2", NULL};
+    for (const char *const *n =
+             (const char *const[]){"LKAX", "LKD1", "LKD2", "RKAX", "RKD1", "RKD2", NULL};
          *n; n++)
         drop(&plain, *n);
     add_pt(plain.pts, &plain.n, "LKNE", kne_ref[0]);
@@ -315,8 +315,8 @@ static void test_medial_malleolus_measures_width_and_tibial_torsion(void **state
 }
 
 /* Mean position of one subject's markers in one frame, as calib_point. */
-static size_t frame_points(const proto_trial *t, const char *subject, long frame,
-                           calib_point *pts, size_t cap, calib_point *outs, size_t *nouts)
+static size_t frame_points(const proto_trial *t, const char *subject, long frame, calib_point *pts,
+                           size_t cap, calib_point *outs, size_t *nouts)
 {
     size_t f = (size_t)(frame - t->first_frame), n = 0;
     *nouts = 0;

@@ -35,10 +35,7 @@ static int setup(void **state)
     return 0;
 }
 
-static int teardown(void **state)
-{
-    return tu_remove_tree(tmpdir);
-}
+static int teardown(void **state) { return tu_remove_tree(tmpdir); }
 
 static void test_dump_lists_every_frame_with_its_number(void **state)
 {
@@ -151,7 +148,8 @@ static void test_bad_options_are_refused(void **state)
              tmpdir);
     assert_int_equal(tu_run(cmd, tmpdir), 2);
     tu_assert_file_has(tmpdir, "err", "--rate");
-    snprintf(cmd, sizeof cmd, BONECAP " solve %s/s/walk.c3d --subject " MODEL " --units km", tmpdir);
+    snprintf(cmd, sizeof cmd, BONECAP " solve %s/s/walk.c3d --subject " MODEL " --units km",
+             tmpdir);
     assert_int_equal(tu_run(cmd, tmpdir), 2);
     tu_assert_file_has(tmpdir, "err", "--units");
     assert_int_equal(tu_run(BONECAP " frobnicate", tmpdir), 2);

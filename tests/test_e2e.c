@@ -41,14 +41,16 @@ static char dir[64];
 static char *http_get(int port, const char *path)
 {
     int fd = socket(AF_INET, SOCK_STREAM, 0);
-    struct sockaddr_in a = {.sin_family = AF_INET, .sin_port = htons((uint16_t)port),
+    struct sockaddr_in a = {.sin_family = AF_INET,
+                            .sin_port = htons((uint16_t)port),
                             .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
     if (connect(fd, (struct sockaddr *)&a, sizeof a) != 0) {
         close(fd);
         return NULL;
     }
     char req[256];
-    int n = snprintf(req, sizeof req, "GET %s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", path);
+    int n =
+        snprintf(req, sizeof req, "GET %s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", path);
     if (write(fd, req, (size_t)n) != n) {
         close(fd);
         return NULL;
@@ -95,7 +97,8 @@ static size_t subscribers(int port)
 static int hostile(int ingest_port, int http_port)
 {
     int fd = socket(AF_INET, SOCK_DGRAM, 0);
-    struct sockaddr_in a = {.sin_family = AF_INET, .sin_port = htons((uint16_t)ingest_port),
+    struct sockaddr_in a = {.sin_family = AF_INET,
+                            .sin_port = htons((uint16_t)ingest_port),
                             .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
     uint8_t pkt[1200];
     unsigned seed = 99;
@@ -241,10 +244,10 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
     snprintf(udp_url, sizeof udp_url, "udp://127.0.0.1:%d?units=mm", sub_port);
     char count[16];
     snprintf(count, sizeof count, "%d", MOTION_FRAMES);
-    char *wargv[] = {"build/bonecap", "tail", ws_url, "--json", "--quiet", "--count", count,
-                     "--seconds", "60", NULL};
-    char *uargv[] = {"build/bonecap", "tail", udp_url, "--json", "--quiet", "--count", count,
-                     "--seconds", "60", NULL};
+    char *wargv[] = {"build/bonecap", "tail", ws_url,      "--json", "--quiet",
+                     "--count",       count,  "--seconds", "60",     NULL};
+    char *uargv[] = {"build/bonecap", "tail", udp_url,     "--json", "--quiet",
+                     "--count",       count,  "--seconds", "60",     NULL};
     pid_t w = tu_spawn(wargv, dir, "ws."), u = tu_spawn(uargv, dir, "udp.");
     for (int i = 0; i < 200 && subscribers(http_port) < 2; i++)
         usleep(20000);
@@ -274,8 +277,9 @@ static void test_replay_reaches_websocket_and_udp_subscribers_complete(void **st
     kill(d, SIGTERM);
     assert_int_equal(tu_wait(d, 10000), 0);
 
-    snprintf(cmd, sizeof cmd, "build/bonecap solve %s --subject %s --units mm --quiet -o %s/solve.ndjson",
-             mo, subject, dir);
+    snprintf(cmd, sizeof cmd,
+             "build/bonecap solve %s --subject %s --units mm --quiet -o %s/solve.ndjson", mo,
+             subject, dir);
     assert_int_equal(system(cmd), 0);
     size_t n;
     json_t *offline = load_lines("solve.ndjson", &n);

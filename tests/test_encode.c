@@ -72,8 +72,8 @@ static void test_axes_of_identity_and_quarter_turn_about_up(void **state)
  * vectors to the converted world vectors, and w >= 0. */
 static void test_axes_commute_with_rotation(void **state)
 {
-    const double qs[][4] = {{0, 0, 0, 1},          {1, 0, 0, 0},       {0, S2, 0, S2},
-                            {0.5, 0.5, 0.5, 0.5},  {0.1, -0.7, 0.2, 0.3}, {-0.4, 0.1, 0.9, -0.2}};
+    const double qs[][4] = {{0, 0, 0, 1},         {1, 0, 0, 0},          {0, S2, 0, S2},
+                            {0.5, 0.5, 0.5, 0.5}, {0.1, -0.7, 0.2, 0.3}, {-0.4, 0.1, 0.9, -0.2}};
     const double vs[][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}, {0.3, -400, 25}};
     for (int a = 0; a < 3; a++) {
         for (size_t i = 0; i < sizeof qs / sizeof qs[0]; i++) {
@@ -194,7 +194,8 @@ static void test_cache_shares_one_buffer_per_format_key(void **state)
     assert_true(c->binary);
     assert_false(a->binary);
     /* the subset: one subject, one bone, named with its skeleton position */
-    assert_non_null(strstr((char *)d->data, "\"subjects\":[{\"name\":\"S1\",\"bones\":[{\"name\":\"femur_l\""));
+    assert_non_null(
+        strstr((char *)d->data, "\"subjects\":[{\"name\":\"S1\",\"bones\":[{\"name\":\"femur_l\""));
     assert_null(strstr((char *)d->data, "pelvis"));
     assert_non_null(strstr((char *)d->data, "\"joint_gaps_mm\":{\"femur_l\":1.500}"));
     assert_int_equal(a->data[a->len - 1], '}');
@@ -344,23 +345,24 @@ static void test_resize_swaps_the_slab_and_frees_the_old_one_when_its_buffers_re
 /* ---- binary frames ---- */
 
 static const uint8_t golden[] = {
-    'B', 'C', 'F', '1', 88, 0, 0x08 | 0x02, 0,          /* magic, hdr_len, flags live|yup, 0 */
-    0x07, 0, 0, 0, 0, 0, 0, 0,                          /* session 7 */
-    42, 0, 0, 0, 0, 0, 0, 0,                            /* frame 42 */
-    0, 0, 0, 0, 0, 0x40, 0x6f, 0x40,                    /* rate 250.0 */
-    0x10, 0, 0, 0, 0, 0, 0, 0,                          /* capture_ns 16 */
-    0x11, 0, 0, 0, 0, 0, 0, 0,                          /* recv_ns 17 */
-    0x12, 0, 0, 0, 0, 0, 0, 0,                          /* solved_ns 18 */
-    0x13, 0, 0, 0, 0, 0, 0, 0,                          /* publish_ns 19 */
-    5, 0, 0, 0, 3, 0, 0, 0,                             /* seq 5, skeleton 3 */
-    '0', '0', ':', '0', '0', ':', '0', '1', ':', '0', '2', 0, /* timecode */
-    1, 0, 0, 0,                                         /* 1 subject, reserved */
-    4, 0, 1, 0,                                         /* subject 4, 1 bone */
-    9, 0, 1, 3,                                         /* bone 9, predicted, 3 markers */
-    0, 0, 0x80, 0x3f, 0, 0, 0, 0x40, 0, 0, 0x40, 0x40,  /* p 1, 2, 3 */
-    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x80, 0x3f, /* q 0, 0, 0, 1 */
-    0, 0, 0, 0x3f,                                      /* err 0.5 */
-    0, 0, 0xc0, 0x3f,                                   /* gap 1.5 */
+    'B',  'C', 'F',  '1',  88,  0,    0x08 | 0x02, 0,    /* magic, hdr_len, flags live|yup, 0 */
+    0x07, 0,   0,    0,    0,   0,    0,           0,    /* session 7 */
+    42,   0,   0,    0,    0,   0,    0,           0,    /* frame 42 */
+    0,    0,   0,    0,    0,   0x40, 0x6f,        0x40, /* rate 250.0 */
+    0x10, 0,   0,    0,    0,   0,    0,           0,    /* capture_ns 16 */
+    0x11, 0,   0,    0,    0,   0,    0,           0,    /* recv_ns 17 */
+    0x12, 0,   0,    0,    0,   0,    0,           0,    /* solved_ns 18 */
+    0x13, 0,   0,    0,    0,   0,    0,           0,    /* publish_ns 19 */
+    5,    0,   0,    0,    3,   0,    0,           0,    /* seq 5, skeleton 3 */
+    '0',  '0', ':',  '0',  '0', ':',  '0',         '1',  ':', '0', '2',  0, /* timecode */
+    1,    0,   0,    0, /* 1 subject, reserved */
+    4,    0,   1,    0, /* subject 4, 1 bone */
+    9,    0,   1,    3, /* bone 9, predicted, 3 markers */
+    0,    0,   0x80, 0x3f, 0,   0,    0,           0x40, 0,   0,   0x40, 0x40, /* p 1, 2, 3 */
+    0,    0,   0,    0,    0,   0,    0,           0,    0,   0,   0,    0,
+    0,    0,   0x80, 0x3f, /* q 0, 0, 0, 1 */
+    0,    0,   0,    0x3f, /* err 0.5 */
+    0,    0,   0xc0, 0x3f, /* gap 1.5 */
 };
 
 static void test_binary_golden_bytes_and_round_trip(void **state)
@@ -378,7 +380,8 @@ static void test_binary_golden_bytes_and_round_trip(void **state)
     int n = proto_frame_bin_encode(&fr, &x, PROTO_UNITS_MM, buf, sizeof buf);
     assert_int_equal(n, (int)sizeof golden);
     assert_memory_equal(buf, golden, sizeof golden);
-    assert_int_equal(proto_frame_bin_encode(&fr, &x, PROTO_UNITS_MM, buf, sizeof golden - 1), PROTO_ETRUNC);
+    assert_int_equal(proto_frame_bin_encode(&fr, &x, PROTO_UNITS_MM, buf, sizeof golden - 1),
+                     PROTO_ETRUNC);
 
     proto_bin_subject subj[2];
     proto_bin_bone bones[2];
@@ -479,12 +482,13 @@ static void test_json_live_fields_and_solve_output_unchanged(void **state)
     proto_live live = {0x1234, 5, 3, PROTO_AXES_YUP_LEFT, 16, 17, 18, 19};
     proto_frame_extra x = {&live, NULL, NULL};
     proto_frame_json_ex(&fr, &x, PROTO_UNITS_M, b, sizeof b);
-    assert_string_equal(b, "{\"type\":\"frame\",\"frame\":42,\"rate\":250,\"timecode\":\"00:00:01:02\","
-                           "\"units\":\"m\",\"axes\":\"yup-left\",\"session\":\"0000000000001234\","
-                           "\"seq\":5,\"skeleton\":3,\"capture_ns\":16,\"recv_ns\":17,\"solved_ns\":18,"
-                           "\"publish_ns\":19,\"subjects\":[{\"name\":\"Pat\",\"bones\":[{\"name\":"
-                           "\"pelvis\",\"p\":[0.001000,0.002000,0.003000],\"q\":[0.0000000,0.0000000,"
-                           "0.0000000,1.0000000],\"state\":\"tracked\",\"err_mm\":0.500,\"markers\":3}]}]}\n");
+    assert_string_equal(
+        b, "{\"type\":\"frame\",\"frame\":42,\"rate\":250,\"timecode\":\"00:00:01:02\","
+           "\"units\":\"m\",\"axes\":\"yup-left\",\"session\":\"0000000000001234\","
+           "\"seq\":5,\"skeleton\":3,\"capture_ns\":16,\"recv_ns\":17,\"solved_ns\":18,"
+           "\"publish_ns\":19,\"subjects\":[{\"name\":\"Pat\",\"bones\":[{\"name\":"
+           "\"pelvis\",\"p\":[0.001000,0.002000,0.003000],\"q\":[0.0000000,0.0000000,"
+           "0.0000000,1.0000000],\"state\":\"tracked\",\"err_mm\":0.500,\"markers\":3}]}]}\n");
 }
 
 static void test_skeleton_message_converts_rest_pose(void **state)
@@ -499,18 +503,20 @@ static void test_skeleton_message_converts_rest_pose(void **state)
     int n = proto_skeleton_json(&sk, PROTO_UNITS_M, PROTO_AXES_YUP_LEFT, buf, sizeof buf);
     assert_true(n > 0);
     assert_string_equal(
-        buf, "{\"type\":\"skeleton\",\"skeleton\":3,\"units\":\"m\",\"axes\":\"yup-left\",\"subjects\":["
-             "{\"name\":\"Pat\",\"index\":0,\"generation\":2,\"bones\":["
-             "{\"index\":0,\"name\":\"pelvis\",\"parent\":-1,\"parent_name\":null,"
-             "\"p\":[0.000000,0.900000,0.100000],\"q\":[0.7071068,0.0000000,0.0000000,0.7071068],"
-             "\"distal\":[0.000000,-0.050000,-0.010000],\"length\":0.051000,\"unity\":\"Hips\"},"
-             "{\"index\":1,\"name\":\"femur_l\",\"parent\":0,\"parent_name\":\"pelvis\","
-             "\"p\":[0.000000,0.800000,0.100000],\"q\":[0.5000000,-0.5000000,0.5000000,0.5000000],"
-             "\"distal\":[0.000000,-0.400000,-0.000000],\"length\":0.400000,\"unity\":null}],"
-             "\"names\":{\"unity\":{\"pelvis\":\"Hips\"}}}]}\n");
+        buf,
+        "{\"type\":\"skeleton\",\"skeleton\":3,\"units\":\"m\",\"axes\":\"yup-left\",\"subjects\":["
+        "{\"name\":\"Pat\",\"index\":0,\"generation\":2,\"bones\":["
+        "{\"index\":0,\"name\":\"pelvis\",\"parent\":-1,\"parent_name\":null,"
+        "\"p\":[0.000000,0.900000,0.100000],\"q\":[0.7071068,0.0000000,0.0000000,0.7071068],"
+        "\"distal\":[0.000000,-0.050000,-0.010000],\"length\":0.051000,\"unity\":\"Hips\"},"
+        "{\"index\":1,\"name\":\"femur_l\",\"parent\":0,\"parent_name\":\"pelvis\","
+        "\"p\":[0.000000,0.800000,0.100000],\"q\":[0.5000000,-0.5000000,0.5000000,0.5000000],"
+        "\"distal\":[0.000000,-0.400000,-0.000000],\"length\":0.400000,\"unity\":null}],"
+        "\"names\":{\"unity\":{\"pelvis\":\"Hips\"}}}]}\n");
     for (int size = 1; size <= n; size++)
-        assert_int_equal(proto_skeleton_json(&sk, PROTO_UNITS_M, PROTO_AXES_YUP_LEFT, buf, (size_t)size),
-                         PROTO_ETRUNC);
+        assert_int_equal(
+            proto_skeleton_json(&sk, PROTO_UNITS_M, PROTO_AXES_YUP_LEFT, buf, (size_t)size),
+            PROTO_ETRUNC);
 }
 
 int main(void)

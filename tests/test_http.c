@@ -59,10 +59,7 @@ static void fx_open(fx *f, size_t max_conns)
     f->port = tu_ws_open(&f->loop, &hc, &hooks, &f->out, &f->http);
 }
 
-static void fx_close(fx *f)
-{
-    tu_ws_close(&f->loop, f->out);
-}
+static void fx_close(fx *f) { tu_ws_close(&f->loop, f->out); }
 
 /* Reads until EOF (the server closes after every answer) or ms. Returns a
  * malloc'd NUL-terminated string. */
@@ -102,10 +99,7 @@ static char *request(fx *f, const char *req, size_t len)
     return r;
 }
 
-static int status_of(const char *r)
-{
-    return strncmp(r, "HTTP/1.1 ", 9) == 0 ? atoi(r + 9) : -1;
-}
+static int status_of(const char *r) { return strncmp(r, "HTTP/1.1 ", 9) == 0 ? atoi(r + 9) : -1; }
 
 static const char *body_of(const char *r)
 {
@@ -150,24 +144,29 @@ static void test_routes_and_methods(void **state)
 {
     fx f;
     fx_open(&f, 8);
-    expect(&f, "GET /nope HTTP/1.1\r\n\r\n", 404, "no such path (try /health, /metrics, /stream)\n");
+    expect(&f, "GET /nope HTTP/1.1\r\n\r\n", 404,
+           "no such path (try /health, /metrics, /stream)\n");
     expect(&f, "GET /health/x HTTP/1.1\r\n\r\n", 404, NULL);
     expect(&f, "POST /health HTTP/1.1\r\n\r\n", 405, "/health takes GET only\n");
     expect(&f, "DELETE /metrics HTTP/1.1\r\n\r\n", 405, "/metrics takes GET only\n");
     expect(&f, "PUT /stream HTTP/1.1\r\n\r\n", 405, "/stream takes GET only\n");
     expect(&f, "GET /stream HTTP/1.1\r\n\r\n", 400,
            "/stream is a WebSocket: send Upgrade: websocket and Connection: Upgrade\n");
-    expect(&f, "GET /stream HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-               "Sec-WebSocket-Version: 8\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
+    expect(&f,
+           "GET /stream HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+           "Sec-WebSocket-Version: 8\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
            426, "Sec-WebSocket-Version must be 13\n");
-    expect(&f, "GET /stream HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-               "Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: short==\r\n\r\n",
+    expect(&f,
+           "GET /stream HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+           "Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: short==\r\n\r\n",
            400, "Sec-WebSocket-Key missing or not the base64 of 16 bytes\n");
-    expect(&f, "GET /stream HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-               "Sec-WebSocket-Version: 13\r\n\r\n",
+    expect(&f,
+           "GET /stream HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+           "Sec-WebSocket-Version: 13\r\n\r\n",
            400, "Sec-WebSocket-Key missing or not the base64 of 16 bytes\n");
-    expect(&f, "GET /stream?axes=sideways HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-               "Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
+    expect(&f,
+           "GET /stream?axes=sideways HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+           "Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
            400, "bad option: axes: 'sideways' is not zup, yup or yup-left\n");
     expect(&f, "GET http://x/health HTTP/1.1\r\n\r\n", 400, "request target must start with '/'\n");
     const srv_http_stats *s = srv_http_stats_get(f.http);
@@ -185,7 +184,8 @@ static void test_malformed_requests_are_answered_and_counted(void **state)
     expect(&f, "\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03garbage", 400, NULL);
     expect(&f, "GET / FOO/1.1\r\n\r\n", 400, NULL);
     expect(&f, "GET /health HTTP/1.1\r\nBad Header\r\n\r\n", 400, NULL);
-    expect(&f, "GET /health HTTP/1.1\r\nContent-Length: 5\r\n\r\nhello", 413, "requests take no body\n");
+    expect(&f, "GET /health HTTP/1.1\r\nContent-Length: 5\r\n\r\nhello", 413,
+           "requests take no body\n");
     expect(&f, "GET /health HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n5\r\nhello\r\n0\r\n\r\n",
            413, NULL);
     /* headers over max_request (2048) */

@@ -19,36 +19,37 @@
 
 /* Description: layout 7; "Col" with LASI, RASI; "B" with X. */
 static const uint8_t golden_desc[] = {
-    0x07, 0x00, 0x00, 0x00,                /* layout id 7 */
-    0x02, 0x00,                            /* 2 subjects */
-    0x03, 'C', 'o', 'l', 0x02, 0x00,       /* "Col", 2 markers */
-    0x04, 'L', 'A', 'S', 'I',              /* "LASI" */
-    0x04, 'R', 'A', 'S', 'I',              /* "RASI" */
-    0x01, 'B', 0x01, 0x00,                 /* "B", 1 marker */
-    0x01, 'X',                             /* "X" */
+    0x07, 0x00, 0x00, 0x00,             /* layout id 7 */
+    0x02, 0x00,                         /* 2 subjects */
+    0x03, 'C',  'o',  'l',  0x02, 0x00, /* "Col", 2 markers */
+    0x04, 'L',  'A',  'S',  'I',        /* "LASI" */
+    0x04, 'R',  'A',  'S',  'I',        /* "RASI" */
+    0x01, 'B',  0x01, 0x00,             /* "B", 1 marker */
+    0x01, 'X',                          /* "X" */
 };
 
 /* Frame: layout 7, frame 1234, 100 Hz, 01:02:03:04 subframe 2 at 25 fps,
  * capture 0x0102030405060708 ns, one stage "cam" 1500 us, Col: (1,-2,0.5)
  * and an occluded marker, B: (1000,0,250), one unlabelled (-1.5,2.5,3). */
-static const uint8_t golden_frame[] = {
-    0x07, 0x00, 0x00, 0x00,                         /* layout id 7 */
-    0xd2, 0x04, 0x00, 0x00,                         /* frame 1234 */
-    0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x59, 0x40, /* rate 100.0 */
-    0x01, 0x02, 0x03, 0x04,                         /* 01:02:03:04 */
-    0x02, 0x00,                                     /* subframe 2 */
-    0x02, 0x00,                                     /* standard 25, reserved */
-    0x08, 0x07, 0x06, 0x05, 0x04, 0x03, 0x02, 0x01, /* capture ns */
-    0x01,                                           /* 1 stage */
-    0x03, 'c', 'a', 'm', 0xdc, 0x05, 0x00, 0x00,    /* "cam" 1500 us */
-    0x02, 0x00,                                     /* 2 subjects */
-    0x02, 0x00,                                     /* Col: 2 markers */
-    0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0xc0, 0x00, 0x00, 0x00, 0x3f, 0x00,
-    0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x01,
-    0x01, 0x00,                                     /* B: 1 marker */
-    0x00, 0x00, 0x7a, 0x44, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x7a, 0x43, 0x00,
-    0x01, 0x00,                                     /* 1 unlabelled */
-    0x00, 0x00, 0xc0, 0xbf, 0x00, 0x00, 0x20, 0x40, 0x00, 0x00, 0x40, 0x40,
+static const uint8_t golden_frame[] =
+    {
+        0x07, 0x00, 0x00, 0x00,                         /* layout id 7 */
+        0xd2, 0x04, 0x00, 0x00,                         /* frame 1234 */
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x59, 0x40, /* rate 100.0 */
+        0x01, 0x02, 0x03, 0x04,                         /* 01:02:03:04 */
+        0x02, 0x00,                                     /* subframe 2 */
+        0x02, 0x00,                                     /* standard 25, reserved */
+        0x08, 0x07, 0x06, 0x05, 0x04, 0x03, 0x02, 0x01, /* capture ns */
+        0x01,                                           /* 1 stage */
+        0x03, 'c',  'a',  'm',  0xdc, 0x05, 0x00, 0x00, /* "cam" 1500 us */
+        0x02, 0x00,                                     /* 2 subjects */
+        0x02, 0x00,                                     /* Col: 2 markers */
+        0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0xc0, 0x00, 0x00, 0x00, 0x3f,
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00,
+        0x00, 0x01, 0x01, 0x00, /* B: 1 marker */
+        0x00, 0x00, 0x7a, 0x44, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x7a, 0x43,
+        0x00, 0x01, 0x00, /* 1 unlabelled */
+        0x00, 0x00, 0xc0, 0xbf, 0x00, 0x00, 0x20, 0x40, 0x00, 0x00, 0x40, 0x40,
 };
 
 /* The frame above as one datagram: session 0x1122334455667788, seq 5. */
@@ -147,9 +148,8 @@ static bool tc_equal(const proto_ingest_timecode *a, const proto_ingest_timecode
 
 static bool frames_equal(const proto_ingest_frame *a, const proto_ingest_frame *b)
 {
-    if (a->layout_id != b->layout_id || a->frame_number != b->frame_number ||
-        a->rate != b->rate || !tc_equal(&a->tc, &b->tc) ||
-        a->capture_ns != b->capture_ns || a->nstages != b->nstages ||
+    if (a->layout_id != b->layout_id || a->frame_number != b->frame_number || a->rate != b->rate ||
+        !tc_equal(&a->tc, &b->tc) || a->capture_ns != b->capture_ns || a->nstages != b->nstages ||
         a->nsubjects != b->nsubjects || a->nmarkers != b->nmarkers ||
         a->nunlabelled != b->nunlabelled)
         return false;
@@ -165,7 +165,8 @@ static bool frames_equal(const proto_ingest_frame *a, const proto_ingest_frame *
             const proto_ingest_marker *y = &b->markers[b->subjects[s].first_marker + m];
             if (x->flags != y->flags)
                 return false;
-            if (!(x->flags & PROTO_MARKER_OCCLUDED) && (x->x != y->x || x->y != y->y || x->z != y->z))
+            if (!(x->flags & PROTO_MARKER_OCCLUDED) &&
+                (x->x != y->x || x->y != y->y || x->z != y->z))
                 return false;
         }
     for (size_t i = 0; i < a->nunlabelled; i++)
@@ -187,8 +188,13 @@ static void put_f32(uint8_t *p, float v)
 
 static void test_header_golden_bytes_both_ways(void **state)
 {
-    proto_ingest_hdr h = {.version = 1, .type = PROTO_INGEST_T_FRAME, .session = 0x1122334455667788ull,
-                          .seq = 5, .frag_index = 0, .frag_count = 1, .total_len = 100};
+    proto_ingest_hdr h = {.version = 1,
+                          .type = PROTO_INGEST_T_FRAME,
+                          .session = 0x1122334455667788ull,
+                          .seq = 5,
+                          .frag_index = 0,
+                          .frag_count = 1,
+                          .total_len = 100};
     uint8_t out[32];
     proto_ingest_hdr_encode(&h, out);
     assert_memory_equal(out, golden_frame_hdr, 32);
@@ -217,9 +223,11 @@ static void test_desc_golden_bytes_both_ways(void **state)
     golden_layout(&s);
     uint8_t buf[256];
     assert_int_equal(proto_ingest_desc_encode(&s.l, NULL, 0, NULL), (int)sizeof golden_desc);
-    assert_int_equal(proto_ingest_desc_encode(&s.l, buf, sizeof buf, NULL), (int)sizeof golden_desc);
+    assert_int_equal(proto_ingest_desc_encode(&s.l, buf, sizeof buf, NULL),
+                     (int)sizeof golden_desc);
     assert_memory_equal(buf, golden_desc, sizeof golden_desc);
-    assert_int_equal(proto_ingest_desc_encode(&s.l, buf, sizeof golden_desc - 1, NULL), PROTO_ETRUNC);
+    assert_int_equal(proto_ingest_desc_encode(&s.l, buf, sizeof golden_desc - 1, NULL),
+                     PROTO_ETRUNC);
 
     layout_store d;
     layout_store_init(&d);
@@ -322,8 +330,8 @@ static void test_subscribe_and_control_golden_bytes(void **state)
 
     uint8_t dg[1200];
     size_t len;
-    assert_int_equal(proto_ingest_fragment_into(PROTO_INGEST_T_HEARTBEAT, 0xabcdef, 0x01020304, NULL,
-                                                0, 0, dg, sizeof dg, &len, 1),
+    assert_int_equal(proto_ingest_fragment_into(PROTO_INGEST_T_HEARTBEAT, 0xabcdef, 0x01020304,
+                                                NULL, 0, 0, dg, sizeof dg, &len, 1),
                      1);
     assert_int_equal(len, 32);
     assert_memory_equal(dg, golden_heartbeat, 32);
@@ -354,8 +362,8 @@ static void test_query_iterator_splits_pairs(void **state)
     const char *q = "subjects=A,B&&bones=femur_l&flag&decimate=2&=x";
     size_t pos = 0;
     proto_query_kv kv;
-    const char *want[][2] = {{"subjects", "A,B"}, {"bones", "femur_l"}, {"flag", ""},
-                             {"decimate", "2"}, {"", "x"}};
+    const char *want[][2] = {
+        {"subjects", "A,B"}, {"bones", "femur_l"}, {"flag", ""}, {"decimate", "2"}, {"", "x"}};
     for (size_t i = 0; i < 5; i++) {
         assert_int_equal(proto_query_next(q, strlen(q), &pos, &kv), 1);
         assert_int_equal(kv.key_len, strlen(want[i][0]));
@@ -569,17 +577,28 @@ static void test_frame_rejects_hostile_values(void **state)
         uint8_t b[8];
         int rc;
     } tcs[] = {
-        {{24, 0, 0, 0, 0, 0, 2, 0}, PROTO_EFORMAT}, {{23, 59, 59, 24, 0, 0, 2, 0}, 0},
-        {{0, 60, 0, 0, 0, 0, 2, 0}, PROTO_EFORMAT}, {{0, 0, 60, 0, 0, 0, 2, 0}, PROTO_EFORMAT},
-        {{0, 0, 0, 25, 0, 0, 2, 0}, PROTO_EFORMAT}, {{0, 0, 0, 3, 4, 0, 2, 0}, PROTO_EFORMAT},
-        {{0, 0, 0, 3, 3, 0, 2, 0}, 0},              {{0, 0, 0, 0, 0, 0, 8, 0}, PROTO_EFORMAT},
-        {{0, 0, 0, 0, 0, 0, 2, 1}, PROTO_EFORMAT},  {{0, 0, 0, 0, 0, 0, 0, 0}, 0},
-        {{0, 0, 0, 1, 0, 0, 0, 0}, PROTO_EFORMAT},  {{0, 1, 0, 0, 0, 0, 3, 0}, PROTO_EFORMAT},
-        {{0, 1, 0, 1, 0, 0, 3, 0}, PROTO_EFORMAT},  {{0, 1, 0, 2, 0, 0, 3, 0}, 0},
-        {{0, 10, 0, 0, 0, 0, 3, 0}, 0},             {{0, 1, 1, 0, 0, 0, 3, 0}, 0},
-        {{0, 0, 0, 29, 0, 0, 3, 0}, 0},             {{0, 0, 0, 30, 0, 0, 3, 0}, PROTO_EFORMAT},
-        {{0, 0, 0, 59, 1, 0, 7, 0}, 0},             {{0, 0, 0, 59, 2, 0, 7, 0}, PROTO_EFORMAT},
-        {{0, 0, 0, 23, 4, 0, 1, 0}, 0},             {{0, 0, 0, 23, 5, 0, 1, 0}, PROTO_EFORMAT},
+        {{24, 0, 0, 0, 0, 0, 2, 0}, PROTO_EFORMAT},
+        {{23, 59, 59, 24, 0, 0, 2, 0}, 0},
+        {{0, 60, 0, 0, 0, 0, 2, 0}, PROTO_EFORMAT},
+        {{0, 0, 60, 0, 0, 0, 2, 0}, PROTO_EFORMAT},
+        {{0, 0, 0, 25, 0, 0, 2, 0}, PROTO_EFORMAT},
+        {{0, 0, 0, 3, 4, 0, 2, 0}, PROTO_EFORMAT},
+        {{0, 0, 0, 3, 3, 0, 2, 0}, 0},
+        {{0, 0, 0, 0, 0, 0, 8, 0}, PROTO_EFORMAT},
+        {{0, 0, 0, 0, 0, 0, 2, 1}, PROTO_EFORMAT},
+        {{0, 0, 0, 0, 0, 0, 0, 0}, 0},
+        {{0, 0, 0, 1, 0, 0, 0, 0}, PROTO_EFORMAT},
+        {{0, 1, 0, 0, 0, 0, 3, 0}, PROTO_EFORMAT},
+        {{0, 1, 0, 1, 0, 0, 3, 0}, PROTO_EFORMAT},
+        {{0, 1, 0, 2, 0, 0, 3, 0}, 0},
+        {{0, 10, 0, 0, 0, 0, 3, 0}, 0},
+        {{0, 1, 1, 0, 0, 0, 3, 0}, 0},
+        {{0, 0, 0, 29, 0, 0, 3, 0}, 0},
+        {{0, 0, 0, 30, 0, 0, 3, 0}, PROTO_EFORMAT},
+        {{0, 0, 0, 59, 1, 0, 7, 0}, 0},
+        {{0, 0, 0, 59, 2, 0, 7, 0}, PROTO_EFORMAT},
+        {{0, 0, 0, 23, 4, 0, 1, 0}, 0},
+        {{0, 0, 0, 23, 5, 0, 1, 0}, PROTO_EFORMAT},
     };
     for (size_t i = 0; i < sizeof tcs / sizeof tcs[0]; i++) {
         memcpy(tc, tcs[i].b, 8);
@@ -642,15 +661,15 @@ static void test_desc_rejects_hostile_values(void **state)
         int rc;
         long off;
     } cases[] = {
-        {4, {0x01, 0x01}, 2, PROTO_EFORMAT, 4},  /* 257 subjects */
-        {4, {0x09, 0x00}, 2, PROTO_EUNSUP, 4},   /* over capacity 8 */
-        {6, {0x00}, 1, PROTO_EFORMAT, 6},        /* empty subject name */
-        {6, {0x40}, 1, PROTO_EFORMAT, 6},        /* 64-byte name */
-        {7, {0xff}, 1, PROTO_EFORMAT, 7},        /* invalid UTF-8 */
-        {10, {0x01, 0x04}, 2, PROTO_EFORMAT, 10}, /* 1025 markers */
-        {10, {0x41, 0x00}, 2, PROTO_EUNSUP, 10}, /* 65 markers, capacity 64 */
+        {4, {0x01, 0x01}, 2, PROTO_EFORMAT, 4},           /* 257 subjects */
+        {4, {0x09, 0x00}, 2, PROTO_EUNSUP, 4},            /* over capacity 8 */
+        {6, {0x00}, 1, PROTO_EFORMAT, 6},                 /* empty subject name */
+        {6, {0x40}, 1, PROTO_EFORMAT, 6},                 /* 64-byte name */
+        {7, {0xff}, 1, PROTO_EFORMAT, 7},                 /* invalid UTF-8 */
+        {10, {0x01, 0x04}, 2, PROTO_EFORMAT, 10},         /* 1025 markers */
+        {10, {0x41, 0x00}, 2, PROTO_EUNSUP, 10},          /* 65 markers, capacity 64 */
         {18, {'L', 'A', 'S', 'I'}, 4, PROTO_EFORMAT, 18}, /* duplicate marker */
-        {23, {'C'}, 1, PROTO_EFORMAT, 22},       /* "C" is not "Col": fine, see below */
+        {23, {'C'}, 1, PROTO_EFORMAT, 22},                /* "C" is not "Col": fine, see below */
     };
     for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
         memcpy(buf, golden_desc, sizeof golden_desc);
@@ -744,15 +763,19 @@ static void test_subscribe_rejects_hostile_values(void **state)
     uint8_t buf[32];
     memcpy(buf, golden_sub, sizeof golden_sub);
     buf[4] = 0x01, buf[5] = 0x04; /* 1025 */
-    assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub, &s, &err), PROTO_EFORMAT);
+    assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub, &s, &err),
+                     PROTO_EFORMAT);
     assert_int_equal(err.offset, 4);
     memcpy(buf, golden_sub, sizeof golden_sub);
     buf[10] = 0;
-    assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub, &s, &err), PROTO_EFORMAT);
+    assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub, &s, &err),
+                     PROTO_EFORMAT);
     assert_int_equal(err.offset, 6);
     memcpy(buf, golden_sub, sizeof golden_sub);
-    buf[5] = 0; buf[4] = 0x15; /* one byte short: trailing byte */
-    assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub, &s, &err), PROTO_EFORMAT);
+    buf[5] = 0;
+    buf[4] = 0x15; /* one byte short: trailing byte */
+    assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub, &s, &err),
+                     PROTO_EFORMAT);
     assert_int_equal(err.offset, 27);
 }
 
@@ -762,11 +785,21 @@ static void test_text_validation_follows_utf8(void **state)
         const char *s;
         bool ok;
     } cases[] = {
-        {"LASI", true},          {"Jos\xc3\xa9", true},     {"\xe6\x97\xa5\xe6\x9c\xac", true},
-        {"\xf0\x9f\x98\x80", true}, {"\xc0\xaf", false},    {"\xe0\x80\xaf", false},
-        {"\xf0\x80\x80\xaf", false}, {"\xed\xb0\x80", false}, {"\xf4\x90\x80\x80", false},
-        {"\xf8\x88\x80\x80\x80", false}, {"\xc2", false},   {"a\x7f", false},
-        {"\xc2\x85", false},     {"\xc2\xa0", true},        {"tab\there", false},
+        {"LASI", true},
+        {"Jos\xc3\xa9", true},
+        {"\xe6\x97\xa5\xe6\x9c\xac", true},
+        {"\xf0\x9f\x98\x80", true},
+        {"\xc0\xaf", false},
+        {"\xe0\x80\xaf", false},
+        {"\xf0\x80\x80\xaf", false},
+        {"\xed\xb0\x80", false},
+        {"\xf4\x90\x80\x80", false},
+        {"\xf8\x88\x80\x80\x80", false},
+        {"\xc2", false},
+        {"a\x7f", false},
+        {"\xc2\x85", false},
+        {"\xc2\xa0", true},
+        {"tab\there", false},
     };
     for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++)
         if (proto_ingest_text_valid((const uint8_t *)cases[i].s, strlen(cases[i].s)) != cases[i].ok)
@@ -776,8 +809,13 @@ static void test_text_validation_follows_utf8(void **state)
 static uint8_t *mkdg(uint8_t *dg, uint8_t type, uint64_t session, uint32_t seq, uint16_t idx,
                      uint16_t count, uint32_t total, uint32_t off)
 {
-    proto_ingest_hdr h = {.version = 1, .type = type, .session = session, .seq = seq,
-                          .frag_index = idx, .frag_count = count, .total_len = total,
+    proto_ingest_hdr h = {.version = 1,
+                          .type = type,
+                          .session = session,
+                          .seq = seq,
+                          .frag_index = idx,
+                          .frag_count = count,
+                          .total_len = total,
                           .frag_offset = off};
     proto_ingest_hdr_encode(&h, dg);
     return dg;
@@ -863,7 +901,7 @@ static void test_header_rejects_hostile_values(void **state)
     expect_hdr(dg, 32 + 79, PROTO_EFORMAT, 28);
     mkdg(dg, 2, 1, 0, 2, 3, 251, 201);
     expect_hdr(dg, 32 + 50, PROTO_EFORMAT, 28); /* 201 is not 2*S */
-    mkdg(dg, 2, 1, 0, 2, 3, 130, 20); /* S = 10, last holds 110 > S */
+    mkdg(dg, 2, 1, 0, 2, 3, 130, 20);           /* S = 10, last holds 110 > S */
     expect_hdr(dg, 32 + 110, PROTO_EFORMAT, 28);
     mkdg(dg, 2, 1, 0, 1, 2, 100, 100);
     expect_hdr(dg, 32, PROTO_ETRUNC, 32); /* empty last fragment */
@@ -1006,9 +1044,8 @@ static void test_fragmenter_callback_delivers_and_stops(void **state)
     assert_int_equal(c.completed, 1);
     c.calls = 0;
     c.stop_at = 2;
-    assert_int_equal(proto_ingest_fragment(PROTO_INGEST_T_FRAME, 5, 10, b.msg, b.len, 200,
-                                           collect_cb, &c),
-                     42);
+    assert_int_equal(
+        proto_ingest_fragment(PROTO_INGEST_T_FRAME, 5, 10, b.msg, b.len, 200, collect_cb, &c), 42);
     assert_int_equal(c.calls, 2);
     proto_reasm_free(c.r);
 }

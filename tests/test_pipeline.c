@@ -81,10 +81,10 @@ static solver_subject *load_model(const char *name)
 /* A session of NFRAMES frames per subject, and the direct solve of it. */
 typedef struct session {
     size_t nsubjects;
-    solver_subject *models[2];      /* reference copies (the set owns its own) */
-    double *xyz[2];                 /* [NFRAMES][nmarkers*3] */
-    solver_pose *poses[2];          /* [NFRAMES][nbones] */
-    double *gaps[2];                /* [NFRAMES][nbones] */
+    solver_subject *models[2]; /* reference copies (the set owns its own) */
+    double *xyz[2];            /* [NFRAMES][nmarkers*3] */
+    solver_pose *poses[2];     /* [NFRAMES][nbones] */
+    double *gaps[2];           /* [NFRAMES][nbones] */
 } session;
 
 static void session_make(session *ss, size_t nsubjects, bool absent_second_every_7th)
@@ -116,7 +116,7 @@ static void session_make(session *ss, size_t nsubjects, bool absent_second_every
         for (size_t i = 0; i < NFRAMES; i++) {
             assert_int_equal(solver_synth_next(sy, ss->xyz[s] + i * nm, NULL), 0);
             if (s == 1 && absent_second_every_7th && i % 7 == 3)
-                continue;   /* not sent, so not solved either */
+                continue; /* not sent, so not solved either */
             double t = (double)(i + 1) / RATE;
             assert_int_equal(solver_solve(sv, ss->xyz[s] + i * nm, t, ss->poses[s] + i * nb,
                                           ss->gaps[s] + i * nb),
@@ -155,8 +155,8 @@ typedef struct capture {
     uint32_t last_frame;
     uint32_t last_seq;
     size_t mismatches;
-    size_t unsolved;       /* present subjects published unsolved */
-    size_t absent;         /* absent subjects published unsolved */
+    size_t unsolved; /* present subjects published unsolved */
+    size_t absent;   /* absent subjects published unsolved */
     bool absent_second_every_7th;
     bool check_poses;
 } capture;
@@ -214,10 +214,7 @@ static void fill(srv_frame *f, const session *ss, size_t i, bool absent_second_e
 }
 
 static int closed;
-static void closed_cb(srv_pipeline *p, void *arg)
-{
-    closed++;
-}
+static void closed_cb(srv_pipeline *p, void *arg) { closed++; }
 
 static void run_session(size_t workers, bool absent)
 {
@@ -225,8 +222,8 @@ static void run_session(size_t workers, bool absent)
     session_make(&ss, 2, absent);
     srv_subject_set *set = make_set(2);
     srv_pipeline_stats *st = calloc(1, sizeof *st);
-    srv_pipeline_config pc = {.workers = workers, .ring_frames = 64, .slots = 16,
-                              .frame_timeout_ms = 10000};
+    srv_pipeline_config pc = {
+        .workers = workers, .ring_frames = 64, .slots = 16, .frame_timeout_ms = 10000};
     srv_pipeline *p;
     assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
     assert_int_equal(srv_pipeline_workers(p), workers < 2 ? workers : 2);
@@ -271,8 +268,8 @@ static void run_session(size_t workers, bool absent)
     session_free(&ss);
 }
 
-static void test_two_subjects_on_two_workers_publish_every_frame_once_in_order_bit_identical(
-    void **state)
+static void
+test_two_subjects_on_two_workers_publish_every_frame_once_in_order_bit_identical(void **state)
 {
     run_session(2, false);
 }
@@ -289,7 +286,8 @@ static void test_latency_histograms_use_the_monotonic_clock_across_a_realtime_st
     session_make(&ss, 1, false);
     srv_subject_set *set = make_set(1);
     srv_pipeline_stats *st = calloc(1, sizeof *st);
-    srv_pipeline_config pc = {.workers = 1, .ring_frames = 4, .slots = 4, .frame_timeout_ms = 10000};
+    srv_pipeline_config pc = {
+        .workers = 1, .ring_frames = 4, .slots = 4, .frame_timeout_ms = 10000};
     srv_pipeline *p;
     assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
     uv_loop_t loop;
@@ -341,8 +339,8 @@ static void test_tiny_rings_and_slots_drop_and_count_and_never_block(void **stat
     session_make(&ss, 2, false);
     srv_subject_set *set = make_set(2);
     srv_pipeline_stats *st = calloc(1, sizeof *st);
-    srv_pipeline_config pc = {.workers = 1, .ring_frames = 2, .slots = 4,
-                              .frame_timeout_ms = 10000};
+    srv_pipeline_config pc = {
+        .workers = 1, .ring_frames = 2, .slots = 4, .frame_timeout_ms = 10000};
     srv_pipeline *p;
     assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
     uv_loop_t loop;
@@ -396,8 +394,8 @@ static void test_close_with_frames_in_flight_drops_them_and_closes_cleanly(void 
     session_make(&ss, 2, false);
     srv_subject_set *set = make_set(2);
     srv_pipeline_stats *st = calloc(1, sizeof *st);
-    srv_pipeline_config pc = {.workers = 2, .ring_frames = 64, .slots = 32,
-                              .frame_timeout_ms = 10000};
+    srv_pipeline_config pc = {
+        .workers = 2, .ring_frames = 64, .slots = 32, .frame_timeout_ms = 10000};
     srv_pipeline *p;
     assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
     uv_loop_t loop;
@@ -432,8 +430,8 @@ static void test_steady_state_allocates_nothing_per_frame(void **state)
     session_make(&ss, 2, false);
     srv_subject_set *set = make_set(2);
     srv_pipeline_stats *st = calloc(1, sizeof *st);
-    srv_pipeline_config pc = {.workers = 2, .ring_frames = 64, .slots = 16,
-                              .frame_timeout_ms = 10000};
+    srv_pipeline_config pc = {
+        .workers = 2, .ring_frames = 64, .slots = 16, .frame_timeout_ms = 10000};
     srv_pipeline *p;
     assert_int_equal(srv_pipeline_new(set, &pc, st, &p), 0);
     uv_loop_t loop;
@@ -456,7 +454,7 @@ static void test_steady_state_allocates_nothing_per_frame(void **state)
     }
     while (c.published < NFRAMES)
         uv_run(&loop, UV_RUN_ONCE);
-    assert_true(before > 0);   /* the counter sees the set-up allocations */
+    assert_true(before > 0); /* the counter sees the set-up allocations */
     size_t allocs = atomic_load(&nallocs) - before;
     assert_int_equal(c.mismatches, 0);
     assert_int_equal(allocs, 0);
@@ -545,13 +543,10 @@ static const srv_output_ops to_ops = {
     .close = to_close,
 };
 
-static void clear_cache(void *cache)
-{
-    (*(int *)cache)++;
-}
+static void clear_cache(void *cache) { (*(int *)cache)++; }
 
-static void test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly(
-    void **state)
+static void
+test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_cleanly(void **state)
 {
     srv_log_set_level(SRV_LOG_WARN);
     srv_config cfg;
@@ -603,18 +598,17 @@ static void test_daemon_demo_feed_reaches_an_output_through_a_reload_and_closes_
              (unsigned long long)srv_counter_get(&st->frames_published));
     assert_non_null(strstr(txt.buf, want));
     assert_non_null(strstr(txt.buf, "bonecap_receive_to_publish_seconds_bucket{le=\"+Inf\"}"));
-    assert_null(strstr(txt.buf, "bonecap_test_output"));   /* closed outputs are gone */
+    assert_null(strstr(txt.buf, "bonecap_test_output")); /* closed outputs are gone */
     srv_text_fini(&txt);
     srv_daemon_free(d);
     assert_int_equal(uv_loop_close(&loop), 0);
 }
 
-
 /* ---- UDP ingest over loopback ---- */
 
 typedef struct udp_capture {
     srv_output base;
-    const session *ss;           /* expected poses: of the float-rounded markers */
+    const session *ss; /* expected poses: of the float-rounded markers */
     size_t frames, mismatches, want;
     srv_daemon *d;
     uv_timer_t guard;
@@ -651,7 +645,10 @@ static void uc_close(srv_output *o, void (*done)(srv_output *o))
 }
 
 static const srv_output_ops uc_ops = {
-    .kind = "test", .skeleton = uc_skeleton, .frame = uc_frame, .close = uc_close,
+    .kind = "test",
+    .skeleton = uc_skeleton,
+    .frame = uc_frame,
+    .close = uc_close,
 };
 
 static void guard_cb(uv_timer_t *t)
@@ -689,8 +686,8 @@ static void send_msg(sender *snd, uint8_t type, const uint8_t *msg, size_t len)
                                        PROTO_INGEST_DGRAM_MAX, lens, 8);
     assert_true(n >= 1);
     for (int k = 0; k < n; k++) {
-        uv_buf_t b = uv_buf_init((char *)bufs + (size_t)k * PROTO_INGEST_DGRAM_MAX,
-                                 (unsigned)lens[k]);
+        uv_buf_t b =
+            uv_buf_init((char *)bufs + (size_t)k * PROTO_INGEST_DGRAM_MAX, (unsigned)lens[k]);
         assert_int_equal(uv_udp_try_send(&snd->udp, &b, 1, (const struct sockaddr *)&snd->to),
                          (int)lens[k]);
     }
@@ -715,8 +712,8 @@ static void test_udp_ingest_frames_reach_an_output_solved_like_the_direct_solve(
             for (size_t k = 0; k < nm; k += 3)
                 if (isnan(x[k]) || isnan(x[k + 1]) || isnan(x[k + 2]))
                     x[k] = x[k + 1] = x[k + 2] = NAN;
-            assert_int_equal(solver_solve(sv, x, (double)(1001 + i) / RATE,
-                                          ss.poses[s] + i * nb, ss.gaps[s] + i * nb),
+            assert_int_equal(solver_solve(sv, x, (double)(1001 + i) / RATE, ss.poses[s] + i * nb,
+                                          ss.gaps[s] + i * nb),
                              0);
         }
         solver_free(sv);
@@ -806,7 +803,7 @@ static void test_udp_ingest_frames_reach_an_output_solved_like_the_direct_solve(
                 }
             }
             if (s == 0)
-                mk[fr.nmarkers++] = (proto_ingest_marker){1, 2, 3, 0};   /* EXTRA */
+                mk[fr.nmarkers++] = (proto_ingest_marker){1, 2, 3, 0}; /* EXTRA */
             f0->nmarkers = fr.nmarkers - f0->first_marker;
         }
         len = proto_ingest_frame_encode(&fr, msg, sizeof msg, NULL);
@@ -888,7 +885,7 @@ static void test_udp_ingest_new_senders_never_evict_a_streaming_one(void **state
     l.nsubjects = 1;
     static uint8_t desc[PROTO_INGEST_MSG_MAX], msg[PROTO_INGEST_MSG_MAX];
     int dlen = proto_ingest_desc_encode(&l, desc, sizeof desc, NULL);
-    assert_true(dlen > 0 && dlen < 1000);   /* one datagram */
+    assert_true(dlen > 0 && dlen < 1000); /* one datagram */
 
     static proto_ingest_subject_frame sf[1];
     static proto_ingest_marker mk[256];

@@ -66,10 +66,10 @@ static int setup(void **state)
     for (size_t f = 0; f < NF; f++)
         for (size_t p = 0; p < NP; p++)
             for (int k = 0; k < 3; k++)
-                xyz[(f * NP + p) * 3 + k] = missing(f, p) ? NAN
-                                                          : (float)(100.0 * (double)p + 1.1 * k
-                                                                    + 0.123457 * (double)f
-                                                                    - 417.3);
+                xyz[(f * NP + p) * 3 + k] =
+                    missing(f, p)
+                        ? NAN
+                        : (float)(100.0 * (double)p + 1.1 * k + 0.123457 * (double)f - 417.3);
     proto_c3d_spec spec = {RATE, FIRST, NF, NP, labels, xyz, NULL, 84, false};
     uint8_t *buf;
     size_t len;
@@ -97,10 +97,7 @@ static int setup(void **state)
     return 0;
 }
 
-static int teardown(void **state)
-{
-    return tu_remove_tree(tmpdir);
-}
+static int teardown(void **state) { return tu_remove_tree(tmpdir); }
 
 /* ---- running bonecap while receiving ---- */
 
@@ -244,10 +241,7 @@ static int run_replay(int fd, const char *const *args, rx *r)
     return WIFEXITED(status) ? WEXITSTATUS(status) : 128;
 }
 
-static const float *file_xyz(size_t f, size_t p)
-{
-    return xyz + (f * NP + p) * 3;
-}
+static const float *file_xyz(size_t f, size_t p) { return xyz + (f * NP + p) * 3; }
 
 /* ---- tests ---- */
 
@@ -259,8 +253,8 @@ static void test_replay_sends_description_then_every_frame_exactly(void **state)
     rx r;
     rx_init(&r);
     int64_t t0 = tu_real_ns();
-    const char *args[] = {"replay", small_c3d, "--to", to, "--speed", "10", "--session", "0x5eed",
-                          NULL};
+    const char *args[] = {"replay", small_c3d,   "--to",   to,  "--speed",
+                          "10",     "--session", "0x5eed", NULL};
     assert_int_equal(run_replay(fd, args, &r), 0);
     int64_t t1 = tu_real_ns();
 
@@ -341,8 +335,9 @@ static void test_replay_honours_start_end_and_subject(void **state)
     snprintf(to, sizeof to, "127.0.0.1:%d", port);
     rx r;
     rx_init(&r);
-    const char *args[] = {"replay", small_c3d, "--to", to, "--speed", "10", "--start", "20",
-                          "--end", "29", "--subject", "Bob", "--rate-hz", "200", "--quiet", NULL};
+    const char *args[] = {"replay",    small_c3d, "--to",    to,   "--speed",   "10",
+                          "--start",   "20",      "--end",   "29", "--subject", "Bob",
+                          "--rate-hz", "200",     "--quiet", NULL};
     assert_int_equal(run_replay(fd, args, &r), 0);
     assert_true(r.desc_first);
     assert_int_equal(r.nframes, 10);
@@ -362,7 +357,8 @@ static void test_replay_honours_start_end_and_subject(void **state)
     for (size_t i = 0; i < 10; i++)
         for (size_t m = 0; m < 2; m++) {
             assert_int_equal(r.frames[i]->markers[m].flags, 0);
-            assert_memory_equal(&r.frames[i]->markers[m].z, &file_xyz(9 + i, 4 + m)[2], sizeof(float));
+            assert_memory_equal(&r.frames[i]->markers[m].z, &file_xyz(9 + i, 4 + m)[2],
+                                sizeof(float));
         }
     rx_fini(&r);
     close(fd);
@@ -374,8 +370,8 @@ static void test_replay_loops_with_the_files_numbers(void **state)
     int port, fd = udp_bind(&port);
     char to[64];
     snprintf(to, sizeof to, "127.0.0.1:%d", port);
-    char *argv[] = {bonecap, "replay", small_c3d, "--to", to, "--speed", "20", "--loop",
-                    "--start", "11", "--end", "15", NULL};
+    char *argv[] = {bonecap,  "replay",  small_c3d, "--to",  to,   "--speed", "20",
+                    "--loop", "--start", "11",      "--end", "15", NULL};
     pid_t pid = tu_spawn(argv, tmpdir, "");
     proto_reasm_config cfg = {16, PROTO_INGEST_MSG_MAX, 32};
     proto_reasm *ra;
@@ -448,13 +444,16 @@ static void test_replay_bad_arguments_give_one_clear_line(void **state)
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --speed 0", bonecap, small_c3d);
     assert_int_equal(tu_run(cmd, tmpdir), 2);
-    tu_assert_file_has(tmpdir, "err", "bonecap replay: --speed: expected a number in (0, 1000], got '0'");
+    tu_assert_file_has(tmpdir, "err",
+                       "bonecap replay: --speed: expected a number in (0, 1000], got '0'");
 
     snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:99999", bonecap, small_c3d);
     assert_int_equal(tu_run(cmd, tmpdir), 2);
-    tu_assert_file_has(tmpdir, "err", "bonecap replay: --to: expected HOST:PORT, got '127.0.0.1:99999'");
+    tu_assert_file_has(tmpdir, "err",
+                       "bonecap replay: --to: expected HOST:PORT, got '127.0.0.1:99999'");
 
-    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --start 30 --end 20", bonecap, small_c3d);
+    snprintf(cmd, sizeof cmd, "%s replay %s --to 127.0.0.1:9 --start 30 --end 20", bonecap,
+             small_c3d);
     assert_int_equal(tu_run(cmd, tmpdir), 2);
     tu_assert_file_has(tmpdir, "err", "bonecap replay: --start 30 is after --end 20");
 

@@ -60,7 +60,7 @@ static void test_ring_wraps_around_many_times_in_order(void **state)
     assert_int_equal(srv_ring_init(&r, 8), 0);
     uintptr_t next_in = 1, next_out = 1;
     for (int round = 0; round < 1000; round++) {
-        int n = 1 + round % 4;   /* at most 4 queued before, so never full */
+        int n = 1 + round % 4; /* at most 4 queued before, so never full */
         for (int k = 0; k < n; k++)
             assert_true(srv_ring_push(&r, ITEM(next_in++)));
         int m = 1 + (round * 7) % n;
@@ -105,8 +105,8 @@ static void test_ring_indices_wrap_past_size_max(void **state)
 
 typedef struct stress {
     srv_ring ring;
-    uint64_t pushed;     /* producer: items accepted */
-    uint64_t refused;    /* producer: pushes refused (full) */
+    uint64_t pushed;  /* producer: items accepted */
+    uint64_t refused; /* producer: pushes refused (full) */
 } stress;
 
 static void producer(void *arg)

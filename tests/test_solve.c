@@ -71,7 +71,7 @@ static void assert_below_(double a, double lim, const char *what, const char *fi
 typedef struct rng {
     uint64_t s;
 } rng;
-static double rng_u(rng *r)   /* [0, 1) */
+static double rng_u(rng *r) /* [0, 1) */
 {
     /* splitmix64 */
     uint64_t z = (r->s += 0x9e3779b97f4a7c15ull);
@@ -127,10 +127,7 @@ static double qerr_deg(const double a[4], const double b[4])
 
 /* Base orientation: bone x anterior = world x, y proximal = world z (up),
  * z right = world -y (facing +x). */
-static void base_q(double q[4])
-{
-    quat_axis_deg(q, 1, 0, 0, 90);
-}
+static void base_q(double q[4]) { quat_axis_deg(q, 1, 0, 0, 90); }
 
 /* Adds a bone placed relative to its parent's rest pose: its origin at jl
  * (parent-local), its rest rotation the parent's times qrel. */
@@ -186,7 +183,7 @@ static solver_subject *chain_subject(void)
     vm_quat_identity(id);
     base_q(q);
     double yaw[4];
-    quat_axis_deg(yaw, 0, 1, 0, 7);   /* a little turned, so nothing is axis-aligned */
+    quat_axis_deg(yaw, 0, 1, 0, 7); /* a little turned, so nothing is axis-aligned */
     vm_quat_mul(q, q, yaw);
     int pel = add_bone(s, "pelvis", -1, 120, -35, 950, q, 0);
     quat_axis_deg(q, 1, 0, 0, -4);
@@ -238,7 +235,7 @@ static solver_subject *fullbody_subject(void)
     add_marker(s, "LPSI", pel, -120, 40, -45);
     add_marker(s, "RPSI", pel, -120, 40, 45);
     for (int side = 0; side < 2; side++) {
-        double z = side ? 1 : -1;   /* right is +z */
+        double z = side ? 1 : -1; /* right is +z */
         const char *S = side ? "R" : "L";
         const char *sfx = side ? "_r" : "_l";
         char n[SOLVER_NAME_MAX], m[SOLVER_NAME_MAX];
@@ -653,7 +650,7 @@ static void fullbody_random_joints(const solver_subject *s, rng *r, double J[][4
         if (!strncmp(n, "toes", 4) || !strncmp(n, "clavicle", 8))
             continue;
         if (!strncmp(n, "hand", 4)) {
-            rng_hinge(r, J[i], 40 / DEG);   /* one marker: a hinge is observable */
+            rng_hinge(r, J[i], 40 / DEG); /* one marker: a hinge is observable */
             continue;
         }
         rng_rot(r, J[i], 35 / DEG);
@@ -744,7 +741,7 @@ static void test_solve_with_half_millimetre_noise_stays_within_bounds(void **sta
                     mm[i], em[i]);
         assert_below(deg[i], 1.3);
         assert_below(mm[i], 1.7);
-        assert_true(deg[i] > 0.1);   /* the noise is really there */
+        assert_true(deg[i] > 0.1); /* the noise is really there */
     }
     /* The pelvis fit averages four markers. */
     assert_below(deg[C_PELVIS], 0.35);
@@ -790,11 +787,11 @@ static void test_occlusion_switches_to_anchored_and_two_point_fits(void **state)
         rng_hinge(&r, J[C_TIBIA_R], 40 / DEG);
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
-        hide(s, xyz, "RPSI");   /* pelvis: 3 markers */
-        hide(s, xyz, "RKNE");   /* femur_r: hip anchor + RTHI */
-        hide(s, xyz, "RTIB");   /* tibia_r: knee anchor + RANK */
-        hide(s, xyz, "LTIB");   /* tibia_l: knee anchor + LANK */
-        solver_reset(sv); /* independent random poses: each frame a new stream */
+        hide(s, xyz, "RPSI"); /* pelvis: 3 markers */
+        hide(s, xyz, "RKNE"); /* femur_r: hip anchor + RTHI */
+        hide(s, xyz, "RTIB"); /* tibia_r: knee anchor + RANK */
+        hide(s, xyz, "LTIB"); /* tibia_l: knee anchor + LANK */
+        solver_reset(sv);     /* independent random poses: each frame a new stream */
         assert_int_equal(solver_solve(sv, xyz, f * 0.01, o, gaps), SOLVER_OK);
         check_exact(s, &truth, o, gaps, 1e-6, 1e-6);
         const int want[C_NB] = {3, 1, 1, 2, 0, 1, 1};
@@ -813,7 +810,7 @@ static void test_occlusion_switches_to_anchored_and_two_point_fits(void **state)
         random_root(&r, rq, rp);
         chain_random_joints(&r, J);
         quat_axis_deg(J[C_FEMUR_R], s->markers[rthi].pos[0], s->markers[rthi].pos[1],
-                      s->markers[rthi].pos[2], 25);   /* pure roll */
+                      s->markers[rthi].pos[2], 25); /* pure roll */
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
         hide(s, xyz, "RKNE");
@@ -895,11 +892,11 @@ static void test_hidden_bone_is_predicted_then_lost_then_recovers(void **state)
     double J[NB_MAX][4], rq[4], rp[3], xyz[3 * NM_MAX], gaps[NB_MAX];
     solver_pose o[NB_MAX], prev[NB_MAX];
     pose_set truth;
-    const double dt = 1.0 / 128;   /* exact in binary: frame 12 is 0.09375 s after */
+    const double dt = 1.0 / 128; /* exact in binary: frame 12 is 0.09375 s after */
     quat_axis_deg(rq, 0, 0, 1, 20);
     identity_joints(J, C_NB);
     quat_axis_deg(J[C_FEMUR_R], 0, 0, 1, 15);
-    const int last_tracked = 9;   /* frames 10..29 are hidden */
+    const int last_tracked = 9; /* frames 10..29 are hidden */
     for (int f = 0; f < 40; f++) {
         double t = f * dt;
         vm_set(rp, 1300 * t, 100 * t, 950);
@@ -959,7 +956,7 @@ static void test_root_prediction_extrapolates_and_children_stay_tracked(void **s
     base_q(base);
     for (int f = 0; f < 24; f++) {
         double t = f * dt;
-        quat_axis_deg(spin, 0.2, 0.1, 1, 90 * t);   /* 90 deg/s about a fixed world axis */
+        quat_axis_deg(spin, 0.2, 0.1, 1, 90 * t); /* 90 deg/s about a fixed world axis */
         vm_quat_mul(rq, spin, base);
         vm_set(rp, 1300 * t, -200 * t, 950 + 50 * t);
         fk(s, rq, rp, J, &truth);
@@ -1064,7 +1061,7 @@ static void test_roll_marker_recovers_a_twisted_two_point_bone(void **state)
         random_root(&r, rq, rp);
         identity_joints(J, C_NB);
         quat_axis_deg(J[C_FEMUR_L], lkne[0], lkne[1], lkne[2], 30);
-        quat_axis_deg(J[C_TIBIA_L], 0, 0, 1, 30);   /* undoes the rest flexion */
+        quat_axis_deg(J[C_TIBIA_L], 0, 0, 1, 30); /* undoes the rest flexion */
         fk(s, rq, rp, J, &truth);
         marker_xyz(s, &truth, xyz);
         assert_int_equal(solver_solve(sv, xyz, 1 + f * 0.01, o, gaps), SOLVER_OK);
@@ -1164,7 +1161,7 @@ static void test_anchor_marker_slides_the_joint(void **state)
     vm_mat_mulv(m, R, s->markers[lasi].pos);
     vm_add(m, m, o[C_PELVIS].p);
     vm_sub(dev, xyz + 3 * lasi, m);
-    assert_true(vm_norm(dev) > 3);   /* the fit leaves a real residual */
+    assert_true(vm_norm(dev) > 3); /* the fit leaves a real residual */
     vm_add(j, j, dev);
     /* femur_l has 2 own markers + the anchor: 3 points, so the anchor is
      * matched in the least-squares sense; its gap is measured from the slid
@@ -1278,7 +1275,7 @@ static void test_solve_never_allocates(void **state)
         marker_xyz(s, &truth, xyz);
         for (size_t k = 0; k < s->nmarkers; k++)
             if (rng_u(&r) < 0.2)
-                xyz[3 * k + 1] = NAN;   /* every mode: fits, two-point, prediction */
+                xyz[3 * k + 1] = NAN; /* every mode: fits, two-point, prediction */
         nallocs = 0;
         count_allocs = 1;
         int rc = solver_solve(sv, xyz, f * 0.01, o, gaps);

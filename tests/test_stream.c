@@ -86,7 +86,13 @@ static void test_timecode(void **state)
 
 static void test_names_escaped_exactly_and_truncation_still_refused(void **state)
 {
-    proto_subject_frame s = {"q\"b\\s\x01" "e", 0, bones, 0, NULL, NULL};
+    proto_subject_frame s = {"q\"b\\s\x01"
+                             "e",
+                             0,
+                             bones,
+                             0,
+                             NULL,
+                             NULL};
     proto_frame f = {7, 100, "00:00:00:07", 1, &s};
     char buf[256];
     int n = proto_frame_json(&f, PROTO_UNITS_MM, buf, sizeof buf);

@@ -89,7 +89,7 @@ static void test_new_and_finish_build_a_subject_in_code(void **state)
     solver_bone *f = &s->bones[s->nbones++];
     strcpy(f->name, "femur_l");
     f->parent = 0;
-    vm_set(f->rest_p, 100, 290, 870);   /* 90 along world y, 80 down */
+    vm_set(f->rest_p, 100, 290, 870); /* 90 along world y, 80 down */
     vm_set(f->distal, 0, -420, 0);
     solver_marker *m = &s->markers[s->nmarkers++];
     strcpy(m->name, "LKNE");
@@ -172,7 +172,7 @@ static void test_good_subject_loads_with_exact_values(void **state)
     }
     const solver_bone *pel = &s->bones[0], *fl = &s->bones[1], *fr = &s->bones[2];
     assert_near(pel->rest_p[2], 950, 0);
-    assert_near(pel->rest_q[0], sqrt(0.5), 1e-15);   /* 0.7071067812 normalised */
+    assert_near(pel->rest_q[0], sqrt(0.5), 1e-15); /* 0.7071067812 normalised */
     assert_near(pel->length, 130, 1e-12);
     assert_string_equal(pel->unity, "Hips");
     assert_string_equal(pel->mesh, "meshes/pelvis.stl");
@@ -181,8 +181,8 @@ static void test_good_subject_loads_with_exact_values(void **state)
     assert_near(fl->distal[1], -420, 0);
     assert_near(fl->length, 420, 1e-12);
     assert_near(fl->joint_weight, 20, 0);
-    assert_int_equal(fl->roll_ref, 4);          /* LTHI */
-    assert_int_equal(fr->roll_ref, 6);          /* RTHI */
+    assert_int_equal(fl->roll_ref, 4); /* LTHI */
+    assert_int_equal(fr->roll_ref, 6); /* RTHI */
     assert_int_equal(s->bones[3].roll_ref, -1);
     assert_string_equal(fl->models_json, "{\"skid\":{\"sigma_mm\":4.5,\"markers\":[\"LTHI\"]}}");
     assert_string_equal(s->bones[5].mesh, "");
@@ -190,7 +190,7 @@ static void test_good_subject_loads_with_exact_values(void **state)
     assert_near(fl->joint_in_parent[0], 0, 1e-9);
     assert_near(fl->joint_in_parent[1], 0, 1e-9);
     assert_near(fl->joint_in_parent[2], -85, 1e-9);
-    assert_near(s->bones[3].joint_in_parent[1], -420, 1e-9);   /* knee below the hip */
+    assert_near(s->bones[3].joint_in_parent[1], -420, 1e-9); /* knee below the hip */
     assert_near(fl->rest_q_rel[3], 1, 1e-9);
     /* talus q (0.5, 0.5, 0.5, 0.5) relative to the tibia's x+90. */
     double want[4], qc[4];
@@ -279,7 +279,7 @@ static void test_metres_are_scaled_to_mm(void **state)
     assert_near(m->bones[1].rest_p[2], 950, 1e-9);
     assert_near(m->markers[5].pos[1], -420, 1e-9);
     assert_near(m->marker_diameter, 14, 1e-12);
-    assert_near(m->predict_max_s, 0.1, 0);   /* seconds are not a length */
+    assert_near(m->predict_max_s, 0.1, 0); /* seconds are not a length */
     assert_same_subject(m, mm, 1e-9);
     /* dump always writes mm */
     char *text = solver_subject_dump(m);
@@ -347,7 +347,8 @@ static const bad_case bad_cases[] = {
     {"unknown_key", SOLVER_ESCHEMA, "$.bones[1].parnet", 8, 25,
      "unknown key 'parnet' (did you mean 'parent'?)"},
     {"unknown_parent", SOLVER_ESCHEMA, "$.bones[1].parent", 8, 35, "unknown bone 'pelvs'"},
-    {"parent_type", SOLVER_ESCHEMA, "$.bones[1].parent", 8, 35, "expected a string, got an integer"},
+    {"parent_type", SOLVER_ESCHEMA, "$.bones[1].parent", 8, 35,
+     "expected a string, got an integer"},
     {"cycle", SOLVER_ESCHEMA, "$.bones[1].parent", 7, 35,
      "parent cycle: talus_l -> tibia_l -> femur_l -> talus_l"},
     {"self_parent", SOLVER_ESCHEMA, "$.bones[0].parent", 4, 34, "parent cycle: pelvis -> pelvis"},
@@ -382,7 +383,7 @@ static void test_bad_fixtures_report_path_and_position(void **state)
         size_t len;
         snprintf(path, sizeof path, FIXTURES "bad/%s.json", c->file);
         char *buf = tu_slurp(NULL, path, &len);
-        solver_subject *s = (solver_subject *)&len;   /* must stay untouched */
+        solver_subject *s = (solver_subject *)&len; /* must stay untouched */
         solver_error e;
         int rc = solver_subject_parse(buf, len, path, &s, &e);
         if (rc != c->rc || strcmp(e.path, c->path) != 0 || e.line != c->line ||
@@ -459,7 +460,7 @@ static void test_dump_parses_back_to_the_same_subject(void **state)
     assert_int_equal(parse_str(t1, &b, &e), 0);
     assert_same_subject(a, b, 0);
     char *t2 = solver_subject_dump(b);
-    assert_string_equal(t1, t2);   /* the written text is a fixed point */
+    assert_string_equal(t1, t2); /* the written text is a fixed point */
     free(t1);
     free(t2);
     solver_subject_free(b);
@@ -550,9 +551,7 @@ static void test_mutants_never_crash(void **state)
                     n++;
                 }
                 break;
-            case 3: /* truncate */
-                n = at;
-                break;
+            case 3: /* truncate */ n = at; break;
             default: { /* change a digit, keeping the JSON valid more often */
                 for (size_t j = at; j < n; j++)
                     if (buf[j] >= '0' && buf[j] <= '9') {

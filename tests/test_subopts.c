@@ -54,7 +54,8 @@ static void test_every_option_parses(void **state)
     assert_string_equal(o.bones[1], "pelvis");
     char key[256];
     srv_subopts_key(&o, key, sizeof key);
-    assert_string_equal(key, "format=binary&units=mm&axes=yup-left&subjects=Al B,Zed&bones=femur_l,pelvis");
+    assert_string_equal(
+        key, "format=binary&units=mm&axes=yup-left&subjects=Al B,Zed&bones=femur_l,pelvis");
     assert_int_equal(parse("axes=yup&units=m&format=json&subjects=A+B", &o, err), 0);
     assert_int_equal(o.axes, PROTO_AXES_YUP);
     assert_string_equal(o.subjects[0], "A B");
@@ -108,8 +109,9 @@ static void test_bad_values_are_named(void **state)
     expect_error("decimate=", "decimate: empty value");
     expect_error("decimate", "decimate: empty value");
     expect_error("filter=lowpass", "filter: 'lowpass' is not none (no filters yet)");
-    expect_error("color=red",
-                 "'color': unknown option (format, units, axes, decimate, subjects, bones, filter)");
+    expect_error(
+        "color=red",
+        "'color': unknown option (format, units, axes, decimate, subjects, bones, filter)");
     expect_error("units=m&units=mm", "units: given twice");
     expect_error("bones=a,,b", "bones: empty name in the list");
     expect_error("subjects=%zz", "subjects: bad percent-escape or control character");

@@ -41,10 +41,10 @@ static void assert_double_near(double got, double want, double tol, const char *
 typedef struct bone_spec {
     const char *name;
     const char *parent;
-    double p[3];       /* rest origin, world mm */
-    double y[3];       /* proximal axis in world (distal -> proximal) */
-    double len;        /* mm, distal at -len along y */
-    double r;          /* marker offset from the bone axis, mm */
+    double p[3]; /* rest origin, world mm */
+    double y[3]; /* proximal axis in world (distal -> proximal) */
+    double len;  /* mm, distal at -len along y */
+    double r;    /* marker offset from the bone axis, mm */
     const char *unity;
 } bone_spec;
 
@@ -232,9 +232,9 @@ static void test_bones_get_roles_and_sides_from_names(void **state)
         const char *bone, *role;
         int side;
     } want[] = {
-        {"pelvis", "pelvis", 0},     {"thorax", "trunk", 0},       {"head", "head", 0},
-        {"femur_l", "femur", -1},    {"tibia_r", "tibia", 1},      {"foot_l", "foot", -1},
-        {"humerus_r", "humerus", 1}, {"ulna_l", "ulna", -1},       {"radius_l", "radius", -1},
+        {"pelvis", "pelvis", 0},     {"thorax", "trunk", 0},  {"head", "head", 0},
+        {"femur_l", "femur", -1},    {"tibia_r", "tibia", 1}, {"foot_l", "foot", -1},
+        {"humerus_r", "humerus", 1}, {"ulna_l", "ulna", -1},  {"radius_l", "radius", -1},
         {"forearm_r", "radius", 1},  {"hand_l", "hand", -1},
     };
     for (size_t i = 0; i < sizeof want / sizeof want[0]; i++) {
@@ -397,17 +397,17 @@ static void test_motions_reach_their_documented_ranges(void **state)
 
 typedef struct pair_stats {
     const solver_subject *s;
-    solver_synth *ref;     /* same seed without the effect under test */
+    solver_synth *ref; /* same seed without the effect under test */
     double *ref_xyz;
     double sum, sum2, maxd;
     size_t n, missing, runs;
     bool *prev_missing;
-    double max_ratio;      /* skid: |d| / skid_mm, worst */
+    double max_ratio; /* skid: |d| / skid_mm, worst */
     double skid_mm;
 } pair_stats;
 
-static void collect(const solver_subject *s, size_t f, const double *xyz,
-                    const solver_pose *truth, void *arg)
+static void collect(const solver_subject *s, size_t f, const double *xyz, const solver_pose *truth,
+                    void *arg)
 {
     (void)f;
     pair_stats *st = arg;
@@ -754,9 +754,9 @@ static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **
     assert_int_equal(fclose(f), 0);
     free(json);
 
-    const char *argv[] = {"synth", "--model", model, "--motion", "walk", "--seconds", "0.5",
-                          "--rate", "100", "--noise-mm", "0.5", "--occlude", "0.1", "--seed", "9",
-                          "-o", out, "--quiet"};
+    const char *argv[] = {"synth", "--model", model, "--motion",   "walk", "--seconds",
+                          "0.5",   "--rate",  "100", "--noise-mm", "0.5",  "--occlude",
+                          "0.1",   "--seed",  "9",   "-o",         out,    "--quiet"};
     assert_int_equal(run_cmd(sizeof argv / sizeof argv[0], argv), 0);
 
     /* the C3D holds exactly what the generator gives for the same options */
@@ -799,7 +799,8 @@ static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **
     buf = (uint8_t *)tu_slurp(NULL, truth_path, &len);
     size_t lines = 0;
     char *save = NULL;
-    for (char *line = strtok_r((char *)buf, "\n", &save); line; line = strtok_r(NULL, "\n", &save)) {
+    for (char *line = strtok_r((char *)buf, "\n", &save); line;
+         line = strtok_r(NULL, "\n", &save)) {
         json_error_t jerr;
         json_t *o = json_loads(line, 0, &jerr);
         assert_non_null(o);
@@ -833,20 +834,22 @@ static void test_cmd_synth_writes_c3d_and_truth_that_match_the_generator(void **
     proto_trial_free(t);
 
     /* misuse is exit status 2, naming the option */
-    const char *bad_rate[] = {"synth", "--model", model, "--motion", "walk", "--seconds", "1",
-                              "--rate", "0", "-o", out};
+    const char *bad_rate[] = {"synth", "--model", model, "--motion", "walk", "--seconds",
+                              "1",     "--rate",  "0",   "-o",       out};
     assert_int_equal(run_cmd(sizeof bad_rate / sizeof bad_rate[0], bad_rate), 2);
-    const char *bad_motion[] = {"synth", "--model", model, "--motion", "jog", "--seconds", "1",
-                                "--rate", "100", "-o", out};
+    const char *bad_motion[] = {"synth", "--model", model, "--motion", "jog", "--seconds",
+                                "1",     "--rate",  "100", "-o",       out};
     assert_int_equal(run_cmd(sizeof bad_motion / sizeof bad_motion[0], bad_motion), 2);
-    const char *no_out[] = {"synth", "--model", model, "--motion", "rom", "--seconds", "1",
-                            "--rate", "100"};
+    const char *no_out[] = {"synth",     "--model", model,    "--motion", "rom",
+                            "--seconds", "1",       "--rate", "100"};
     assert_int_equal(run_cmd(sizeof no_out / sizeof no_out[0], no_out), 2);
-    const char *bad_occ[] = {"synth", "--model", model, "--motion", "rom", "--seconds", "1",
-                             "--rate", "100", "--occlude", "1", "-o", out};
+    const char *bad_occ[] = {"synth",  "--model", model,       "--motion", "rom", "--seconds", "1",
+                             "--rate", "100",     "--occlude", "1",        "-o",  out};
     assert_int_equal(run_cmd(sizeof bad_occ / sizeof bad_occ[0], bad_occ), 2);
-    const char *no_model[] = {"synth", "--model", "/nonexistent/model.json", "--motion", "rom",
-                              "--seconds", "1", "--rate", "100", "-o", out};
+    const char *no_model[] = {"synth",    "--model", "/nonexistent/model.json",
+                              "--motion", "rom",     "--seconds",
+                              "1",        "--rate",  "100",
+                              "-o",       out};
     assert_int_equal(run_cmd(sizeof no_model / sizeof no_model[0], no_model), 1);
 
     remove(c3d);

@@ -45,10 +45,7 @@ static int setup(void **state)
     return 0;
 }
 
-static int teardown(void **state)
-{
-    return tu_remove_tree(tmpdir);
-}
+static int teardown(void **state) { return tu_remove_tree(tmpdir); }
 
 /* ---- child process ---- */
 
@@ -176,10 +173,7 @@ static void ws_send(int fd, bool fin, int opcode, const void *data, size_t len)
     free(b);
 }
 
-static void ws_text(int fd, const char *s)
-{
-    ws_send(fd, true, 1, s, strlen(s));
-}
+static void ws_text(int fd, const char *s) { ws_send(fd, true, 1, s, strlen(s)); }
 
 /* Reads one client frame; asserts it is masked; returns the opcode and
  * unmasks the payload into buf (len in *n). -1 on EOF/timeout. */
@@ -263,7 +257,8 @@ static void handshake(int fd, char *req, size_t size, const char *accept_overrid
 static const char *skeleton_json =
     "{\"type\":\"skeleton\",\"skeleton\":1,\"units\":\"mm\",\"axes\":\"zup\",\"subjects\":["
     "{\"name\":\"Test\",\"index\":0,\"generation\":1,\"bones\":["
-    "{\"index\":0,\"name\":\"pelvis\",\"parent\":-1},{\"index\":1,\"name\":\"femur_l\",\"parent\":0},"
+    "{\"index\":0,\"name\":\"pelvis\",\"parent\":-1},{\"index\":1,\"name\":\"femur_l\",\"parent\":"
+    "0},"
     "{\"index\":2,\"name\":\"tibia_l\",\"parent\":1}]}]}\n";
 
 /* A live frame object as the daemon writes it; pad adds an unknown key of
@@ -272,17 +267,21 @@ static char *frame_json(long frame, long seq, uint64_t capture_ns, size_t pad)
 {
     char *b = malloc(2048 + pad);
     assert_non_null(b);
-    int n = snprintf(b, 2048,
-                     "{\"type\":\"frame\",\"frame\":%ld,\"rate\":100,\"timecode\":\"00:00:01:%02ld\","
-                     "\"units\":\"mm\",\"axes\":\"zup\",\"session\":\"00000000000000ab\",\"seq\":%ld,"
-                     "\"skeleton\":1,\"capture_ns\":%llu,\"recv_ns\":%llu,\"solved_ns\":%llu,"
-                     "\"publish_ns\":%llu,\"subjects\":[{\"name\":\"Test\",\"bones\":["
-                     "{\"name\":\"pelvis\",\"p\":[1.5,2,%ld],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_mm\":1,\"markers\":4},"
-                     "{\"name\":\"femur_l\",\"p\":[4,5,6],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_mm\":2,\"markers\":2},"
-                     "{\"name\":\"tibia_l\",\"p\":[null,null,null],\"q\":[0,0,0,1],\"state\":\"lost\",\"err_mm\":0,\"markers\":0}]}]",
-                     frame, frame % 100, seq, (unsigned long long)capture_ns,
-                     (unsigned long long)capture_ns + 100000, (unsigned long long)capture_ns + 200000,
-                     (unsigned long long)capture_ns + 300000, frame);
+    int n =
+        snprintf(b, 2048,
+                 "{\"type\":\"frame\",\"frame\":%ld,\"rate\":100,\"timecode\":\"00:00:01:%02ld\","
+                 "\"units\":\"mm\",\"axes\":\"zup\",\"session\":\"00000000000000ab\",\"seq\":%ld,"
+                 "\"skeleton\":1,\"capture_ns\":%llu,\"recv_ns\":%llu,\"solved_ns\":%llu,"
+                 "\"publish_ns\":%llu,\"subjects\":[{\"name\":\"Test\",\"bones\":["
+                 "{\"name\":\"pelvis\",\"p\":[1.5,2,%ld],\"q\":[0,0,0,1],\"state\":\"tracked\","
+                 "\"err_mm\":1,\"markers\":4},"
+                 "{\"name\":\"femur_l\",\"p\":[4,5,6],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_"
+                 "mm\":2,\"markers\":2},"
+                 "{\"name\":\"tibia_l\",\"p\":[null,null,null],\"q\":[0,0,0,1],\"state\":\"lost\","
+                 "\"err_mm\":0,\"markers\":0}]}]",
+                 frame, frame % 100, seq, (unsigned long long)capture_ns,
+                 (unsigned long long)capture_ns + 100000, (unsigned long long)capture_ns + 200000,
+                 (unsigned long long)capture_ns + 300000, frame);
     if (pad) {
         n += snprintf(b + n, 2048, ",\"pad\":\"");
         memset(b + n, 'x', pad);
@@ -446,7 +445,10 @@ static void test_tail_connection_errors_name_the_url_and_reason(void **state)
     handshake(fd, req, sizeof req, "AAAAAAAAAAAAAAAAAAAAAAAAAAA=", NULL);
     assert_int_equal(finish(pid, 5000), 1);
     char want[256];
-    snprintf(want, sizeof want, "bonecap tail: %s: Sec-WebSocket-Accept is \"AAAAAAAAAAAAAAAAAAAAAAAAAAA=\", expected \"", url);
+    snprintf(
+        want, sizeof want,
+        "bonecap tail: %s: Sec-WebSocket-Accept is \"AAAAAAAAAAAAAAAAAAAAAAAAAAA=\", expected \"",
+        url);
     tu_assert_file_has(tmpdir, "err", want);
     close(fd);
 
@@ -458,7 +460,8 @@ static void test_tail_connection_errors_name_the_url_and_reason(void **state)
     write_all(fd, nf, strlen(nf));
     assert_int_equal(finish(pid, 5000), 1);
     snprintf(want, sizeof want,
-             "bonecap tail: %s: server answered \"HTTP/1.1 404 Not Found\" instead of 101 Switching Protocols\n",
+             "bonecap tail: %s: server answered \"HTTP/1.1 404 Not Found\" instead of 101 "
+             "Switching Protocols\n",
              url);
     tu_assert_file_has(tmpdir, "err", want);
     close(fd);
@@ -473,7 +476,9 @@ static void test_tail_connection_errors_name_the_url_and_reason(void **state)
     /* misuse */
     const char *a2[] = {"tail", "http://127.0.0.1:1/", NULL};
     assert_int_equal(finish(spawn(a2), 5000), 2);
-    tu_assert_file_has(tmpdir, "err", "bonecap tail: http://127.0.0.1:1/: expected ws://HOST:PORT/PATH or udp://HOST:PORT");
+    tu_assert_file_has(
+        tmpdir, "err",
+        "bonecap tail: http://127.0.0.1:1/: expected ws://HOST:PORT/PATH or udp://HOST:PORT");
     const char *a3[] = {"tail", "ws://127.0.0.1:8080/stream", "--count", "0", NULL};
     assert_int_equal(finish(spawn(a3), 5000), 2);
     tu_assert_file_has(tmpdir, "err", "bonecap tail: --count: expected a positive number, got '0'");
@@ -559,11 +564,14 @@ static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
     char *f2 = frame_json(302, 2, (uint64_t)tu_real_ns(), 3000); /* four fragments */
     char *f4 = frame_json(304, 4, (uint64_t)tu_real_ns(), 0);
     assert_int_equal(proto_ingest_fragment(PROTO_INGEST_T_FRAME_OUT, session, seq++,
-                                           (const uint8_t *)f1, strlen(f1), 0, udp_emit, &c), 1);
+                                           (const uint8_t *)f1, strlen(f1), 0, udp_emit, &c),
+                     1);
     assert_int_equal(proto_ingest_fragment(PROTO_INGEST_T_FRAME_OUT, session, seq++,
-                                           (const uint8_t *)f2, strlen(f2), 0, udp_emit, &c), 4);
+                                           (const uint8_t *)f2, strlen(f2), 0, udp_emit, &c),
+                     4);
     assert_int_equal(proto_ingest_fragment(PROTO_INGEST_T_FRAME_OUT, session, seq++,
-                                           (const uint8_t *)f4, strlen(f4), 0, udp_emit, &c), 1);
+                                           (const uint8_t *)f4, strlen(f4), 0, udp_emit, &c),
+                     1);
     /* after the third frame: heartbeats maybe, then the unsubscribe */
     int t;
     while ((t = udp_control_recv(fd, &c.to, NULL, 0)) == PROTO_INGEST_T_HEARTBEAT)
@@ -573,7 +581,8 @@ static void test_tail_udp_subscribes_reassembles_and_unsubscribes(void **state)
 
     char *out = tu_slurp(tmpdir, "out", NULL);
     assert_true(!strncmp(out, "skeleton 1: Test (3 bones)\n", 27));
-    const char *want = "frame 302 00:00:01:02 seq 2 | Test 2/3 tracked err 1.50 mm pelvis (1.5, 2, 302)";
+    const char *want =
+        "frame 302 00:00:01:02 seq 2 | Test 2/3 tracked err 1.50 mm pelvis (1.5, 2, 302)";
     if (!strstr(out, want))
         fail_msg("stdout lacks \"%s\":\n%s", want, out);
     free(out);
@@ -625,15 +634,20 @@ static void run_binary(const char *extra_arg)
 static void test_tail_decodes_binary_frames_with_skeleton_names(void **state)
 {
     run_binary(NULL);
-    tu_assert_file_has(tmpdir, "out", "frame 7 00:00:00:07 seq 9 | Test 1/2 tracked err 0.50 mm pelvis (1, 2, 3)"
-                           " femur_l (4, 5, 6) mm\n");
+    tu_assert_file_has(tmpdir, "out",
+                       "frame 7 00:00:00:07 seq 9 | Test 1/2 tracked err 0.50 mm pelvis (1, 2, 3)"
+                       " femur_l (4, 5, 6) mm\n");
     run_binary("--json");
-    tu_assert_file_has(tmpdir, "out", "{\"type\":\"frame\",\"frame\":7,\"rate\":100,\"timecode\":\"00:00:00:07\","
-                           "\"units\":\"mm\",\"axes\":\"zup\",\"session\":\"00000000000000ab\",\"seq\":9,"
-                           "\"skeleton\":1,\"capture_ns\":1000000000,");
-    tu_assert_file_has(tmpdir, "out", "\"subjects\":[{\"name\":\"Test\",\"index\":0,\"bones\":[{\"name\":\"pelvis\","
-                           "\"index\":0,\"p\":[1,2,3],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_mm\":0.5,"
-                           "\"markers\":4}");
+    tu_assert_file_has(
+        tmpdir, "out",
+        "{\"type\":\"frame\",\"frame\":7,\"rate\":100,\"timecode\":\"00:00:00:07\","
+        "\"units\":\"mm\",\"axes\":\"zup\",\"session\":\"00000000000000ab\",\"seq\":9,"
+        "\"skeleton\":1,\"capture_ns\":1000000000,");
+    tu_assert_file_has(
+        tmpdir, "out",
+        "\"subjects\":[{\"name\":\"Test\",\"index\":0,\"bones\":[{\"name\":\"pelvis\","
+        "\"index\":0,\"p\":[1,2,3],\"q\":[0,0,0,1],\"state\":\"tracked\",\"err_mm\":0.5,"
+        "\"markers\":4}");
 }
 
 int main(int argc, char **argv)

@@ -64,10 +64,7 @@ typedef struct fx {
     double gaps[3];
 } fx;
 
-static json_t *fake_health(void *arg)
-{
-    return json_pack("{s:s}", "status", "ok");
-}
+static json_t *fake_health(void *arg) { return json_pack("{s:s}", "status", "ok"); }
 
 static int fake_metrics(void *arg, srv_text *out)
 {
@@ -280,13 +277,15 @@ static int ws_handshake(fx *f, int fd, rx *r, const char *target)
     assert_non_null(head_end);
     int code = atoi((char *)r->buf + 9);
     if (code == 101)
-        assert_non_null(strstr((char *)r->buf, "Sec-WebSocket-Accept: s3pPLMBiTxaQ9kYGzzhZRbK+xOo=\r\n"));
+        assert_non_null(
+            strstr((char *)r->buf, "Sec-WebSocket-Accept: s3pPLMBiTxaQ9kYGzzhZRbK+xOo=\r\n"));
     rx_consume(r, (size_t)(head_end + 4 - (char *)r->buf));
     return code;
 }
 
 /* A masked client frame. */
-static size_t client_frame(uint8_t *out, int fin, int opcode, const uint8_t *data, size_t n, bool mask)
+static size_t client_frame(uint8_t *out, int fin, int opcode, const uint8_t *data, size_t n,
+                           bool mask)
 {
     size_t off = 0;
     out[off++] = (uint8_t)((fin ? 0x80 : 0) | opcode);
@@ -346,9 +345,9 @@ static void test_skeleton_then_every_frame_in_order(void **state)
     assert_string_equal(json_string_value(json_object_get(b1, "unity")), "LeftUpperLeg");
     assert_int_equal(json_int(b1, "parent"), 0);
     assert_true(fabs(json_real_value(json_object_get(b1, "length")) - 400.0) < 1e-9);
-    assert_string_equal(
-        json_string_value(json_object_get(json_object_get(json_object_get(s0, "names"), "unity"), "tibia_l")),
-        "LeftLowerLeg");
+    assert_string_equal(json_string_value(json_object_get(
+                            json_object_get(json_object_get(s0, "names"), "unity"), "tibia_l")),
+                        "LeftLowerLeg");
     json_decref(j);
     free(msg);
     for (int i = 0; i < 50; i++)
@@ -363,7 +362,10 @@ static void test_skeleton_then_every_frame_in_order(void **state)
         assert_string_equal(json_string_value(json_object_get(j, "session")), "abcdef0123456789");
         assert_int_equal(json_int(j, "recv_ns"), (long)(1000000000ull * (uint64_t)i + 1000));
         assert_string_equal(json_string_value(json_object_get(j, "units")), "mm");
-        json_t *p = json_object_get(json_array_get(json_object_get(json_array_get(json_object_get(j, "subjects"), 0), "bones"), 0), "p");
+        json_t *p = json_object_get(
+            json_array_get(
+                json_object_get(json_array_get(json_object_get(j, "subjects"), 0), "bones"), 0),
+            "p");
         assert_true(fabs(json_real_value(json_array_get(p, 0)) - 10.0 * i) < 1e-9);
         json_decref(j);
         free(msg);
@@ -386,7 +388,8 @@ static void test_binary_frames_decode_and_subset(void **state)
     fx_open(&f, 16);
     int fd = tu_tcp_connect(f.port, 0);
     rx r = {0};
-    assert_int_equal(ws_handshake(&f, fd, &r, "/stream?format=binary&bones=femur_l,tibia_l&axes=yup"), 101);
+    assert_int_equal(
+        ws_handshake(&f, fd, &r, "/stream?format=binary&bones=femur_l,tibia_l&axes=yup"), 101);
     char *msg;
     size_t len;
     assert_int_equal(ws_next(&f, fd, &r, &msg, &len, 2000), 1); /* skeleton: text */
@@ -485,7 +488,9 @@ static void test_slow_subscriber_drops_while_others_get_every_frame(void **state
     assert_non_null(strstr(t.buf, want));
     srv_text_fini(&t);
     /* every buffer still referenced is held by the slow queue, bounded */
-    assert_true(srv_enc_nbufs(srv_ws_output_enc(f.out)) - srv_enc_free_count(srv_ws_output_enc(f.out)) <= 8 + 4);
+    assert_true(srv_enc_nbufs(srv_ws_output_enc(f.out)) -
+                    srv_enc_free_count(srv_ws_output_enc(f.out)) <=
+                8 + 4);
     close(fast);
     close(slow);
     free(rf.buf);
@@ -522,13 +527,13 @@ static void test_bad_client_frames_close_and_count(void **state)
     uint8_t fr[70000], big[66000];
     memset(big, 'x', sizeof big);
     const uint8_t hi[2] = {'h', 'i'};
-    expect_close_after(&f, fr, client_frame(fr, 1, 1, hi, 2, false), 1002);      /* unmasked */
+    expect_close_after(&f, fr, client_frame(fr, 1, 1, hi, 2, false), 1002); /* unmasked */
     size_t n = client_frame(fr, 1, 1, hi, 2, true);
     fr[0] |= 0x40; /* RSV1 without an extension */
     expect_close_after(&f, fr, n, 1002);
-    expect_close_after(&f, fr, client_frame(fr, 1, 3, hi, 2, true), 1002);       /* opcode 3 */
-    expect_close_after(&f, fr, client_frame(fr, 0, 9, hi, 2, true), 1002);       /* fragmented ping */
-    expect_close_after(&f, fr, client_frame(fr, 1, 0, hi, 2, true), 1002);       /* stray continuation */
+    expect_close_after(&f, fr, client_frame(fr, 1, 3, hi, 2, true), 1002); /* opcode 3 */
+    expect_close_after(&f, fr, client_frame(fr, 0, 9, hi, 2, true), 1002); /* fragmented ping */
+    expect_close_after(&f, fr, client_frame(fr, 1, 0, hi, 2, true), 1002); /* stray continuation */
     expect_close_after(&f, fr, client_frame(fr, 1, 2, big, sizeof big, true), 1009); /* too big */
     pump(&f, 20);
     const srv_http_stats *s = srv_http_stats_get(f.http);
@@ -564,7 +569,8 @@ static void test_closing_subscriber_that_never_reads_is_cut(void **state)
             uv_run(&f.loop, UV_RUN_NOWAIT);
             json_t *subs = json_array();
             f.out->ops->health(f.out, subs);
-            dropped = json_array_size(subs) == 1 && json_int(json_array_get(subs, 0), "dropped") > 0;
+            dropped =
+                json_array_size(subs) == 1 && json_int(json_array_get(subs, 0), "dropped") > 0;
             json_decref(subs);
         }
     }
@@ -677,7 +683,8 @@ static int udp_sock(int *port)
     return fd;
 }
 
-static void udp_control(int fd, int port, uint8_t type, uint64_t session, uint32_t seq, const char *query)
+static void udp_control(int fd, int port, uint8_t type, uint64_t session, uint32_t seq,
+                        const char *query)
 {
     uint8_t msg[1200], dg[1200];
     size_t mlen = 0, dlen;
@@ -688,7 +695,8 @@ static void udp_control(int fd, int port, uint8_t type, uint64_t session, uint32
         memcpy(s.query, query, s.query_len + 1);
         mlen = (size_t)proto_ingest_subscribe_encode(&s, msg, sizeof msg);
     }
-    assert_int_equal(proto_ingest_fragment_into(type, session, seq, msg, mlen, 0, dg, sizeof dg, &dlen, 1), 1);
+    assert_int_equal(
+        proto_ingest_fragment_into(type, session, seq, msg, mlen, 0, dg, sizeof dg, &dlen, 1), 1);
     struct sockaddr_in a = {0};
     a.sin_family = AF_INET;
     a.sin_port = htons((uint16_t)port);
@@ -701,7 +709,7 @@ static void udp_control(int fd, int port, uint8_t type, uint64_t session, uint32
 typedef struct udp_rx {
     proto_reasm *r;
     int skeletons, frames, bad;
-    char skel_units[8];         /* "units" of the last skeleton */
+    char skel_units[8]; /* "units" of the last skeleton */
     long last_seq;
     size_t max_dgram;
 } udp_rx;
@@ -738,7 +746,8 @@ static void udp_collect(fx *f, int fd, udp_rx *u, int ms)
                 if (m.len >= 4 && memcmp(m.payload, "BCF1", 4) == 0) {
                     proto_bin_subject bs[4];
                     proto_bin_bone bb[16];
-                    proto_bin_frame bf = {.max_subjects = 4, .subjects = bs, .max_bones = 16, .bones = bb};
+                    proto_bin_frame bf = {
+                        .max_subjects = 4, .subjects = bs, .max_bones = 16, .bones = bb};
                     assert_int_equal(proto_frame_bin_decode(m.payload, m.len, &bf, NULL), 0);
                     assert_true((long)bf.seq > u->last_seq);
                     u->last_seq = bf.seq;

@@ -29,13 +29,12 @@ static inline int td_present(void)
     return stat(td_dir(), &st) == 0 && S_ISDIR(st.st_mode);
 }
 
-#define TD_REQUIRE()                                                              \
-    do {                                                                          \
-        if (!td_present()) {                                                      \
-            fprintf(stderr, "skip: data folder %s absent (set BONECAP_DATA)\n",  \
-                    td_dir());                                                    \
-            skip();                                                               \
-        }                                                                         \
+#define TD_REQUIRE()                                                                               \
+    do {                                                                                           \
+        if (!td_present()) {                                                                       \
+            fprintf(stderr, "skip: data folder %s absent (set BONECAP_DATA)\n", td_dir());         \
+            skip();                                                                                \
+        }                                                                                          \
     } while (0)
 
 #endif

@@ -78,10 +78,7 @@ static inline int64_t tu_mono_ns(void)
     return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
 }
 
-static inline int64_t tu_mono_ms(void)
-{
-    return tu_mono_ns() / 1000000;
-}
+static inline int64_t tu_mono_ms(void) { return tu_mono_ns() / 1000000; }
 
 static inline int64_t tu_real_ns(void)
 {
@@ -126,7 +123,6 @@ static inline pid_t tu_spawn(char *const argv[], const char *dir, const char *pr
     }
     return pid;
 }
-
 
 /* Waits up to timeout_ms for pid. Returns its exit status (128 + the signal
  * when one ended it), or -1 after killing it at the timeout. */
@@ -242,10 +238,7 @@ static inline int tu_ws_open(uv_loop_t *loop, srv_http_config *hc, const srv_htt
     return port;
 }
 
-static inline void tu_output_closed_cb(srv_output *o)
-{
-    (void)o;
-}
+static inline void tu_output_closed_cb(srv_output *o) { (void)o; }
 
 /* Closes out, runs the loop until nothing is left and closes the loop. */
 static inline void tu_ws_close(uv_loop_t *loop, srv_output *out)
