@@ -74,6 +74,7 @@
 #include "protocol/stream.h"
 #include "solver/subject.h"
 #include "solver/synth.h"
+#include "tests/http_get.h"
 
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define DAEMON "build/bonecapd"
@@ -86,6 +87,8 @@
 #define WS_BUF (1u << 20)
 
 /* ------------------------------------------------------------ helpers --- */
+
+static json_t *health(int port) { return http_get_json(port, "/health"); }
 
 static int64_t ns_of(clockid_t c)
 {
@@ -315,64 +318,6 @@ typedef struct daemon_run {
     char dir[128];
     char errlog[192];
 } daemon_run;
-
-/* One HTTP/1.1 GET on loopback with a 2 s timeout; body malloc'd or NULL. */
-static char *http_get(int port, const char *path)
-{
-    int fd = socket(AF_INET, SOCK_STREAM, 0);
-    if (fd < 0)
-        return NULL;
-    struct timeval tv = {2, 0};
-    setsockopt(fd, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
-    struct sockaddr_in a = loopback(port);
-    if (connect(fd, (struct sockaddr *)&a, sizeof a) != 0) {
-        close(fd);
-        return NULL;
-    }
-    char req[256];
-    int n =
-        snprintf(req, sizeof req, "GET %s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", path);
-    if (write(fd, req, (size_t)n) != n) {
-        close(fd);
-        return NULL;
-    }
-    size_t cap = 1 << 16, len = 0;
-    char *b = malloc(cap);
-    ssize_t r;
-    while (b && (r = read(fd, b + len, cap - len - 1)) > 0) {
-        len += (size_t)r;
-        if (len + 1 == cap) {
-            char *nb = realloc(b, cap * 2);
-            if (!nb) {
-                free(b);
-                b = NULL;
-                break;
-            }
-            b = nb, cap *= 2;
-        }
-    }
-    close(fd);
-    if (!b)
-        return NULL;
-    b[len] = 0;
-    char *body = strstr(b, "\r\n\r\n");
-    if (!body) {
-        free(b);
-        return NULL;
-    }
-    memmove(b, body + 4, strlen(body + 4) + 1);
-    return b;
-}
-
-static json_t *health(int port)
-{
-    char *b = http_get(port, "/health");
-    if (!b)
-        return NULL;
-    json_t *j = json_loads(b, 0, NULL);
-    free(b);
-    return j;
-}
 
 typedef struct health_frames {
     long long received, solved, incomplete, published, dropped, malformed;

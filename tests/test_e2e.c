@@ -28,6 +28,8 @@
 
 #include "protocol/ingest.h"
 #include "tests/testdata.h"
+#include "tests/http_get.h"
+
 #include "tests/testutil.h"
 
 #define STATIC_TRIAL "c3d/pyCGM/Static_trial.c3d"
@@ -35,54 +37,9 @@
 #define MOTION_FRAMES 323
 #define MOTION_FIRST 695
 
+static json_t *health(int port) { return http_get_json(port, "/health"); }
+
 static char dir[64];
-
-/* One HTTP/1.1 GET on loopback; returns the body (malloc'd) or NULL. */
-static char *http_get(int port, const char *path)
-{
-    int fd = socket(AF_INET, SOCK_STREAM, 0);
-    struct sockaddr_in a = {.sin_family = AF_INET,
-                            .sin_port = htons((uint16_t)port),
-                            .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
-    if (connect(fd, (struct sockaddr *)&a, sizeof a) != 0) {
-        close(fd);
-        return NULL;
-    }
-    char req[256];
-    int n =
-        snprintf(req, sizeof req, "GET %s HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", path);
-    if (write(fd, req, (size_t)n) != n) {
-        close(fd);
-        return NULL;
-    }
-    size_t cap = 1 << 16, len = 0;
-    char *b = malloc(cap);
-    ssize_t r;
-    while (b && len + 1 < cap && (r = read(fd, b + len, cap - len - 1)) > 0)
-        len += (size_t)r;
-    close(fd);
-    if (!b)
-        return NULL;
-    b[len] = 0;
-    char *body = strstr(b, "\r\n\r\n");
-    if (!body) {
-        free(b);
-        return NULL;
-    }
-    memmove(b, body + 4, strlen(body + 4) + 1);
-    return b;
-}
-
-static json_t *health(int port)
-{
-    char *b = http_get(port, "/health");
-    if (!b)
-        return NULL;
-    json_error_t e;
-    json_t *j = json_loads(b, 0, &e);
-    free(b);
-    return j;
-}
 
 static size_t subscribers(int port)
 {
