@@ -1390,17 +1390,26 @@ typedef struct dctx {
     bool failed;
 } dctx;
 
-/* Takes v (may be NULL); sets key in obj. */
+/* Takes v (may be NULL) even on failure, as Jansson's _new calls do: when
+ * obj could not be made (allocation failed) v is released here. */
 static void dset(dctx *d, json_t *obj, const char *key, json_t *v)
 {
-    if (!v || !obj || json_object_set_new(obj, key, v) != 0)
+    if (!v || !obj) {
+        json_decref(v);
         d->failed = true;
+    } else if (json_object_set_new(obj, key, v) != 0) {
+        d->failed = true;
+    }
 }
 
 static void dpush(dctx *d, json_t *arr, json_t *v)
 {
-    if (!v || !arr || json_array_append_new(arr, v) != 0)
+    if (!v || !arr) {
+        json_decref(v);
         d->failed = true;
+    } else if (json_array_append_new(arr, v) != 0) {
+        d->failed = true;
+    }
 }
 
 static json_t *dnums(dctx *d, const double *x, size_t n)
