@@ -18,6 +18,7 @@
 #include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <stddef.h>
 #include <string.h>
 
 #define SUBJECT_QUAT_TOL 1e-3 /* allowed | |q| - 1 | before normalising */
@@ -145,6 +146,27 @@ static bool quat_fix(double q[4])
     return true;
 }
 
+/* Item i of an array of bones or markers (both start with their name, a
+ * char[SOLVER_NAME_MAX]; stride is the element size): its name must be set,
+ * NUL-terminated and unlike every earlier one. */
+_Static_assert(offsetof(solver_bone, name) == 0 && offsetof(solver_marker, name) == 0,
+               "check_name reads the name at the start of each element");
+static int check_name(const void *items, size_t stride, size_t i, const char *kind,
+                      const char *path, solver_error *err)
+{
+    const char *name = (const char *)items + i * stride;
+    if (!name[0] || memchr(name, 0, SOLVER_NAME_MAX) == NULL) {
+        err_set(err, 0, 0, path, "%s name empty or too long", kind);
+        return -1;
+    }
+    for (size_t j = 0; j < i; j++)
+        if (strcmp((const char *)items + j * stride, name) == 0) {
+            err_set(err, 0, 0, path, "duplicate %s name '%s'", kind, name);
+            return -1;
+        }
+    return 0;
+}
+
 /* Structural checks shared by code-built and parsed subjects. Positions in
  * errors are 0:0: the subject no longer knows where its values came from. */
 static int subject_check(solver_subject *s, solver_error *err)
@@ -173,15 +195,8 @@ static int subject_check(solver_subject *s, solver_error *err)
     for (size_t i = 0; i < s->nbones; i++) {
         solver_bone *b = &s->bones[i];
         snprintf(path, sizeof path, "$.bones[%zu]", i);
-        if (!b->name[0] || memchr(b->name, 0, sizeof b->name) == NULL) {
-            err_set(err, 0, 0, path, "bone name empty or too long");
+        if (check_name(s->bones, sizeof *s->bones, i, "bone", path, err) != 0)
             return SOLVER_ESCHEMA;
-        }
-        for (size_t j = 0; j < i; j++)
-            if (strcmp(s->bones[j].name, b->name) == 0) {
-                err_set(err, 0, 0, path, "duplicate bone name '%s'", b->name);
-                return SOLVER_ESCHEMA;
-            }
         if (b->parent >= (int)i || b->parent < -1) {
             err_set(err, 0, 0, path, "bone '%s': parent index %d does not come before it", b->name,
                     b->parent);
@@ -235,15 +250,8 @@ static int subject_check(solver_subject *s, solver_error *err)
     for (size_t i = 0; i < s->nmarkers; i++) {
         solver_marker *m = &s->markers[i];
         snprintf(path, sizeof path, "$.markers[%zu]", i);
-        if (!m->name[0] || memchr(m->name, 0, sizeof m->name) == NULL) {
-            err_set(err, 0, 0, path, "marker name empty or too long");
+        if (check_name(s->markers, sizeof *s->markers, i, "marker", path, err) != 0)
             return SOLVER_ESCHEMA;
-        }
-        for (size_t j = 0; j < i; j++)
-            if (strcmp(s->markers[j].name, m->name) == 0) {
-                err_set(err, 0, 0, path, "duplicate marker name '%s'", m->name);
-                return SOLVER_ESCHEMA;
-            }
         if (m->bone < 0 || m->bone >= (int)s->nbones) {
             err_set(err, 0, 0, path, "marker '%s': bone index %d out of range", m->name, m->bone);
             return SOLVER_ESCHEMA;
