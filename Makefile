@@ -12,7 +12,9 @@ CFLAGS  += $(OPT) -std=c11 -Wall -Wextra -Wpedantic -Wstrict-prototypes -Wshadow
            -Wno-unused-parameter -MMD -MP
 CPPFLAGS += -I. -D_DEFAULT_SOURCE
 LDLIBS_SOLVER = -ljansson -llapacke -llapack -lblas -lm
-LDLIBS  = -lexpat $(LDLIBS_SOLVER)
+# File formats: NIfTI (nifticlib, gzip through znzlib/zlib), PNG overlays, XML.
+LDLIBS_FORMATS = -lnifti2 -lznz -lz -lpng -lexpat
+LDLIBS  = $(LDLIBS_FORMATS) $(LDLIBS_SOLVER)
 LDLIBS_SERVER = -luv -lwslay -lhttp_parser -lcrypto -lpthread
 
 B := build
@@ -99,12 +101,12 @@ FUZZ_SRC := $(wildcard tests/fuzz_*.c)
 fuzz: $(FUZZ_SRC:tests/%.c=$(B)/fuzz/%)
 $(B)/fuzz/%: tests/%.c $(PROTO_SRC) $(SOLVER_SRC)
 	@mkdir -p $(dir $@)
-	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_SOLVER)
+	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_FORMATS) $(LDLIBS_SOLVER)
 # The HTTP/WebSocket harness includes server/http.c and server/ws.c itself
 # (with socket calls replaced), so it takes only their helpers from server/.
 $(B)/fuzz/fuzz_http: tests/fuzz_http.c server/metrics.c server/log.c server/config.c $(PROTO_SRC) $(SOLVER_SRC)
 	@mkdir -p $(dir $@)
-	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_SERVER) $(LDLIBS_SOLVER)
+	clang $(CPPFLAGS) -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined $^ -o $@ $(LDLIBS_SERVER) $(LDLIBS_FORMATS) $(LDLIBS_SOLVER)
 
 # bonecapd links the shipped outputs once their constructors exist
 # (server/output.h declares them; server/main.c calls those defined).

@@ -18,6 +18,8 @@ int cmd_solve(int argc, char **argv);     /* solve */
 int cmd_synth(int argc, char **argv);     /* synth */
 int cmd_replay(int argc, char **argv);    /* replay: a recording as a live UDP ingest feed */
 int cmd_tail(int argc, char **argv);      /* tail: print a bonecapd stream (WebSocket or UDP) */
+int cmd_mri(int argc, char **argv);       /* mri info | segment | mesh | markers */
+int cmd_rbft(int argc, char **argv);      /* rbft: fit a generic bone to a target surface */
 
 /* Reads a whole file. On success *buf is malloc'd (NUL-terminated, not
  * counted in *len). On failure prints "bonecap: PATH: reason" and returns -1. */

@@ -20,6 +20,7 @@
 
 #include "clients/cli_args.h"
 #include "clients/cmd.h"
+#include "clients/mri_cmds.h"
 #include "clients/static_input.h"
 #include "clients/vsk.h"
 #include "solver/calib.h"
@@ -82,7 +83,7 @@ static int parse_args(int argc, char **argv, cal_opts *o)
     if (rc != 0)
         return rc;
     if (!o->verb || (strcmp(o->verb, "static") && strcmp(o->verb, "generic"))) {
-        fprintf(stderr, "bonecap calibrate: expected 'static' or 'generic'\n");
+        fprintf(stderr, "bonecap calibrate: expected 'static', 'generic', 'mri' or 'twist'\n");
         cli_usage(&cmd, stderr);
         return CLI_EUSAGE;
     }
@@ -389,6 +390,11 @@ done:
 
 int cmd_calibrate(int argc, char **argv)
 {
+    /* The MRI workflow's verbs have options of their own. */
+    if (argc >= 2 && !strcmp(argv[1], "mri"))
+        return calib_mri_main(argc - 1, argv + 1);
+    if (argc >= 2 && !strcmp(argv[1], "twist"))
+        return calib_twist_main(argc - 1, argv + 1);
     cal_opts o;
     int rc = parse_args(argc, argv, &o);
     if (rc != 0)

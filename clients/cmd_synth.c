@@ -14,6 +14,7 @@
 
 #include "clients/cli_args.h"
 #include "clients/cmd.h"
+#include "clients/mri_cmds.h"
 #include "protocol/stream.h"
 #include "solver/solve.h"
 #include "solver/synth.h"
@@ -150,6 +151,8 @@ static char *path_join(const char *dir, const char *name, const char *suffix)
 
 int cmd_synth(int argc, char **argv)
 {
+    if (argc >= 2 && !strcmp(argv[1], "mri"))
+        return synth_mri_main(argc - 1, argv + 1);
     synth_opts o;
     int pa = parse_args(argc, argv, &o);
     if (pa != 0)

@@ -19,6 +19,10 @@ static const struct {
      "replay TRIAL.c3d --to HOST:PORT [--speed X] [--loop] [...]   recording as a live UDP feed"},
     {"tail", cmd_tail,
      "tail [ws://HOST:PORT/stream | udp://HOST:PORT] [--json] [...]   print a live stream"},
+    {"mri", cmd_mri,
+     "mri info|segment|mesh|markers ...   subject model from an MRI volume (docs/mri.md)"},
+    {"rbft", cmd_rbft,
+     "rbft --generic FILE --target FILE [...] -o OUT   fit a generic bone by 3-D RBF transform"},
     {"synth", cmd_synth,
      "synth --model FILE --motion walk|twist|rom [...] -o DIR   synthetic session"},
 };

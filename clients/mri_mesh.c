@@ -1,0 +1,11 @@
+/* mri_mesh.c - placeholder until its module lands (issue 4). */
+#include <stdio.h>
+
+#include "clients/mri_cmds.h"
+
+int mri_mesh_main(int argc, char **argv)
+{
+    (void)argc;
+    fprintf(stderr, "bonecap: %s: not built yet\n", argv[0]);
+    return 2;
+}
