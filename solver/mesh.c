@@ -1,12 +1,12 @@
-/* mesh.c - the bc_mesh container (see mesh.h). */
-#include "protocol/mesh.h"
+/* mesh.c - the solver_mesh container (see mesh.h). */
+#include "solver/mesh.h"
 
 #include <stdlib.h>
 #include <string.h>
 
-bc_mesh *bc_mesh_new(size_t cap_v, size_t cap_t)
+solver_mesh *solver_mesh_new(size_t cap_v, size_t cap_t)
 {
-    bc_mesh *m = calloc(1, sizeof *m);
+    solver_mesh *m = calloc(1, sizeof *m);
     if (!m)
         return NULL;
     if (cap_v && !(m->v = malloc(3 * cap_v * sizeof *m->v)))
@@ -17,11 +17,11 @@ bc_mesh *bc_mesh_new(size_t cap_v, size_t cap_t)
     m->cap_t = cap_t;
     return m;
 fail:
-    bc_mesh_free(m);
+    solver_mesh_free(m);
     return NULL;
 }
 
-void bc_mesh_free(bc_mesh *m)
+void solver_mesh_free(solver_mesh *m)
 {
     if (!m)
         return;
@@ -48,7 +48,7 @@ static int grow(void **p, size_t *cap, size_t need, size_t elem)
     return 0;
 }
 
-long bc_mesh_add_vertex(bc_mesh *m, const double p[3])
+long solver_mesh_add_vertex(solver_mesh *m, const double p[3])
 {
     if (m->nv >= UINT32_MAX)
         return -1;
@@ -58,7 +58,7 @@ long bc_mesh_add_vertex(bc_mesh *m, const double p[3])
     return (long)m->nv++;
 }
 
-long bc_mesh_add_tri(bc_mesh *m, uint32_t a, uint32_t b, uint32_t c)
+long solver_mesh_add_tri(solver_mesh *m, uint32_t a, uint32_t b, uint32_t c)
 {
     if (grow((void **)&m->t, &m->cap_t, m->nt + 1, 3 * sizeof *m->t))
         return -1;
@@ -69,9 +69,9 @@ long bc_mesh_add_tri(bc_mesh *m, uint32_t a, uint32_t b, uint32_t c)
     return (long)m->nt++;
 }
 
-bc_mesh *bc_mesh_copy(const bc_mesh *m)
+solver_mesh *solver_mesh_copy(const solver_mesh *m)
 {
-    bc_mesh *o = bc_mesh_new(m->nv, m->nt);
+    solver_mesh *o = solver_mesh_new(m->nv, m->nt);
     if (!o)
         return NULL;
     if (m->nv)
@@ -83,7 +83,7 @@ bc_mesh *bc_mesh_copy(const bc_mesh *m)
     return o;
 }
 
-void bc_mesh_bounds(const bc_mesh *m, double lo[3], double hi[3])
+void solver_mesh_bounds(const solver_mesh *m, double lo[3], double hi[3])
 {
     for (int k = 0; k < 3; k++)
         lo[k] = hi[k] = m->nv ? m->v[k] : 0;
@@ -97,7 +97,7 @@ void bc_mesh_bounds(const bc_mesh *m, double lo[3], double hi[3])
         }
 }
 
-void bc_mesh_transform(bc_mesh *m, const double *R, double s, const double t[3])
+void solver_mesh_transform(solver_mesh *m, const double *R, double s, const double t[3])
 {
     for (size_t i = 0; i < m->nv; i++) {
         double *p = m->v + 3 * i, q[3];

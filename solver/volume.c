@@ -1,17 +1,17 @@
-/* volume.c - the bc_volume container (see volume.h). */
-#include "protocol/volume.h"
+/* volume.c - the solver_volume container (see volume.h). */
+#include "solver/volume.h"
 
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
-bc_volume *bc_volume_new(size_t nx, size_t ny, size_t nz)
+solver_volume *solver_volume_new(size_t nx, size_t ny, size_t nz)
 {
     if (!nx || !ny || !nz || nx > SIZE_MAX / ny || nx * ny > SIZE_MAX / nz ||
         nx * ny * nz > SIZE_MAX / sizeof(float))
         return NULL;
-    bc_volume *v = calloc(1, sizeof *v);
+    solver_volume *v = calloc(1, sizeof *v);
     if (!v)
         return NULL;
     v->data = calloc(nx * ny * nz, sizeof *v->data);
@@ -27,9 +27,9 @@ bc_volume *bc_volume_new(size_t nx, size_t ny, size_t nz)
     return v;
 }
 
-bc_volume *bc_volume_like(const bc_volume *v)
+solver_volume *solver_volume_like(const solver_volume *v)
 {
-    bc_volume *o = bc_volume_new(v->nx, v->ny, v->nz);
+    solver_volume *o = solver_volume_new(v->nx, v->ny, v->nz);
     if (!o)
         return NULL;
     memcpy(o->vox2world, v->vox2world, sizeof o->vox2world);
@@ -38,7 +38,7 @@ bc_volume *bc_volume_like(const bc_volume *v)
     return o;
 }
 
-void bc_volume_free(bc_volume *v)
+void solver_volume_free(solver_volume *v)
 {
     if (!v)
         return;
@@ -46,17 +46,17 @@ void bc_volume_free(bc_volume *v)
     free(v);
 }
 
-void bc_volume_set_grid(bc_volume *v, const double spacing[3], const double origin[3])
+void solver_volume_set_grid(solver_volume *v, const double spacing[3], const double origin[3])
 {
     memset(v->vox2world, 0, sizeof v->vox2world);
     for (int r = 0; r < 3; r++) {
         v->vox2world[r * 4 + r] = spacing[r];
         v->vox2world[r * 4 + 3] = origin[r];
     }
-    bc_volume_update_spacing(v);
+    solver_volume_update_spacing(v);
 }
 
-void bc_volume_update_spacing(bc_volume *v)
+void solver_volume_update_spacing(solver_volume *v)
 {
     for (int c = 0; c < 3; c++) {
         double s = 0;
@@ -66,14 +66,14 @@ void bc_volume_update_spacing(bc_volume *v)
     }
 }
 
-void bc_volume_to_world(const bc_volume *v, const double ijk[3], double xyz[3])
+void solver_volume_to_world(const solver_volume *v, const double ijk[3], double xyz[3])
 {
     const double *a = v->vox2world;
     for (int r = 0; r < 3; r++)
         xyz[r] = a[r * 4] * ijk[0] + a[r * 4 + 1] * ijk[1] + a[r * 4 + 2] * ijk[2] + a[r * 4 + 3];
 }
 
-int bc_volume_to_voxel(const bc_volume *v, const double xyz[3], double ijk[3])
+int solver_volume_to_voxel(const solver_volume *v, const double xyz[3], double ijk[3])
 {
     const double *a = v->vox2world;
     /* inverse of the 3x3 part by cofactors */
@@ -92,7 +92,7 @@ int bc_volume_to_voxel(const bc_volume *v, const double xyz[3], double ijk[3])
     return 0;
 }
 
-void bc_volume_range(const bc_volume *v, float *lo, float *hi)
+void solver_volume_range(const solver_volume *v, float *lo, float *hi)
 {
     size_t n = v->nx * v->ny * v->nz;
     float l = INFINITY, h = -INFINITY;
