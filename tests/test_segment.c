@@ -1,0 +1,425 @@
+/* test_segment.c - bone and skin segmentation (solver/segment.h) on volumes
+ * built here with known labels, and on the real knee MRI. */
+#include <math.h>
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <cmocka.h>
+
+#include "solver/segment.h"
+#include "tests/testdata.h"
+#include "tests/testutil.h"
+
+/* ---- synthetic volumes ---- */
+
+static uint64_t rng_state;
+
+static double rng_uniform(void)
+{
+    /* xorshift64*, deterministic */
+    rng_state ^= rng_state >> 12;
+    rng_state ^= rng_state << 25;
+    rng_state ^= rng_state >> 27;
+    return (double)((rng_state * 2685821657736338717ULL) >> 11) / 9007199254740992.0;
+}
+
+static double rng_gauss(void)
+{
+    double u = rng_uniform(), v = rng_uniform();
+    if (u < 1e-300)
+        u = 1e-300;
+    return sqrt(-2 * log(u)) * cos(2 * M_PI * v);
+}
+
+enum { T_BG = 5, T_FAT = 230, T_MUSCLE = 100, T_RING = 25, T_CORE = 200, T_BLOB = 190 };
+
+/* A long bone across the slices: centre (cx, cy) mm, outer radius r, cortex
+ * thickness t, present for slices [k0, k1]. */
+typedef struct long_bone {
+    double cx, cy, r, t;
+    size_t k0, k1;
+} long_bone;
+
+/* The intensity and the truth label of a point of the forearm-like volume:
+ * body radius 32 mm with a 4 mm bright fat/skin layer, muscle, the bones. */
+static void long_point(const long_bone *lb, size_t nb, double x, double y, size_t k, double *val,
+                       int *label)
+{
+    double rb = hypot(x, y);
+    *label = 0;
+    *val = T_BG;
+    if (rb > 32)
+        return;
+    *label = (int)nb + 1;
+    *val = rb > 28 ? T_FAT : T_MUSCLE;
+    for (size_t b = 0; b < nb; b++) {
+        if (k < lb[b].k0 || k > lb[b].k1)
+            continue;
+        double r = hypot(x - lb[b].cx, y - lb[b].cy);
+        if (r <= lb[b].r) {
+            *label = (int)b + 1;
+            *val = r > lb[b].r - lb[b].t ? T_RING : T_CORE;
+        }
+    }
+}
+
+/* Builds the image (3x3 supersampled in-plane: partial volume at edges) and
+ * the truth labels. The volume is nx x ny x nz with spacing 0.8, 0.8, 2 mm;
+ * when transpose is set the slices run along i instead of k (the volume is
+ * nz x ny x nx). */
+static void make_long(const long_bone *lb, size_t nb, size_t nx, size_t ny, size_t nz, double noise,
+                      int transpose, solver_volume **img, solver_volume **truth)
+{
+    size_t d[3] = {nx, ny, nz};
+    if (transpose) {
+        d[0] = nz;
+        d[2] = nx;
+    }
+    solver_volume *v = solver_volume_new(d[0], d[1], d[2]);
+    solver_volume *t = solver_volume_new(d[0], d[1], d[2]);
+    assert_non_null(v);
+    assert_non_null(t);
+    double sp[3] = {0.8, 0.8, 2.0}, org[3] = {-10, 20, 30};
+    if (transpose) {
+        sp[0] = 2.0;
+        sp[2] = 0.8;
+    }
+    solver_volume_set_grid(v, sp, org);
+    solver_volume_set_grid(t, sp, org);
+    rng_state = 0x9e3779b97f4a7c15ULL;
+    for (size_t k = 0; k < nz; k++)
+        for (size_t j = 0; j < ny; j++)
+            for (size_t i = 0; i < nx; i++) {
+                double x = ((double)i - (double)nx / 2) * 0.8;
+                double y = ((double)j - (double)ny / 2) * 0.8;
+                double sum = 0, val;
+                int lab;
+                for (int a = -1; a <= 1; a++)
+                    for (int b = -1; b <= 1; b++) {
+                        long_point(lb, nb, x + a * 0.8 / 3, y + b * 0.8 / 3, k, &val, &lab);
+                        sum += val;
+                    }
+                long_point(lb, nb, x, y, k, &val, &lab);
+                size_t p =
+                    transpose ? solver_volume_index(v, k, j, i) : solver_volume_index(v, i, j, k);
+                v->data[p] = (float)(sum / 9 + noise * rng_gauss());
+                t->data[p] = (float)lab;
+            }
+    *img = v;
+    *truth = t;
+}
+
+static const long_bone two_bones[] = {
+    {-8, 0, 11, 2.5, 4, 35},
+    {12, 6, 7.5, 2.0, 8, 31},
+};
+
+static void seed_of(const long_bone *lb, size_t nx, size_t ny, size_t k, double seed[3])
+{
+    seed[0] = lb->cx / 0.8 + (double)nx / 2;
+    seed[1] = lb->cy / 0.8 + (double)ny / 2;
+    seed[2] = (double)k;
+}
+
+static void run_long(double noise, double min_dice)
+{
+    solver_volume *img, *truth, *lab = NULL;
+    make_long(two_bones, 2, 96, 96, 40, noise, 0, &img, &truth);
+    solver_seg_bone bones[2] = {{.name = "radius"}, {.name = "ulna"}};
+    seed_of(&two_bones[0], 96, 96, 20, bones[0].seed);
+    seed_of(&two_bones[1], 96, 96, 20, bones[1].seed);
+    bones[0].seed[0] += 3; /* off-centre, still in the core */
+    solver_seg_opts o;
+    solver_seg_opts_init(&o);
+    o.skin = 1;
+    solver_seg_report rep;
+    solver_error err = {0};
+    int rc = solver_segment(img, bones, 2, &o, &lab, &rep, &err);
+    if (rc != SOLVER_OK)
+        fail_msg("segment: %d %s", rc, err.msg);
+    for (int b = 1; b <= 2; b++) {
+        double d = solver_dice(lab, (float)b, truth, (float)b);
+        fprintf(stderr, "long bone %d noise %.0f: dice %.4f method %s slices %zu..%zu\n", b, noise,
+                d, solver_seg_method_name(rep.used[b]), rep.first_slice[b], rep.last_slice[b]);
+        if (d < min_dice)
+            fail_msg("bone %d: dice %.4f < %.2f", b, d, min_dice);
+        assert_int_equal(rep.used[b], SOLVER_SEG_SHELL);
+        assert_true(labs((long)rep.first_slice[b] - (long)two_bones[b - 1].k0) <= 1);
+        assert_true(labs((long)rep.last_slice[b] - (long)two_bones[b - 1].k1) <= 1);
+    }
+    double ds = solver_dice(lab, 3, truth, 3);
+    fprintf(stderr, "skin dice %.4f\n", ds);
+    assert_true(ds >= 0.97);
+    /* the report counts what the volume holds; voxel volume 0.8 * 0.8 * 2 */
+    size_t n1 = 0;
+    for (size_t p = 0; p < 96 * 96 * 40; p++)
+        n1 += lab->data[p] == 1;
+    assert_int_equal(rep.voxels[1], n1);
+    assert_true(fabs(rep.volume_mm3[1] - (double)n1 * 1.28) < 1e-6 * (double)n1);
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
+static void test_long_bones_noiseless_dice_above_095(void **state)
+{
+    (void)state;
+    run_long(0, 0.95);
+}
+
+static void test_long_bones_with_noise_dice_above_090(void **state)
+{
+    (void)state;
+    run_long(12, 0.90);
+}
+
+/* The threshold method on a long bone finds the bright core only: a lower
+ * Dice than the shell, which proves the rays reach the cortex. */
+static void test_threshold_on_long_bone_misses_the_cortex(void **state)
+{
+    (void)state;
+    solver_volume *img, *truth, *lab = NULL;
+    make_long(two_bones, 1, 96, 96, 40, 0, 0, &img, &truth);
+    solver_seg_bone bone = {.name = "radius", .method = SOLVER_SEG_THRESHOLD};
+    seed_of(&two_bones[0], 96, 96, 20, bone.seed);
+    solver_seg_report rep;
+    assert_int_equal(solver_segment(img, &bone, 1, NULL, &lab, &rep, NULL), SOLVER_OK);
+    double d = solver_dice(lab, 1, truth, 1);
+    /* core radius 8.5 of 11: (8.5/11)^2 = 0.60 of the area, Dice ~0.75 */
+    assert_true(d > 0.6 && d < 0.85);
+    assert_int_equal(rep.used[1], SOLVER_SEG_THRESHOLD);
+    assert_int_equal(rep.dark[1], 0);
+    assert_int_equal(rep.voxels[2], 0); /* no skin asked */
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
+static void test_slice_axis_i(void **state)
+{
+    (void)state;
+    solver_volume *img, *truth, *lab = NULL;
+    make_long(two_bones, 2, 96, 96, 40, 8, 1, &img, &truth);
+    solver_seg_bone bone = {.name = "radius"};
+    double s[3];
+    seed_of(&two_bones[0], 96, 96, 20, s);
+    bone.seed[0] = s[2];
+    bone.seed[1] = s[1];
+    bone.seed[2] = s[0];
+    solver_seg_opts o;
+    solver_seg_opts_init(&o);
+    o.slice_axis = 0;
+    solver_seg_report rep;
+    assert_int_equal(solver_segment(img, &bone, 1, &o, &lab, &rep, NULL), SOLVER_OK);
+    double d = solver_dice(lab, 1, truth, 1);
+    fprintf(stderr, "slice axis i: dice %.4f\n", d);
+    assert_true(d >= 0.93);
+    assert_int_equal(rep.first_slice[1], 4);
+    assert_int_equal(rep.last_slice[1], 35);
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
+/* A complex bone: a bright blob with no cortex (two overlapping
+ * ellipsoids), a bright vessel 6 mm away that must not be taken, in muscle
+ * under a bright fat layer. 96 x 96 x 32 voxels of 1 x 1 x 1.5 mm. */
+static void blob_point(double x, double y, double z, double *val, int *label)
+{
+    double rb = hypot(x, y);
+    *val = T_BG;
+    *label = 0;
+    if (rb > 42)
+        return;
+    *label = 2;
+    *val = rb > 38 ? T_FAT : T_MUSCLE;
+    double e1 = pow(x / 14, 2) + pow(y / 9, 2) + pow(z / 14, 2);
+    double e2 = pow((x - 9) / 8, 2) + pow((y - 8) / 9, 2) + pow((z - 3) / 10, 2);
+    if (e1 <= 1 || e2 <= 1) {
+        *label = 1;
+        *val = T_BLOB;
+    } else if (hypot(x + 4, y + 17) <= 3) {
+        *val = T_BLOB; /* vessel: bright, not bone */
+    }
+}
+
+static void make_blob(double noise, solver_volume **img, solver_volume **truth)
+{
+    solver_volume *v = solver_volume_new(96, 96, 32), *t = solver_volume_new(96, 96, 32);
+    assert_non_null(v);
+    assert_non_null(t);
+    double sp[3] = {1, 1, 1.5}, org[3] = {0, 0, 0};
+    solver_volume_set_grid(v, sp, org);
+    solver_volume_set_grid(t, sp, org);
+    rng_state = 12345;
+    for (size_t k = 0; k < 32; k++)
+        for (size_t j = 0; j < 96; j++)
+            for (size_t i = 0; i < 96; i++) {
+                double x = (double)i - 48, y = (double)j - 48, z = ((double)k - 16) * 1.5;
+                double sum = 0, val;
+                int lab;
+                for (int a = -1; a <= 1; a++)
+                    for (int b = -1; b <= 1; b++) {
+                        blob_point(x + a / 3.0, y + b / 3.0, z, &val, &lab);
+                        sum += val;
+                    }
+                blob_point(x, y, z, &val, &lab);
+                size_t p = solver_volume_index(v, i, j, k);
+                v->data[p] = (float)(sum / 9 + noise * rng_gauss());
+                t->data[p] = (float)lab;
+            }
+    *img = v;
+    *truth = t;
+}
+
+static void run_blob(double noise, double min_dice)
+{
+    solver_volume *img, *truth, *lab = NULL;
+    make_blob(noise, &img, &truth);
+    solver_seg_bone bone = {.name = "talus", .seed = {44, 50, 16}};
+    solver_seg_report rep;
+    solver_error err = {0};
+    int rc = solver_segment(img, &bone, 1, NULL, &lab, &rep, &err);
+    if (rc != SOLVER_OK)
+        fail_msg("segment: %d %s", rc, err.msg);
+    double d = solver_dice(lab, 1, truth, 1);
+    fprintf(stderr, "blob noise %.0f: dice %.4f method %s slices %zu..%zu\n", noise, d,
+            solver_seg_method_name(rep.used[1]), rep.first_slice[1], rep.last_slice[1]);
+    assert_int_equal(rep.used[1], SOLVER_SEG_THRESHOLD);
+    if (d < min_dice)
+        fail_msg("dice %.4f < %.2f", d, min_dice);
+    /* the vessel is never taken */
+    assert_true(lab->data[solver_volume_index(lab, 44, 31, 16)] == 0);
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
+static void test_blob_noiseless_dice_above_095(void **state)
+{
+    (void)state;
+    run_blob(0, 0.95);
+}
+
+static void test_blob_with_noise_dice_above_090(void **state)
+{
+    (void)state;
+    run_blob(12, 0.90);
+}
+
+static void test_errors_name_the_bone_and_leave_the_output(void **state)
+{
+    (void)state;
+    solver_volume *img, *truth;
+    make_long(two_bones, 2, 96, 96, 40, 0, 0, &img, &truth);
+    solver_volume *lab = (solver_volume *)(uintptr_t)1; /* must stay untouched */
+    solver_seg_bone bone = {.name = "femur_r", .seed = {50, 40, 40}};
+    solver_error err = {0};
+    assert_int_equal(solver_segment(img, &bone, 1, NULL, &lab, NULL, &err), SOLVER_EINVAL);
+    assert_ptr_equal(lab, (solver_volume *)(uintptr_t)1);
+    assert_non_null(strstr(err.msg, "femur_r"));
+    assert_non_null(strstr(err.msg, "outside"));
+    bone.seed[2] = -1;
+    memset(&err, 0, sizeof err);
+    assert_int_equal(solver_segment(img, &bone, 1, NULL, &lab, NULL, &err), SOLVER_EINVAL);
+    bone.seed[2] = NAN;
+    assert_int_equal(solver_segment(img, &bone, 1, NULL, &lab, NULL, NULL), SOLVER_EINVAL);
+    /* in muscle, 10 mm from either bone: not on a candidate */
+    bone.seed[0] = 48;
+    bone.seed[1] = 48 - 14 / 0.8;
+    bone.seed[2] = 20;
+    memset(&err, 0, sizeof err);
+    assert_int_equal(solver_segment(img, &bone, 1, NULL, &lab, NULL, &err), SOLVER_EMISSING);
+    assert_non_null(strstr(err.msg, "femur_r"));
+    /* SHELL asked on a seed in muscle */
+    bone.method = SOLVER_SEG_SHELL;
+    assert_int_equal(solver_segment(img, &bone, 1, NULL, &lab, NULL, &err), SOLVER_EMISSING);
+    assert_ptr_equal(lab, (solver_volume *)(uintptr_t)1);
+    /* counts and axes */
+    solver_seg_bone many[SOLVER_SEG_MAX_BONES + 1];
+    memset(many, 0, sizeof many);
+    assert_int_equal(solver_segment(img, many, SOLVER_SEG_MAX_BONES + 1, NULL, &lab, NULL, NULL),
+                     SOLVER_EINVAL);
+    assert_int_equal(solver_segment(img, many, 0, NULL, &lab, NULL, NULL), SOLVER_EINVAL);
+    solver_seg_opts o;
+    solver_seg_opts_init(&o);
+    o.slice_axis = 3;
+    seed_of(&two_bones[0], 96, 96, 20, bone.seed);
+    assert_int_equal(solver_segment(img, &bone, 1, &o, &lab, NULL, NULL), SOLVER_EINVAL);
+    assert_ptr_equal(lab, (solver_volume *)(uintptr_t)1);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
+static void test_dice_counts_overlap(void **state)
+{
+    (void)state;
+    solver_volume *a = solver_volume_new(10, 1, 1), *b = solver_volume_new(10, 1, 1);
+    solver_volume *c = solver_volume_new(9, 1, 1);
+    for (int i = 0; i < 4; i++)
+        a->data[i] = 1; /* 0..3 */
+    for (int i = 2; i < 8; i++)
+        b->data[i] = 2; /* 2..7 */
+    /* |A n B| = 2, |A| + |B| = 10 */
+    assert_true(fabs(solver_dice(a, 1, b, 2) - 0.4) < 1e-12);
+    assert_true(fabs(solver_dice(a, 5, b, 5) - 1.0) < 1e-12);
+    assert_true(isnan(solver_dice(a, 1, c, 1)));
+    solver_volume_free(a);
+    solver_volume_free(b);
+    solver_volume_free(c);
+}
+
+static int progress_calls;
+static double progress_last;
+
+static void progress_cb(double done, void *arg)
+{
+    assert_true(done >= progress_last && done <= 1.0);
+    progress_last = done;
+    progress_calls++;
+    (*(int *)arg)++;
+}
+
+static void test_progress_reaches_one(void **state)
+{
+    (void)state;
+    solver_volume *img, *truth, *lab = NULL;
+    make_long(two_bones, 2, 96, 96, 40, 0, 0, &img, &truth);
+    solver_seg_bone bones[2] = {{.name = "a"}, {.name = "b"}};
+    seed_of(&two_bones[0], 96, 96, 20, bones[0].seed);
+    seed_of(&two_bones[1], 96, 96, 20, bones[1].seed);
+    int n = 0;
+    solver_seg_opts o;
+    solver_seg_opts_init(&o);
+    o.progress_cb = progress_cb;
+    o.arg = &n;
+    progress_calls = 0;
+    progress_last = 0;
+    assert_int_equal(solver_segment(img, bones, 2, &o, &lab, NULL, NULL), SOLVER_OK);
+    assert_int_equal(n, 3);
+    assert_true(fabs(progress_last - 1.0) < 1e-12);
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
+int main(void)
+{
+    const struct CMUnitTest tests[] = {
+        cmocka_unit_test(test_long_bones_noiseless_dice_above_095),
+        cmocka_unit_test(test_long_bones_with_noise_dice_above_090),
+        cmocka_unit_test(test_threshold_on_long_bone_misses_the_cortex),
+        cmocka_unit_test(test_slice_axis_i),
+        cmocka_unit_test(test_blob_noiseless_dice_above_095),
+        cmocka_unit_test(test_blob_with_noise_dice_above_090),
+        cmocka_unit_test(test_errors_name_the_bone_and_leave_the_output),
+        cmocka_unit_test(test_dice_counts_overlap),
+        cmocka_unit_test(test_progress_reaches_one),
+    };
+    return cmocka_run_group_tests(tests, NULL, NULL);
+}
