@@ -314,7 +314,9 @@ static int obj_vertex(txt *t, solver_mesh *m, proto_error *e)
     double p[3];
     for (int k = 0; k < 3; k++) {
         int n = txt_token(t, tok, true);
-        if (n <= 0)
+        if (n < 0)
+            return LINE_ERR(e, PROTO_EFORMAT, t->line, "v: number too long");
+        if (n == 0)
             return LINE_ERR(e, PROTO_EFORMAT, t->line, "v: expected 3 coordinates, found %d", k);
         if (!parse_double(tok, &p[k]))
             return LINE_ERR(e, PROTO_EFORMAT, t->line, "v: \"%.40s\" is not a number", tok);
