@@ -39,8 +39,9 @@
 #define RBF_FLAT 1e-10      /* smallest / largest principal variance: flat */
 #define ICP_ROUNDS 30
 #define SIGMA_SPACING 2.5 /* automatic sigma: times the mean feature spacing */
-#define SIGMA_DIAG 0.02   /* ... and at least this fraction of the diagonal */
+#define SIGMA_DIAG 0.08   /* ... and at least this fraction of the diagonal */
 #define LAMBDA_AUTO 1e-3  /* automatic lambda of the automatic pairing */
+#define SIGMA_COARSE 4.0  /* first round's sigma, times the final one */
 
 struct solver_rbf {
     size_t n;
@@ -468,7 +469,7 @@ void solver_rbft_opts_init(solver_rbft_opts *o)
     o->sigma = 0;
     o->lambda = -1;
     o->npoints = 500;
-    o->iterations = 5;
+    o->iterations = 10;
     o->with_scale = 1;
 }
 
@@ -915,8 +916,13 @@ static int fit_auto(fitws *ws, const solver_rbft_opts *o, xmap *sim, solver_rbf 
             set_err(err, "out of memory in the pairing round %d", it + 1);
             goto fail;
         }
+        /* coarse to fine: over the first half of the rounds sigma shrinks
+         * geometrically from SIGMA_COARSE times the final width to it */
+        double half = 0.5 * o->iterations, sk = sigma;
+        if (it < half)
+            sk = sigma * pow(SIGMA_COARSE, 1.0 - it / half);
         solver_rbf *nw = NULL;
-        if ((rc = solver_rbf_fit(ws->f, ws->dst, ws->nf, sigma, lambda, &nw, err)) != SOLVER_OK)
+        if ((rc = solver_rbf_fit(ws->f, ws->dst, ws->nf, sk, lambda, &nw, err)) != SOLVER_OK)
             goto fail;
         solver_rbf_free(w);
         w = nw;

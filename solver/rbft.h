@@ -64,18 +64,18 @@ int solver_similarity(const double *src, const double *dst, const double *w, siz
 typedef struct solver_rbft_opts {
     double sigma;   /* Gaussian width; <= 0: automatic, 2.5 times the mean
                        nearest-neighbour spacing of the feature points, and at
-                       least 2% of the generic's bounding-box diagonal, both in
+                       least 8% of the generic's bounding-box diagonal, both in
                        the generic's coordinates (where the Gaussians live) */
     double lambda;  /* regularisation (0 = exact interpolation); < 0:
                        automatic, 0 with landmarks, 0.001 for the automatic
                        pairing (closest-point pairs are noisy) */
     size_t npoints; /* feature points for the automatic pairing (default 500) */
-    int iterations; /* pairing/fit rounds (default 5) */
+    int iterations; /* pairing/fit rounds (default 10) */
     int with_scale; /* similarity with scale in the initial alignment (default 1) */
 } solver_rbft_opts;
 
 /* Defaults: sigma 0 (automatic), lambda -1 (automatic), npoints 500,
- * iterations 5, with_scale 1. */
+ * iterations 10, with_scale 1. */
 void solver_rbft_opts_init(solver_rbft_opts *o);
 
 typedef struct solver_rbft_report {
