@@ -13,6 +13,7 @@
 
 #include <cmocka.h>
 
+#include "clients/mesh_io.h"
 #include "solver/meshdist.h"
 #include "solver/rbft.h"
 #include "solver/vecmath.h"
@@ -550,65 +551,14 @@ static void test_rbft_automatic_fit_of_a_bent_ellipsoid(void **state)
 
 /* ---- the real OpenSim femur ---- */
 
-/* Numbers of the ASCII DataArray named by key (a substring of its tag),
- * after the first occurrence of section. Returns a malloc'd array. */
-static double *vtp_array(const char *text, const char *section, const char *key, size_t *n)
+/* An OpenSim bone through clients/mesh_io, metres to millimetres. */
+static solver_mesh *read_bone_mm(const char *path)
 {
-    const char *s = strstr(text, section);
-    assert_non_null(s);
-    s = strstr(s, key);
-    assert_non_null(s);
-    s = strchr(s, '>');
-    assert_non_null(s);
-    s++;
-    size_t cap = 1024, k = 0;
-    double *v = malloc(cap * sizeof *v);
-    assert_non_null(v);
-    for (;;) {
-        char *end;
-        double x = strtod(s, &end);
-        if (end == s)
-            break;
-        if (k == cap) {
-            cap *= 2;
-            v = realloc(v, cap * sizeof *v);
-            assert_non_null(v);
-        }
-        v[k++] = x;
-        s = end;
-    }
-    *n = k;
-    return v;
-}
-
-/* A tiny test-local reader for OpenSim's ASCII .vtp polygons (fans), metres
- * to millimetres. */
-static solver_mesh *read_vtp_mm(const char *path)
-{
-    char *text = tu_slurp(NULL, path, NULL);
-    size_t np, nc, no;
-    double *pts = vtp_array(text, "<Points>", "<DataArray", &np);
-    double *conn = vtp_array(text, "<Polys>", "connectivity", &nc);
-    double *offs = vtp_array(text, "<Polys>", "offsets", &no);
-    solver_mesh *m = solver_mesh_new(np / 3, nc);
-    assert_non_null(m);
-    for (size_t i = 0; i + 2 < np; i += 3) {
-        double p[3] = {pts[i] * 1000, pts[i + 1] * 1000, pts[i + 2] * 1000};
-        assert_true(solver_mesh_add_vertex(m, p) >= 0);
-    }
-    size_t start = 0;
-    for (size_t f = 0; f < no; f++) {
-        size_t end = (size_t)offs[f];
-        assert_true(end <= nc);
-        for (size_t k = start + 1; k + 1 < end; k++)
-            assert_true(solver_mesh_add_tri(m, (uint32_t)conn[start], (uint32_t)conn[k],
-                                            (uint32_t)conn[k + 1]) >= 0);
-        start = end;
-    }
-    free(pts);
-    free(conn);
-    free(offs);
-    free(text);
+    solver_mesh *m = NULL;
+    proto_error err;
+    if (cli_mesh_read(path, &m, &err) != 0)
+        fail_msg("%s: %s", path, err.msg);
+    solver_mesh_transform(m, NULL, 1000, NULL);
     return m;
 }
 
@@ -618,7 +568,7 @@ static void test_rbft_fits_the_opensim_femur_to_a_bent_copy(void **state)
     TD_REQUIRE();
     char path[1024];
     solver_mesh *g =
-        read_vtp_mm(td_path(path, sizeof path, "bones/opensim_hamner/Geometry/femur_r.vtp"));
+        read_bone_mm(td_path(path, sizeof path, "bones/opensim_hamner/Geometry/femur_r.vtp"));
     assert_true(g->nv > 400 && g->nt > 800);
     double lo[3], hi[3];
     solver_mesh_bounds(g, lo, hi);
