@@ -8,14 +8,20 @@
 #include <stdint.h>
 #include <cmocka.h>
 
+#include <jansson.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
+#include "clients/mesh_io.h"
+#include "clients/nifti_io.h"
 #include "solver/isosurf.h"
 #include "solver/meshops.h"
+#include "tests/testdata.h"
 #include "tests/testutil.h"
+
+static char bonecap[512]; /* the bonecap binary next to this test binary's build tree */
 
 /* cmocka's assert_float_equal casts to float; this one prints doubles. */
 #define assert_near(a, b, tol) assert_near_(a, b, tol, #a, __FILE__, __LINE__)
@@ -616,8 +622,204 @@ static void test_a_femur_sized_label_in_256x256x200_meshes_fast(void **state)
     solver_volume_free(v);
 }
 
-int main(void)
+/* ---- bonecap mri mesh ---- */
+
+/* A 1.5 x 1.5 x 2 mm label volume: femur_r (1) and tibia_r (2) balls inside a skin shell (3)
+ * with a gap of 0 between, its sidecar, in a new temp folder. */
+static void write_phantom(char *dir, size_t n[3], double *body_ml)
 {
+    strcpy(dir, "/tmp/bonecap-iso-XXXXXX");
+    assert_non_null(mkdtemp(dir));
+    solver_volume *v = solver_volume_new(40, 40, 36);
+    assert_non_null(v);
+    double sp[3] = {1.5, 1.5, 2}, org[3] = {-30, -30, -35};
+    solver_volume_set_grid(v, sp, org);
+    double fem[4] = {0, 0, 10, 9}, tib[4] = {0, 0, -12, 8}, sk[5] = {0, 0, 0, 24, 28};
+    n[0] = fill(v, ball, fem, 1);
+    n[1] = fill(v, ball, tib, 2);
+    n[2] = fill(v, shell, sk, 3);
+    solver_volume *full = solver_volume_like(v);
+    assert_non_null(full);
+    double body[4] = {0, 0, 0, 28};
+    *body_ml = (double)fill(full, ball, body, 1) * 4.5 / 1000;
+    solver_volume_free(full);
+    char path[600], err[256];
+    snprintf(path, sizeof path, "%s/labels.nii.gz", dir);
+    if (cli_volume_write(path, v, CLI_NIFTI_UINT8, err, sizeof err) != 0)
+        fail_msg("%s", err);
+    solver_volume_free(v);
+    snprintf(path, sizeof path, "%s/labels.json", dir);
+    FILE *f = fopen(path, "w");
+    assert_non_null(f);
+    fprintf(f, "{\"source\":\"phantom\",\"labels\":[{\"value\":1,\"name\":\"femur_r\"},"
+               "{\"value\":2,\"name\":\"tibia_r\"},{\"value\":3,\"name\":\"skin\"}]}\n");
+    fclose(f);
+}
+
+static solver_mesh *read_mesh(const char *dir, const char *name)
+{
+    char path[700];
+    snprintf(path, sizeof path, "%s/%s", dir, name);
+    solver_mesh *m = NULL;
+    proto_error pe;
+    if (cli_mesh_read(path, &m, &pe) != 0)
+        fail_msg("%s: %s", path, pe.msg);
+    return m;
+}
+
+static void test_mri_mesh_writes_closed_surfaces_per_label_and_the_body_outline(void **state)
+{
+    char dir[64], cmd[1024], out[128];
+    size_t n[3];
+    double body_ml;
+    write_phantom(dir, n, &body_ml);
+    snprintf(out, sizeof out, "%s/meshes", dir);
+    snprintf(cmd, sizeof cmd,
+             "%s mri mesh %s/labels.nii.gz -o %s --format stl --format obj --smooth 5 "
+             "--decimate 0.5",
+             bonecap, dir, out);
+    int rc = tu_run(cmd, dir);
+    if (rc != 0) {
+        char *e = tu_slurp(dir, "err", NULL);
+        print_error("%s\n", e);
+        free(e);
+    }
+    assert_int_equal(rc, 0);
+    tu_assert_file_has(dir, "out", "femur_r");
+    tu_assert_file_has(dir, "err", "skin:");
+    const char *names[3] = {"femur_r", "tibia_r", "skin"};
+    for (int i = 0; i < 3; i++) {
+        char file[80];
+        snprintf(file, sizeof file, "%s.stl", names[i]);
+        solver_mesh *m = read_mesh(out, file);
+        assert_closed_surface(m, 1, 2);
+        double ml = solver_mesh_volume(m) / 1000;
+        if (i < 2)
+            assert_rel(ml, (double)n[i] * 4.5 / 1000, 0.05);
+        else
+            assert_rel(ml, body_ml, 0.04); /* the shell filled: the whole body */
+        /* OBJ holds the same surface (doubles, not floats). */
+        snprintf(file, sizeof file, "%s.obj", names[i]);
+        solver_mesh *o = read_mesh(out, file);
+        assert_int_equal(o->nt, m->nt);
+        assert_rel(solver_mesh_volume(o) / 1000, ml, 1e-5);
+        solver_mesh_free(o);
+        solver_mesh_free(m);
+    }
+    json_error_t je;
+    char idx[200];
+    snprintf(idx, sizeof idx, "%s/meshes.json", out);
+    json_t *j = json_load_file(idx, 0, &je);
+    assert_non_null(j);
+    json_t *ms = json_object_get(j, "meshes");
+    assert_int_equal(json_array_size(ms), 3);
+    json_t *sk = json_array_get(ms, 2);
+    assert_string_equal(json_string_value(json_object_get(sk, "name")), "skin");
+    assert_true(json_is_true(json_object_get(sk, "closed")));
+    assert_int_equal(json_integer_value(json_object_get(sk, "euler")), 2);
+    json_decref(j);
+
+    /* Only one label, by name, as PLY, decimated to a triangle budget. */
+    snprintf(cmd, sizeof cmd,
+             "%s mri mesh %s/labels.nii.gz -o %s/one --label tibia_r --format ply "
+             "--max-triangles 300 --quiet",
+             bonecap, dir, dir);
+    assert_int_equal(tu_run(cmd, dir), 0);
+    snprintf(out, sizeof out, "%s/one", dir);
+    solver_mesh *m = read_mesh(out, "tibia_r.ply");
+    assert_true(m->nt <= 300 && m->nt >= 290);
+    assert_closed_surface(m, 1, 2);
+    solver_mesh_free(m);
+    char *err = tu_slurp(dir, "err", NULL);
+    assert_int_equal(strlen(err), 0);
+    free(err);
+    assert_int_equal(tu_remove_tree(dir), 0);
+}
+
+static void test_mri_mesh_without_sidecar_names_values_and_rejects_misuse(void **state)
+{
+    char dir[64], cmd[1024], path[200];
+    size_t n[3];
+    double body_ml;
+    write_phantom(dir, n, &body_ml);
+    snprintf(path, sizeof path, "%s/labels.json", dir);
+    assert_int_equal(remove(path), 0);
+    snprintf(cmd, sizeof cmd, "%s mri mesh %s/labels.nii.gz -o %s/m --label 2", bonecap, dir, dir);
+    assert_int_equal(tu_run(cmd, dir), 0);
+    tu_assert_file_has(dir, "out", "label_2");
+    snprintf(path, sizeof path, "%s/m", dir);
+    solver_mesh *m = read_mesh(path, "label_2.stl");
+    assert_rel(solver_mesh_volume(m) / 1000, (double)n[1] * 4.5 / 1000, 0.05);
+    solver_mesh_free(m);
+
+    struct {
+        const char *args;
+        int status;
+        const char *msg;
+    } bad[] = {
+        {"--max-triangles 100 --decimate 0.5", 2, "not both"},
+        {"--format vrml", 2, "expected stl, obj or ply"},
+        {"--decimate 1.5", 2, "expected a fraction"},
+        {"--label nosuch", 1, "--label nosuch: no such label"},
+    };
+    for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
+        snprintf(cmd, sizeof cmd, "%s mri mesh %s/labels.nii.gz -o %s/b %s", bonecap, dir, dir,
+                 bad[i].args);
+        assert_int_equal(tu_run(cmd, dir), bad[i].status);
+        tu_assert_file_has(dir, "err", bad[i].msg);
+    }
+    /* A broken sidecar is an error naming the JSON path. */
+    snprintf(path, sizeof path, "%s/labels.json", dir);
+    FILE *f = fopen(path, "w");
+    assert_non_null(f);
+    fprintf(f, "{\"labels\":[{\"value\":1,\"name\":\"a\"},{\"value\":0,\"name\":\"b\"}]}");
+    fclose(f);
+    snprintf(cmd, sizeof cmd, "%s mri mesh %s/labels.nii.gz -o %s/b", bonecap, dir, dir);
+    assert_int_equal(tu_run(cmd, dir), 1);
+    tu_assert_file_has(dir, "err", "$.labels[1].value");
+    assert_int_equal(tu_remove_tree(dir), 0);
+}
+
+/* ---- real data ---- */
+
+static void test_real_ct_femur_mask_meshes_to_one_closed_surface(void **state)
+{
+    TD_REQUIRE();
+    char p[512];
+    solver_volume *v = NULL;
+    char err[256];
+    td_path(p, sizeof p, "mri/totalsegmentator/example_ct_seg_v1.nii.gz");
+    if (cli_volume_read(p, &v, err, sizeof err) != 0)
+        fail_msg("%s", err);
+    /* TotalSegmentator "total" class 89 is femur_right (example_ct_seg_v1_labels.tsv: 3782
+     * voxels of 3 mm). */
+    size_t n = 0;
+    for (size_t i = 0; i < v->nx * v->ny * v->nz; i++)
+        n += v->data[i] == 89;
+    assert_int_equal(n, 3782);
+    solver_mesh *m = mesh_label(v, 89);
+    solver_mesh_keep_largest(m);
+    assert_closed_surface(m, 1, 2);
+    double ml = solver_mesh_volume(m) / 1000;
+    assert_rel(ml, 3782 * 27.0 / 1000, 0.03);
+    assert_int_equal(solver_mesh_smooth(m, 10, NULL), SOLVER_OK);
+    assert_int_equal(solver_mesh_decimate(m, m->nt / 5, NULL), SOLVER_OK);
+    assert_closed_surface(m, 1, 2);
+    assert_rel(solver_mesh_volume(m) / 1000, ml, 0.03);
+    /* The scan holds the femoral head and neck (the box is 93 x 67 x 48 mm): bone-sized. */
+    double lo[3], hi[3], most = 0;
+    solver_mesh_bounds(m, lo, hi);
+    for (int k = 0; k < 3; k++)
+        most = hi[k] - lo[k] > most ? hi[k] - lo[k] : most;
+    assert_true(most > 50 && most < 250);
+    solver_mesh_free(m);
+    solver_volume_free(v);
+}
+
+int main(int argc, char **argv)
+{
+    (void)argc;
+    tu_find_binary(bonecap, sizeof bonecap, argv[0], "bonecap");
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_sphere_is_a_closed_outward_sphere_of_the_voxel_volume),
         cmocka_unit_test(test_box_has_flat_faces_half_a_voxel_out),
@@ -634,6 +836,9 @@ int main(void)
         cmocka_unit_test(test_decimation_keeps_the_torus_hole_and_the_box_faces),
         cmocka_unit_test(test_open_mesh_boundary_stays_put_under_smoothing_and_decimation),
         cmocka_unit_test(test_a_femur_sized_label_in_256x256x200_meshes_fast),
+        cmocka_unit_test(test_mri_mesh_writes_closed_surfaces_per_label_and_the_body_outline),
+        cmocka_unit_test(test_mri_mesh_without_sidecar_names_values_and_rejects_misuse),
+        cmocka_unit_test(test_real_ct_femur_mask_meshes_to_one_closed_surface),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
