@@ -200,8 +200,10 @@ static void fill_holes(uint8_t *mask, size_t W, size_t H, uint8_t *tmp, size_t *
             mask[p] = 1;
 }
 
-/* Keeps only the largest 4-connected region of mask. Returns its size. */
-static size_t keep_largest(seg_ctx *c, uint8_t *mask)
+/* Keeps the 4-connected regions of mask at least 1/32 the size of the
+ * largest (and at least MIN_BODY_PX): a limb cut by dark bone into two parts
+ * keeps both, noise specks go. Returns the pixels kept. */
+static size_t keep_large(seg_ctx *c, uint8_t *mask)
 {
     size_t W = c->W, H = c->H, wh = c->wh, n = 0;
     memset(c->cc, 0, wh * sizeof *c->cc);
@@ -233,15 +235,46 @@ static size_t keep_largest(seg_ctx *c, uint8_t *mask)
         }
         c->ccsize[n] = size;
     }
-    size_t best = 0, bsize = 0;
+    size_t big = 0, kept = 0;
     for (size_t i = 1; i <= n; i++)
-        if (c->ccsize[i] > bsize) {
-            bsize = c->ccsize[i];
-            best = i;
-        }
-    for (size_t p = 0; p < wh; p++)
-        mask[p] = best && c->cc[p] == (int32_t)best;
-    return bsize;
+        if (c->ccsize[i] > big)
+            big = c->ccsize[i];
+    size_t min = big / 32 > MIN_BODY_PX ? big / 32 : MIN_BODY_PX;
+    for (size_t p = 0; p < wh; p++) {
+        mask[p] = c->cc[p] && c->ccsize[c->cc[p]] >= min;
+        kept += mask[p];
+    }
+    return kept;
+}
+
+/* Fills mask between its outermost pixels along every row AND along every
+ * column: closes holes, also those a limb cut by the field of view leaves
+ * open at the border, and shallow concavities. tmp is wh bytes. */
+static void fill_spans(uint8_t *mask, size_t W, size_t H, uint8_t *tmp)
+{
+    memset(tmp, 0, W * H);
+    for (size_t y = 0; y < H; y++) {
+        size_t a = W, b = 0;
+        for (size_t x = 0; x < W; x++)
+            if (mask[y * W + x]) {
+                if (a == W)
+                    a = x;
+                b = x;
+            }
+        for (size_t x = a; x < W && x <= b; x++)
+            tmp[y * W + x] = 1;
+    }
+    for (size_t x = 0; x < W; x++) {
+        size_t a = H, b = 0;
+        for (size_t y = 0; y < H; y++)
+            if (mask[y * W + x]) {
+                if (a == H)
+                    a = y;
+                b = y;
+            }
+        for (size_t y = 0; y < H; y++)
+            mask[y * W + x] = tmp[y * W + x] && a < H && y >= a && y <= b;
+    }
 }
 
 static size_t mask_count(const uint8_t *m, size_t n)
@@ -321,6 +354,34 @@ static float otsu(const size_t *h, hist_range r)
         double v = w0 * w1 * (m0 - m1) * (m0 - m1);
         if (v > best) {
             best = v;
+            tb = b;
+        }
+    }
+    return bin_value(r, (double)tb + 1);
+}
+
+/* The triangle threshold for a histogram with one dominant peak and a long
+ * tail to the right (an MRI's dark background): the bin farthest below the
+ * line from the peak to the last occupied bin. HIST_BINS when the peak is
+ * the last occupied bin. */
+static float triangle(const size_t *h, hist_range r)
+{
+    size_t bp = 0, be = 0;
+    for (size_t b = 0; b < HIST_BINS; b++) {
+        if (h[b] > h[bp])
+            bp = b;
+        if (h[b])
+            be = b;
+    }
+    if (be <= bp + 1)
+        return r.hi;
+    double best = -1, hp = (double)h[bp];
+    size_t tb = bp + 1;
+    for (size_t b = bp + 1; b < be; b++) {
+        double line = hp * (double)(be - b) / (double)(be - bp);
+        double gap = line - (double)h[b];
+        if (gap > best) {
+            best = gap;
             tb = b;
         }
     }
@@ -422,16 +483,20 @@ static void body_pass(seg_ctx *c, hist_range r, size_t *hist)
     size_t nv = c->wh * c->ns;
     for (size_t p = 0; p < nv; p++)
         hist[hist_bin(r, c->sm[p])]++;
-    float t = otsu(hist, r);
+    /* Otsu splits the body from the background when the background is a
+     * class of its own; a noisy background that is the histogram's dominant
+     * peak with the tissue as its long tail is split better by the triangle
+     * rule. The lower of the two keeps dark tissue in the body. */
+    float t = fminf(otsu(hist, r), triangle(hist, r));
     for (size_t s = 0; s < c->ns; s++) {
         const float *pl = c->sm + s * c->wh;
         uint8_t *b = c->body + s * c->wh;
         for (size_t p = 0; p < c->wh; p++)
             b[p] = pl[p] > t;
-        if (keep_largest(c, b) < MIN_BODY_PX)
+        if (keep_large(c, b) < MIN_BODY_PX)
             memset(b, 0, c->wh);
         else
-            fill_holes(b, c->W, c->H, c->m0, c->queue);
+            fill_spans(b, c->W, c->H, c->m0);
         memset(hist, 0, HIST_BINS * sizeof *hist);
         size_t n = 0;
         for (size_t p = 0; p < c->wh; p++)
@@ -455,17 +520,22 @@ static void body_pass(seg_ctx *c, hist_range r, size_t *hist)
 /* The candidate region nearest seed (pixel coordinates) in slice s, holes
  * filled, into out; *dist_mm is the seed's distance to it. Returns its area
  * (0 when there is no candidate left). */
-static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int dark, uint8_t *out,
-                               double *dist_mm)
+static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int dark, float ref,
+                               uint8_t *out, double *dist_mm)
 {
     size_t W = c->W, H = c->H, wh = c->wh;
     const float *pl = c->sm + s * wh;
     const uint8_t *b = c->body + s * wh;
     int has_body = mask_count(b, wh) > 0;
+    /* the top (bottom) third, but never nearer the body's median than half
+     * way to the bone's own level: where muscle fills more than two thirds
+     * of the body its brighter half must not become candidates */
+    float half = 0.5f * (c->med[s] + ref);
+    float t = dark ? fminf(c->q13[s], half) : fmaxf(c->q23[s], half);
     uint8_t *cand = c->m1;
     for (size_t p = 0; p < wh; p++) {
         int in = !has_body || b[p];
-        cand[p] = in && (dark ? pl[p] <= c->q13[s] : pl[p] >= c->q23[s]);
+        cand[p] = in && (dark ? pl[p] <= t : pl[p] >= t);
     }
     /* integral image: integ[(y + 1) * (W + 1) + x + 1] = candidates in [0..x] x [0..y] */
     int32_t *I = c->integ;
@@ -718,6 +788,7 @@ static size_t shell_region(seg_ctx *c, size_t s, const double seed[2], double se
 typedef struct bone_state {
     solver_seg_method method;
     int dark;
+    float ref; /* the bone's intensity at the seed (smoothed 3x3 mean) */
     size_t first, last, overlap;
 } bone_state;
 
@@ -728,8 +799,11 @@ static size_t find_region(seg_ctx *c, size_t s, const double seed[2], const bone
         double valid;
         return shell_region(c, s, seed, search_mm, out, &valid);
     }
-    double d;
-    return threshold_region(c, s, seed, bs->dark, out, &d);
+    /* the region must be at the seed, as in the seed slice: a bone that
+     * ended leaves only regions elsewhere */
+    double d = INFINITY;
+    size_t n = threshold_region(c, s, seed, bs->dark, bs->ref, out, &d);
+    return d <= fmax(SEED_NEAR_MM, 0.5 * search_mm) ? n : 0;
 }
 
 static void commit(seg_ctx *c, size_t s, const uint8_t *m, uint8_t label, bone_state *bs)
@@ -809,6 +883,7 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
     bs->last = 0;
     bs->overlap = 0;
     bs->dark = ic < m;
+    bs->ref = ic;
     bs->method = bone->method;
     uint8_t *reg = c->start;
     size_t area = 0;
@@ -828,7 +903,7 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
     }
     if (bs->method == SOLVER_SEG_THRESHOLD) {
         double d = INFINITY;
-        area = threshold_region(c, s0, seed, bs->dark, reg, &d);
+        area = threshold_region(c, s0, seed, bs->dark, ic, reg, &d);
         if (area < MIN_AREA_PX || d > SEED_NEAR_MM) {
             err_msg(err,
                     "bone %s: the seed (%g, %g, %g) is not on a bone candidate (the %s third "
