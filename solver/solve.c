@@ -23,10 +23,14 @@
  *      path too (roll_ref_wins);
  *   4. else extrapolation of the last two tracked poses (constant linear and
  *      angular velocity) for at most predict_max_s, then lost.
+ * A bone with a forearm twist model (models.twist, solver/twist.h) is posed
+ * by the model instead, before all of these, whenever its four markers are
+ * seen; the model is parsed once here, its marker names mapped to indices.
  * The current pose of every bone is kept between frames (R, p), which is
  * both the "previous rotation" of step 3 and the frozen pose of a lost bone.
  */
 #include "solve.h"
+#include "twist.h"
 #include "vecmath.h"
 
 #include <stdbool.h>
@@ -59,6 +63,8 @@ struct solver {
                                      on the way to it, bone-local */
     double *rest_R;              /* [nb][9] rest rotation */
     double *rel_R;               /* [nb][9] rest rotation relative to the parent */
+    solver_twist_model *tw;      /* [nb] forearm twist models */
+    bool *has_tw;                /* bone i has one */
 
     /* Current (after a frame: last) pose of every bone. */
     double *R; /* [nb][9] */
@@ -128,6 +134,8 @@ void solver_free(solver *s)
     free(s->roll_axis);
     free(s->rest_R);
     free(s->rel_R);
+    free(s->tw);
+    free(s->has_tw);
     free(s->R);
     free(s->p);
     free(s->q);
@@ -184,10 +192,26 @@ int solver_new(const solver_subject *subject, solver **out)
     s->used = calloc(nb, sizeof *s->used);
     s->hist = calloc(nb, sizeof *s->hist);
     s->work = calloc(solver_rigid_work_size(), sizeof *s->work);
+    s->tw = calloc(nb, sizeof *s->tw);
+    s->has_tw = calloc(nb, sizeof *s->has_tw);
+    int rc = SOLVER_ENOMEM;
     if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
         !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R ||
-        !s->p || !s->q || !s->st || !s->err || !s->used || !s->hist || !s->work)
+        !s->p || !s->q || !s->st || !s->err || !s->used || !s->hist || !s->work || !s->tw ||
+        !s->has_tw)
         goto fail;
+
+    /* Twist models: parsed once, marker names mapped to indices. A model
+     * that does not parse, or names markers the subject lacks, makes the
+     * subject unusable (solver_twist_model_parse says where). */
+    for (size_t i = 0; i < nb; i++) {
+        int r = solver_twist_model_parse(subject->bones[i].models_json, subject, &s->tw[i], NULL);
+        if (r < 0) {
+            rc = r == SOLVER_ENOMEM ? r : SOLVER_ESCHEMA;
+            goto fail;
+        }
+        s->has_tw[i] = r == 1;
+    }
 
     /* Own markers, grouped by bone in marker order (counting sort). */
     for (size_t k = 0; k < nm; k++)
@@ -266,7 +290,7 @@ int solver_new(const solver_subject *subject, solver **out)
     return SOLVER_OK;
 fail:
     solver_free(s);
-    return SOLVER_ENOMEM;
+    return rc;
 }
 
 /* The rotation matrix and quaternion of bone i become consistent with R. */
@@ -546,6 +570,44 @@ static void predict(solver *s, size_t i, double t, bool par_ok)
     s->st[i] = SOLVER_PREDICTED;
 }
 
+/* Bone i by its twist model, when its four markers are seen. err_mm and
+ * markers report the bone's own visible markers against the model's pose
+ * (they are not fitted). Returns false to fall back to the rules. */
+static bool solve_twist(solver *s, size_t i, const double *xyz, double t_s)
+{
+    const solver_twist_model *m = &s->tw[i];
+    double mk[4][3], R[9], t[3];
+    for (int k = 0; k < 4; k++) {
+        const double *x = xyz + 3 * (size_t)m->idx[k];
+        if (!vm_isfinite3(x))
+            return false;
+        vm_copy(mk[k], x);
+    }
+    if (solver_twist_pose(m, (const double(*)[3])mk, R, t, NULL) != SOLVER_OK)
+        return false;
+    double sum = 0;
+    int c = 0;
+    for (int j = 0; j < s->mcount[i]; j++) {
+        int k = s->midx[s->mstart[i] + j];
+        const double *x = xyz + 3 * (size_t)k;
+        if (!vm_isfinite3(x))
+            continue;
+        double f[3];
+        vm_mat_mulv(f, R, s->subj->markers[k].pos);
+        vm_add(f, f, t);
+        vm_sub(f, f, x);
+        sum += vm_dot(f, f);
+        c++;
+    }
+    s->err[i] = c ? sqrt(sum / c) : 0.0;
+    s->used[i] = c;
+    store_R(s, i, R);
+    vm_copy(s->p + 3 * i, t);
+    s->st[i] = SOLVER_TRACKED;
+    hist_push(&s->hist[i], t_s, s->p + 3 * i, s->q + 4 * i);
+    return true;
+}
+
 static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
 {
     const solver_subject *subj = s->subj;
@@ -553,6 +615,8 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
     int par = b->parent;
     bool par_ok = par >= 0 && s->st[par] != SOLVER_LOST;
 
+    if (s->has_tw[i] && solve_twist(s, i, xyz, t_s))
+        return;
     if (s->mcount[i] == 0) {
         /* No markers in the subject: follow the parent rigidly. */
         s->err[i] = 0;

@@ -10,6 +10,10 @@
  *   - no information: predicted from the last two solved poses for at most
  *     subject->predict_max_s, flagged SOLVER_PREDICTED, then SOLVER_LOST;
  *   - bones with no markers at all in the subject follow their parent rigidly.
+ *   - a bone with a forearm twist model ("models":{"twist":...}, solver/twist.h)
+ *     is posed by the model from its four markers whenever all four are
+ *     seen (tracked; err_mm/markers report its own markers against that
+ *     pose), by the rules above otherwise.
  *
  * Pure library: no I/O, no threads, no globals. All memory is allocated by
  * solver_new(); solver_solve() allocates nothing (LAPACKE _work calls with
@@ -41,7 +45,9 @@ typedef struct solver_pose {
 typedef struct solver solver;
 
 /* subject is borrowed and must outlive the solver. On success *out is new
- * (free with solver_free). */
+ * (free with solver_free). Returns SOLVER_EINVAL (inconsistent subject),
+ * SOLVER_ESCHEMA (a bone's twist model does not parse or names a marker the
+ * subject lacks; solver_twist_model_parse tells where) or SOLVER_ENOMEM. */
 int solver_new(const solver_subject *subject, solver **out);
 void solver_free(solver *s); /* accepts NULL */
 
