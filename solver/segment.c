@@ -34,11 +34,13 @@
 #define OVERLAP_MIN 0.30 /* of the smaller of two consecutive regions */
 #define GROWTH_MAX 2.5   /* a region larger than this times the previous one leaked */
 #define MIN_BODY_PX 16   /* a body region smaller than this is noise */
+#define CLIP_MM 2.0      /* a section reaches at most this (or one slice spacing) past the last */
 
 typedef struct seg_ctx {
     size_t W, H, ns, wh;    /* plane size, number of slices, W * H */
     size_t su, sv, ss;      /* volume strides along the plane's u, v and the slice axis */
     double du, dv;          /* pixel size along u and v, mm */
+    double ds;              /* slice spacing, mm */
     float *sm;              /* smoothed planes, ns * wh */
     uint8_t *body;          /* body mask planes (holes filled) */
     uint8_t *lab;           /* label planes */
@@ -426,6 +428,7 @@ static int ctx_init(seg_ctx *c, const solver_volume *img, int axis)
     c->ss = st[axis];
     c->du = img->spacing[a_u] > 0 ? img->spacing[a_u] : 1;
     c->dv = img->spacing[a_v] > 0 ? img->spacing[a_v] : 1;
+    c->ds = img->spacing[axis] > 0 ? img->spacing[axis] : 1;
     size_t nv = c->wh * c->ns;
     c->sm = malloc(nv * sizeof *c->sm);
     c->body = calloc(nv, 1);
@@ -822,6 +825,36 @@ static void commit(seg_ctx *c, size_t s, const uint8_t *m, uint8_t label, bone_s
         bs->last = s;
 }
 
+/* Clears the pixels of m farther than a box of margin_mm from prev: a bone's
+ * section moves little from one slice to the next, a leak into a touching
+ * structure of the same intensity would grow without bound. */
+static void clip_to_prev(seg_ctx *c, const uint8_t *prev, uint8_t *m, double margin_mm)
+{
+    size_t W = c->W, H = c->H, W1 = W + 1;
+    int32_t *I = c->integ;
+    memset(I, 0, W1 * sizeof *I);
+    for (size_t y = 0; y < H; y++) {
+        int32_t row = 0;
+        I[(y + 1) * W1] = 0;
+        for (size_t x = 0; x < W; x++) {
+            row += prev[y * W + x] != 0;
+            I[(y + 1) * W1 + x + 1] = I[y * W1 + x + 1] + row;
+        }
+    }
+    size_t rx = (size_t)ceil(margin_mm / c->du), ry = (size_t)ceil(margin_mm / c->dv);
+    for (size_t y = 0; y < H; y++) {
+        size_t y0 = y >= ry ? y - ry : 0, y1 = y + ry + 1 < H ? y + ry + 1 : H;
+        for (size_t x = 0; x < W; x++) {
+            size_t p = y * W + x;
+            if (!m[p])
+                continue;
+            size_t x0 = x >= rx ? x - rx : 0, x1 = x + rx + 1 < W ? x + rx + 1 : W;
+            if (I[y1 * W1 + x1] - I[y0 * W1 + x1] - I[y1 * W1 + x0] + I[y0 * W1 + x0] == 0)
+                m[p] = 0;
+        }
+    }
+}
+
 /* Follows the bone from slice s0 (region in c->prev on entry) in direction
  * dir (+1 or -1) until the region vanishes, stops overlapping the previous
  * one or balloons. */
@@ -837,6 +870,10 @@ static void track(seg_ctx *c, size_t s0, int dir, uint8_t label, bone_state *bs,
         centroid(c, prev, seed);
         double r_eq = sqrt((double)parea * c->du * c->dv / M_PI);
         size_t area = find_region(c, s, seed, bs, fmax(3.0, 0.5 * r_eq), cur);
+        if (area >= MIN_AREA_PX) {
+            clip_to_prev(c, prev, cur, fmax(CLIP_MM, c->ds));
+            area = mask_count(cur, c->wh);
+        }
         if (area < MIN_AREA_PX)
             break;
         size_t both = 0;
