@@ -44,7 +44,7 @@ int solver_twist_frame(const double mk[4][3], double F[9], double o[3])
     double mw[3], me[3], z[3], e[3], x[3], y[3];
     vm_mid(mw, mk[SOLVER_TWIST_WA], mk[SOLVER_TWIST_WB]);
     vm_mid(me, mk[SOLVER_TWIST_EA], mk[SOLVER_TWIST_EB]);
-    vm_sub(z, mw, me);
+    vm_sub(z, me, mw); /* proximal, as a bone's local y */
     if (!vm_isfinite3(z) || vm_normalize(z) < TWIST_MIN_SPAN)
         return SOLVER_ESINGULAR;
     vm_sub(e, mk[SOLVER_TWIST_EA], mk[SOLVER_TWIST_EB]);
@@ -237,9 +237,9 @@ static void place_shift(const solver_twist_model *m, const double F[9], const do
     vm_add(ce1, ce1, p1);
     vm_mat_mulv(cw1, R1, m->ctrl_w);
     vm_add(cw1, cw1, p1);
-    vm_sub(d1, cw1, ce1);
+    vm_sub(d1, ce1, cw1);
     vm_normalize(d1);
-    vm_sub(a, cw, ce);
+    vm_sub(a, ce, cw);
     vm_normalize(a);
     vm_mat_align(A, d1, a);
     vm_mat_mul(R2, A, R1);
@@ -289,7 +289,7 @@ int solver_twist_pose(const solver_twist_model *m, const double mk[4][3], double
      * the axis through the line points (the offsets are a few mm against
      * a forearm's length, so the second step changes little). */
     for (int it = 0; it < 2; it++) {
-        vm_sub(ax, cw, ce);
+        vm_sub(ax, ce, cw);
         if (!(vm_normalize(ax) >= TWIST_MIN_AXIS))
             return SOLVER_ESINGULAR;
         control_point(mk[SOLVER_TWIST_WA], mk[SOLVER_TWIST_WB], rw, dw, ax, cw);
@@ -299,7 +299,7 @@ int solver_twist_pose(const solver_twist_model *m, const double mk[4][3], double
         return SOLVER_ESINGULAR;
     /* The bone slides along its axis as the axis tilts. */
     double sl = solver_twist_quad(m->slide, th);
-    vm_sub(ax, cw, ce);
+    vm_sub(ax, ce, cw);
     vm_normalize(ax);
     vm_axpy(cw, cw, sl, ax);
     vm_axpy(ce, ce, sl, ax);
@@ -712,6 +712,146 @@ static int register_scan(const solver_twist_scan *s0, const solver_twist_scan *s
     return isfinite(best) ? SOLVER_OK : last;
 }
 
+/* The bone's axis in scan 0 (centroid g, direction d pointing proximally
+ * like the forearm frame's z). */
+static int ref_axis(const solver_twist_scan *s0, double g[3], double d[3])
+{
+    double F0[9], o0[3], z0[3];
+    if (principal_axis(s0->pts, s0->npts, g, d) != SOLVER_OK ||
+        solver_twist_frame(s0->mk, F0, o0) != SOLVER_OK)
+        return SOLVER_ESINGULAR;
+    vm_mat_col(z0, F0, 2);
+    if (vm_dot(d, z0) < 0)
+        vm_scale(d, d, -1);
+    return SOLVER_OK;
+}
+
+static int scan_err(solver_error *err, const solver_twist_scan *s, int code, const char *what)
+{
+    if (err) {
+        memset(err, 0, sizeof *err);
+        snprintf(err->path, sizeof err->path, "scans");
+        snprintf(err->msg, sizeof err->msg, "scan at %g degrees: %s", s->nominal_deg, what);
+    }
+    return code;
+}
+
+/* Measures scan sk against the reference s0 for a model whose reference
+ * fields are set (rest, control points; laws not needed). ref: sk is s0. */
+static int measure(const solver_twist_model *m, const double g0[3], const double d0[3],
+                   const solver_twist_scan *s0, const solver_twist_scan *sk, bool ref,
+                   const solver_twist_opts *o, solver_twist_fit *f, solver_error *err)
+{
+    memset(f, 0, sizeof *f);
+    f->nominal_deg = sk->nominal_deg;
+    double th, R0[9], turn = 0;
+    if (solver_twist_theta(sk->mk, &th) != SOLVER_OK)
+        return scan_err(err, sk, SOLVER_ESINGULAR, "degenerate markers (theta undefined)");
+    f->theta_deg = ref ? th : solver_twist_unwrap(th, m->rest_theta + sk->nominal_deg);
+    vm_quat_to_mat(R0, m->rest_q);
+    int rc;
+    if (ref) {
+        vm_mat_identity(f->R);
+    } else if ((rc = register_scan(s0, sk, f->theta_deg - m->rest_theta, o, f, &turn)) != SOLVER_OK)
+        return scan_err(err, sk, rc, "registration failed (too few points pair up)");
+    double gk[3], dk[3], cw[3], ce[3];
+    vm_mat_mulv(gk, f->R, g0);
+    vm_add(gk, gk, f->t);
+    vm_mat_mulv(dk, f->R, d0);
+    if (controls(sk->mk, gk, dk, &f->r_wrist, cw, &f->r_elbow, ce) != SOLVER_OK)
+        return scan_err(err, sk, SOLVER_ESINGULAR, "bone axis parallel to a marker line");
+    /* The control points are on the bone's axis, where it passes closest
+     * to each marker line: r along the line, d off it. */
+    double v[3], aw[3], ae[3];
+    vm_sub(v, cw, gk);
+    vm_axpy(aw, gk, vm_dot(v, dk), dk);
+    vm_sub(v, ce, gk);
+    vm_axpy(ae, gk, vm_dot(v, dk), dk);
+    f->d_wrist = line_offset(sk->mk[SOLVER_TWIST_WA], sk->mk[SOLVER_TWIST_WB], cw, aw, dk);
+    f->d_elbow = line_offset(sk->mk[SOLVER_TWIST_EA], sk->mk[SOLVER_TWIST_EB], ce, ae, dk);
+    if (ref)
+        return SOLVER_OK;
+    /* phi: the model's scan-0 bone, carried and shifted to this scan,
+     * against the registered one; the twist about the axis is phi. */
+    double Fk[9], ok[3], R2[9], p2[3], a[3], Rt[9], R2t[9], D[9], te[3], ae0[3];
+    if (solver_twist_frame(sk->mk, Fk, ok) != SOLVER_OK)
+        return scan_err(err, sk, SOLVER_ESINGULAR, "degenerate markers (no forearm frame)");
+    place_shift(m, Fk, ok, ae, aw, R2, p2, a);
+    /* The registered bone's elbow control point sits on the axis too, slid
+     * along it from where the axis passes the line now. */
+    vm_mat_mulv(ae0, R0, m->ctrl_e);
+    vm_add(ae0, ae0, m->rest_p);
+    vm_mat_mulv(te, f->R, ae0);
+    vm_add(te, te, f->t);
+    vm_sub(v, te, ae);
+    f->slide = vm_dot(v, a);
+    vm_mat_mul(Rt, f->R, R0);
+    vm_mat_transpose(R2t, R2);
+    vm_mat_mul(D, Rt, R2t);
+    f->phi_deg = solver_twist_unwrap(twist_about(D, a, &f->swing_deg), turn);
+    return SOLVER_OK;
+}
+
+/* The laws' pose for scan sk against the registered one in f. */
+static int model_error(const solver_twist_model *m, const solver_twist_scan *s0,
+                       const solver_twist_scan *sk, solver_twist_fit *f)
+{
+    double Rm[9], pm[3], Rt[9], pt[3], R0[9];
+    if (solver_twist_pose(m, sk->mk, Rm, pm, NULL) != SOLVER_OK)
+        return SOLVER_ESINGULAR;
+    vm_quat_to_mat(R0, m->rest_q);
+    vm_mat_mul(Rt, f->R, R0);
+    vm_mat_mulv(pt, f->R, m->rest_p);
+    vm_add(pt, pt, f->t);
+    f->model_deg = rot_angle(Rm, Rt);
+    size_t stride = s0->npts > 2000 ? s0->npts / 2000 : 1, cnt = 0;
+    double sum = 0;
+    for (size_t i = 0; i < s0->npts; i += stride) {
+        double l[3], v[3], a[3], b[3];
+        vm_sub(v, s0->pts + 3 * i, m->rest_p);
+        vm_mat_tmulv(l, R0, v);
+        vm_mat_mulv(a, Rm, l);
+        vm_add(a, a, pm);
+        vm_mat_mulv(b, Rt, l);
+        vm_add(b, b, pt);
+        sum += vm_dist(a, b) * vm_dist(a, b);
+        cnt++;
+    }
+    f->model_mm = sqrt(sum / (double)cnt);
+    return SOLVER_OK;
+}
+
+static bool scan_ok(const solver_twist_scan *s)
+{
+    return s && s->pts && s->npts >= 10 && isfinite(s->nominal_deg);
+}
+
+int solver_twist_measure(const solver_twist_model *m, const solver_twist_scan *s0,
+                         const solver_twist_scan *sk, const solver_twist_opts *o,
+                         solver_twist_fit *fit, solver_error *err)
+{
+    solver_twist_opts def;
+    if (!o) {
+        solver_twist_opts_init(&def);
+        o = &def;
+    }
+    if (!m || !scan_ok(s0) || !scan_ok(sk) || !fit) {
+        set_err(err, "", "bad arguments (a scan needs 10 points)%zu%.0f", (size_t)0, 0);
+        return SOLVER_EINVAL;
+    }
+    double g0[3], d0[3];
+    if (ref_axis(s0, g0, d0) != SOLVER_OK) {
+        set_err(err, "scans", "reference scan: no clear long axis of the bone%zu%.0f", (size_t)0,
+                0);
+        return SOLVER_ESINGULAR;
+    }
+    solver_twist_fit f;
+    int rc = measure(m, g0, d0, s0, sk, false, o, &f, err);
+    if (rc == SOLVER_OK && (rc = model_error(m, s0, sk, &f)) == SOLVER_OK)
+        *fit = f;
+    return rc;
+}
+
 int solver_twist_calibrate(const solver_twist_scan *scans, size_t n, const double rest_p[3],
                            const double rest_q[4], const char *const names[4],
                            const solver_twist_opts *o, solver_twist_model *m,
@@ -728,7 +868,7 @@ int solver_twist_calibrate(const solver_twist_scan *scans, size_t n, const doubl
         return SOLVER_EINVAL;
     }
     for (size_t k = 0; k < n; k++)
-        if (!scans[k].pts || scans[k].npts < 10) {
+        if (!scan_ok(&scans[k])) {
             set_err(err, "scans", "scan %zu: bone has %.0f surface points (need 10)", k,
                     (double)scans[k].npts);
             return SOLVER_EINVAL;
@@ -743,147 +883,63 @@ int solver_twist_calibrate(const solver_twist_scan *scans, size_t n, const doubl
     vm_copy(mm.rest_p, rest_p);
     memcpy(mm.rest_q, rest_q, sizeof mm.rest_q);
     vm_quat_canon(mm.rest_q);
-    double R0[9];
+    double R0[9], g0[3], d0[3];
     vm_quat_to_mat(R0, mm.rest_q);
-
-    /* Twists, unwrapped scan by scan. */
-    double th[SOLVER_TWIST_MAX_SCANS];
-    for (size_t k = 0; k < n; k++) {
-        if (solver_twist_theta(scans[k].mk, &th[k]) != SOLVER_OK) {
-            set_err(err, "scans", "scan %zu: degenerate markers (theta undefined)%.0f", k, 0);
-            return SOLVER_ESINGULAR;
-        }
-        if (k > 0)
-            th[k] = solver_twist_unwrap(th[k], th[k - 1]);
-    }
-    mm.rest_theta = th[0];
-
-    /* The bone's axis and control points in scan 0. */
-    double g0[3], d0[3], z0[3], F0[9], o0[3];
-    if (principal_axis(scans[0].pts, scans[0].npts, g0, d0) != SOLVER_OK ||
-        solver_twist_frame(scans[0].mk, F0, o0) != SOLVER_OK) {
+    if (ref_axis(&scans[0], g0, d0) != SOLVER_OK) {
         set_err(err, "scans", "scan %zu: no clear long axis of the bone%.0f", 0, 0);
         return SOLVER_ESINGULAR;
     }
-    vm_mat_col(z0, F0, 2);
-    if (vm_dot(d0, z0) < 0)
-        vm_scale(d0, d0, -1);
 
-    int rc = SOLVER_OK;
-    double phi[SOLVER_TWIST_MAX_SCANS], rw[SOLVER_TWIST_MAX_SCANS], re[SOLVER_TWIST_MAX_SCANS];
-    double dw[SOLVER_TWIST_MAX_SCANS], de[SOLVER_TWIST_MAX_SCANS], sl[SOLVER_TWIST_MAX_SCANS];
-    double ae0[3] = {0, 0, 0};
-    for (size_t k = 0; k < n; k++) {
-        solver_twist_fit *f = &fits[k];
-        memset(f, 0, sizeof *f);
-        f->nominal_deg = scans[k].nominal_deg;
-        f->theta_deg = th[k];
-        double turn = 0;
-        if (k == 0) {
-            vm_mat_identity(f->R);
-        } else if ((rc = register_scan(&scans[0], &scans[k], th[k] - th[0], o, f, &turn)) !=
-                   SOLVER_OK) {
-            set_err(err, "scans", "scan %zu: registration failed (%.0f pairs)", k,
-                    (double)f->icp_pairs);
-            return rc;
-        }
-        double gk[3], dk[3], cw[3], ce[3];
-        vm_mat_mulv(gk, f->R, g0);
-        vm_add(gk, gk, f->t);
-        vm_mat_mulv(dk, f->R, d0);
-        if (controls(scans[k].mk, gk, dk, &rw[k], cw, &re[k], ce) != SOLVER_OK) {
-            set_err(err, "scans", "scan %zu: bone axis parallel to a marker line%.0f", k, 0);
-            return SOLVER_ESINGULAR;
-        }
-        /* The control points are on the bone's axis, where it passes
-         * closest to each marker line: r along the line, d off it. */
-        double v[3], aw[3], ae[3];
-        vm_sub(v, cw, gk);
-        vm_axpy(aw, gk, vm_dot(v, dk), dk);
-        vm_sub(v, ce, gk);
-        vm_axpy(ae, gk, vm_dot(v, dk), dk);
-        dw[k] = line_offset(scans[k].mk[SOLVER_TWIST_WA], scans[k].mk[SOLVER_TWIST_WB], cw, aw, dk);
-        de[k] = line_offset(scans[k].mk[SOLVER_TWIST_EA], scans[k].mk[SOLVER_TWIST_EB], ce, ae, dk);
-        f->r_wrist = rw[k];
-        f->r_elbow = re[k];
-        f->d_wrist = dw[k];
-        f->d_elbow = de[k];
-        if (k == 0) {
-            vm_copy(ae0, ae);
-            sl[0] = 0;
-            vm_sub(v, aw, rest_p);
-            vm_mat_tmulv(mm.ctrl_w, R0, v);
-            vm_sub(v, ae, rest_p);
-            vm_mat_tmulv(mm.ctrl_e, R0, v);
-            if ((rc = solver_twist_model_prepare(&mm)) != SOLVER_OK) {
-                set_err(err, "scans", "scan %zu: control points closer than 1 mm%.0f", 0, 0);
-                return rc;
-            }
-            phi[0] = 0;
-            continue;
-        }
-        /* phi: the model's scan-0 bone, carried and shifted to this scan,
-         * against the registered one; the twist about the axis is phi. */
-        double Fk[9], ok[3], R2[9], p2[3], a[3], Rt[9], D[9];
-        if (solver_twist_frame(scans[k].mk, Fk, ok) != SOLVER_OK)
-            return SOLVER_ESINGULAR;
-        place_shift(&mm, Fk, ok, ae, aw, R2, p2, a);
-        /* The registered bone's elbow control point sits on the axis too,
-         * slid along it from where the axis passes the line now. */
-        double te[3];
-        vm_mat_mulv(te, f->R, ae0);
-        vm_add(te, te, f->t);
-        vm_sub(v, te, ae);
-        sl[k] = vm_dot(v, a);
-        f->slide = sl[k];
-        vm_mat_mul(Rt, f->R, R0);
-        double R2t[9];
-        vm_mat_transpose(R2t, R2);
-        vm_mat_mul(D, Rt, R2t);
-        phi[k] = solver_twist_unwrap(twist_about(D, a, &f->swing_deg), turn);
-        f->phi_deg = phi[k];
+    /* Scan 0 fixes the reference: theta, the control points on the axis. */
+    int rc = measure(&mm, g0, d0, &scans[0], &scans[0], true, o, &fits[0], err);
+    if (rc != SOLVER_OK)
+        return rc;
+    mm.rest_theta = fits[0].theta_deg;
+    {
+        double cw[3], ce[3], v[3];
+        /* The axis points: r along the line, moved by d (as live). */
+        control_point(scans[0].mk[SOLVER_TWIST_WA], scans[0].mk[SOLVER_TWIST_WB], fits[0].r_wrist,
+                      fits[0].d_wrist, d0, cw);
+        control_point(scans[0].mk[SOLVER_TWIST_EA], scans[0].mk[SOLVER_TWIST_EB], fits[0].r_elbow,
+                      fits[0].d_elbow, d0, ce);
+        vm_sub(v, cw, rest_p);
+        vm_mat_tmulv(mm.ctrl_w, R0, v);
+        vm_sub(v, ce, rest_p);
+        vm_mat_tmulv(mm.ctrl_e, R0, v);
     }
-
-    if ((rc = solver_twist_quad_fit(th, phi, n, mm.phi)) != SOLVER_OK ||
-        (rc = solver_twist_quad_fit(th, rw, n, mm.r_wrist)) != SOLVER_OK ||
-        (rc = solver_twist_quad_fit(th, re, n, mm.r_elbow)) != SOLVER_OK ||
-        (rc = solver_twist_quad_fit(th, dw, n, mm.d_wrist)) != SOLVER_OK ||
-        (rc = solver_twist_quad_fit(th, de, n, mm.d_elbow)) != SOLVER_OK ||
-        (rc = solver_twist_quad_fit(th, sl, n, mm.slide)) != SOLVER_OK) {
-        set_err(err, "scans", "laws: fewer than three distinct twists among %zu scans%.0f", n, 0);
+    if ((rc = solver_twist_model_prepare(&mm)) != SOLVER_OK) {
+        set_err(err, "scans", "scan %zu: control points closer than 1 mm%.0f", 0, 0);
         return rc;
     }
+    for (size_t k = 1; k < n; k++)
+        if ((rc = measure(&mm, g0, d0, &scans[0], &scans[k], false, o, &fits[k], err)) != SOLVER_OK)
+            return rc;
+
+    double th[SOLVER_TWIST_MAX_SCANS], y[6][SOLVER_TWIST_MAX_SCANS];
+    for (size_t k = 0; k < n; k++) {
+        th[k] = fits[k].theta_deg;
+        y[0][k] = fits[k].phi_deg;
+        y[1][k] = fits[k].r_wrist;
+        y[2][k] = fits[k].r_elbow;
+        y[3][k] = fits[k].d_wrist;
+        y[4][k] = fits[k].d_elbow;
+        y[5][k] = fits[k].slide;
+    }
+    double *law[6] = {mm.phi, mm.r_wrist, mm.r_elbow, mm.d_wrist, mm.d_elbow, mm.slide};
+    for (int l = 0; l < 6; l++)
+        if ((rc = solver_twist_quad_fit(th, y[l], n, law[l])) != SOLVER_OK) {
+            set_err(err, "scans", "laws: fewer than three distinct twists among %zu scans%.0f", n,
+                    0);
+            return rc;
+        }
     mm.theta_lo = mm.theta_hi = th[0];
     for (size_t k = 1; k < n; k++) {
         mm.theta_lo = th[k] < mm.theta_lo ? th[k] : mm.theta_lo;
         mm.theta_hi = th[k] > mm.theta_hi ? th[k] : mm.theta_hi;
     }
-
-    /* How well the laws reproduce each registered scan. */
-    for (size_t k = 0; k < n; k++) {
-        solver_twist_fit *f = &fits[k];
-        double Rm[9], pm[3], Rt[9], pt[3];
-        if (solver_twist_pose(&mm, scans[k].mk, Rm, pm, NULL) != SOLVER_OK)
-            return SOLVER_ESINGULAR;
-        vm_mat_mul(Rt, f->R, R0);
-        vm_mat_mulv(pt, f->R, rest_p);
-        vm_add(pt, pt, f->t);
-        f->model_deg = rot_angle(Rm, Rt);
-        size_t stride = scans[0].npts > 2000 ? scans[0].npts / 2000 : 1, cnt = 0;
-        double sum = 0;
-        for (size_t i = 0; i < scans[0].npts; i += stride) {
-            double l[3], v[3], a[3], b[3];
-            vm_sub(v, scans[0].pts + 3 * i, rest_p);
-            vm_mat_tmulv(l, R0, v);
-            vm_mat_mulv(a, Rm, l);
-            vm_add(a, a, pm);
-            vm_mat_mulv(b, Rt, l);
-            vm_add(b, b, pt);
-            sum += vm_dist(a, b) * vm_dist(a, b);
-            cnt++;
-        }
-        f->model_mm = sqrt(sum / (double)cnt);
-    }
+    for (size_t k = 0; k < n; k++)
+        if ((rc = model_error(&mm, &scans[0], &scans[k], &fits[k])) != SOLVER_OK)
+            return rc;
     *m = mm;
     return SOLVER_OK;
 }

@@ -22,9 +22,12 @@
  *
  * Frames. The forearm frame F of four markers (wrist A, wrist B, elbow A,
  * elbow B; e.g. RWRA, RWRB, RELB, RELM) has its origin at the elbow
- * midpoint, z along the forearm axis (elbow midpoint to wrist midpoint), x
- * along elbow A - elbow B made perpendicular to z, y = z x x. theta is the
- * angle of (wrist A - wrist B) in F's x-y plane, measured from x about z.
+ * midpoint, z along the forearm axis pointing proximally (wrist midpoint
+ * to elbow midpoint, as a bone's local y), x along elbow A - elbow B made
+ * perpendicular to z, y = z x x. theta is the angle of (wrist A - wrist B)
+ * in F's x-y plane, measured from x about z: for a right arm with RWRA,
+ * RWRB, RELB, RELM, positive in pronation. phi is signed about the bone's
+ * axis pointing proximally too.
  *
  * Pure library: no I/O, no globals. solver_twist_pose() and the geometry
  * helpers allocate nothing (they run per frame in solver_solve); the
@@ -164,6 +167,14 @@ int solver_twist_calibrate(const solver_twist_scan *scans, size_t n, const doubl
                            const double rest_q[4], const char *const names[4],
                            const solver_twist_opts *o, solver_twist_model *m,
                            solver_twist_fit *fits, solver_error *err);
+
+/* Measures one more scan sk against the reference scan s0 of a calibrated
+ * model m (both borrowed): registration, theta, phi, r, d, slide, and how
+ * far the laws' pose is from the registered one (model_deg, model_mm) -
+ * for scans not used in the fit. Returns as solver_twist_calibrate. */
+int solver_twist_measure(const solver_twist_model *m, const solver_twist_scan *s0,
+                         const solver_twist_scan *sk, const solver_twist_opts *o,
+                         solver_twist_fit *fit, solver_error *err);
 
 /* Rigid registration (ICP) of points src[ns][3] onto dst[nd][3]: starts at
  * (R, t) and refines them in place (src -> dst). rms gets the RMS
