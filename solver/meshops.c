@@ -62,6 +62,7 @@ static void edges_fini(edge_hash *h)
     free(h->keys);
     free(h->count);
     free(h->up);
+    memset(h, 0, sizeof *h);
 }
 
 /* Every edge of every non-degenerate triangle. Returns 0 or -1 (out of memory). */
@@ -108,10 +109,13 @@ typedef struct vt_rows {
     uint32_t *tri; /* start[nv] entries */
 } vt_rows;
 
+/* Safe to call twice: a failed build already released. */
 static void rows_fini(vt_rows *r)
 {
     free(r->start);
     free(r->tri);
+    r->start = NULL;
+    r->tri = NULL;
 }
 
 static int rows_build(const solver_mesh *m, vt_rows *r)

@@ -622,6 +622,125 @@ static void test_a_femur_sized_label_in_256x256x200_meshes_fast(void **state)
     solver_volume_free(v);
 }
 
+/* ---- allocation failures ---- */
+
+/* The binary replaces malloc, calloc, realloc and free with counting versions over glibc's own
+ * (as tests/test_chaos.c does), failing allocation N while armed. */
+#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
+#define CHAOS 1
+extern void *__libc_malloc(size_t);
+extern void *__libc_calloc(size_t, size_t);
+extern void *__libc_realloc(void *, size_t);
+extern void __libc_free(void *);
+
+static volatile int armed;
+static volatile long fail_at, nalloc, live;
+
+static int chaos_fail(void) { return armed && ++nalloc == fail_at; }
+void *malloc(size_t n)
+{
+    if (chaos_fail())
+        return NULL;
+    void *p = __libc_malloc(n);
+    if (armed && p)
+        live++;
+    return p;
+}
+void *calloc(size_t a, size_t b)
+{
+    if (chaos_fail())
+        return NULL;
+    void *p = __libc_calloc(a, b);
+    if (armed && p)
+        live++;
+    return p;
+}
+void *realloc(void *q, size_t n)
+{
+    if (chaos_fail())
+        return NULL;
+    void *p = __libc_realloc(q, n);
+    if (armed && p && !q)
+        live++;
+    return p;
+}
+void free(void *p)
+{
+    if (armed && p)
+        live--;
+    __libc_free(p);
+}
+#endif
+
+enum { OP_ISO, OP_OUTLINE, OP_TOPO, OP_SMOOTH, OP_DECIMATE, OP_LARGEST, OP_COMPACT };
+
+/* Runs op on a copy of m (or on v) failing allocation 1, 2, ... until it succeeds: every failure
+ * is SOLVER_ENOMEM, leaks nothing and leaves the mesh as it was. Returns the failures seen. */
+static long chaos_op(int op, const solver_volume *v, const solver_mesh *m)
+{
+#ifdef CHAOS
+    long n = 1;
+    for (;; n++) {
+        solver_mesh *c = solver_mesh_copy(m), *out = NULL;
+        assert_non_null(c);
+        solver_mesh_topo t;
+        nalloc = 0;
+        live = 0;
+        fail_at = n;
+        armed = 1;
+        long rc = op == OP_ISO        ? solver_isosurface(v, 1, &out, NULL)
+                  : op == OP_OUTLINE  ? solver_isosurface_outline(v, &out, NULL)
+                  : op == OP_TOPO     ? solver_mesh_topology(c, &t)
+                  : op == OP_SMOOTH   ? solver_mesh_smooth(c, 2, NULL)
+                  : op == OP_DECIMATE ? solver_mesh_decimate(c, c->nt / 4, NULL)
+                  : op == OP_LARGEST  ? solver_mesh_keep_largest(c)
+                                      : solver_mesh_compact(c);
+        solver_mesh_free(out);
+        armed = 0;
+        if (live != 0)
+            fail_msg("op %d: failing allocation %ld leaked %ld block(s)", op, n, (long)live);
+        if (rc >= 0) {
+            solver_mesh_free(c);
+            break;
+        }
+        assert_int_equal(rc, SOLVER_ENOMEM);
+        assert_int_equal(c->nv, m->nv);
+        assert_int_equal(c->nt, m->nt);
+        assert_memory_equal(c->v, m->v, 3 * m->nv * sizeof *m->v);
+        assert_memory_equal(c->t, m->t, 3 * m->nt * sizeof *m->t);
+        solver_mesh_free(c);
+        if (n > 10000)
+            fail_msg("op %d: still failing after %ld allocations", op, n);
+    }
+    return n - 1;
+#else
+    (void)op;
+    (void)v;
+    (void)m;
+    skip();
+    return 0;
+#endif
+}
+
+static void test_every_allocation_failure_is_a_clean_enomem(void **state)
+{
+    solver_volume *v = solver_volume_new(30, 16, 16);
+    assert_non_null(v);
+    double a[4] = {8, 7.5, 7.5, 5}, b[4] = {22, 7.5, 7.5, 3};
+    fill(v, ball, a, 1);
+    fill(v, ball, b, 1);
+    solver_mesh *m = mesh_label(v, 1);
+    for (int op = OP_ISO; op <= OP_COMPACT; op++) {
+        long failures = chaos_op(op, v, m);
+        fprintf(stderr, "  op %d: %ld allocation failures, each a clean SOLVER_ENOMEM\n", op,
+                failures);
+        /* Everything allocates; compaction of a clean mesh needs one map. */
+        assert_true(failures >= 1);
+    }
+    solver_mesh_free(m);
+    solver_volume_free(v);
+}
+
 /* ---- bonecap mri mesh ---- */
 
 /* A 1.5 x 1.5 x 2 mm label volume: femur_r (1) and tibia_r (2) balls inside a skin shell (3)
@@ -836,6 +955,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_decimation_keeps_the_torus_hole_and_the_box_faces),
         cmocka_unit_test(test_open_mesh_boundary_stays_put_under_smoothing_and_decimation),
         cmocka_unit_test(test_a_femur_sized_label_in_256x256x200_meshes_fast),
+        cmocka_unit_test(test_every_allocation_failure_is_a_clean_enomem),
         cmocka_unit_test(test_mri_mesh_writes_closed_surfaces_per_label_and_the_body_outline),
         cmocka_unit_test(test_mri_mesh_without_sidecar_names_values_and_rejects_misuse),
         cmocka_unit_test(test_real_ct_femur_mask_meshes_to_one_closed_surface),
