@@ -364,16 +364,22 @@ static float otsu(const size_t *h, hist_range r)
 
 /* The triangle threshold for a histogram with one dominant peak and a long
  * tail to the right (an MRI's dark background): the bin farthest below the
- * line from the peak to the last occupied bin. HIST_BINS when the peak is
- * the last occupied bin. */
+ * line from the peak to the 99th percentile. r.hi when the peak is at or
+ * beyond that percentile. */
 static float triangle(const size_t *h, hist_range r)
 {
-    size_t bp = 0, be = 0;
+    size_t bp = 0, be = 0, total = 0, acc = 0;
     for (size_t b = 0; b < HIST_BINS; b++) {
         if (h[b] > h[bp])
             bp = b;
-        if (h[b])
-            be = b;
+        total += h[b];
+    }
+    /* the tail ends at the 99th percentile: a few very bright voxels (vessels,
+     * capsules, artefacts) must not flatten the line */
+    for (be = 0; be < HIST_BINS; be++) {
+        acc += h[be];
+        if ((double)acc >= 0.99 * (double)total)
+            break;
     }
     if (be <= bp + 1)
         return r.hi;
@@ -536,8 +542,9 @@ static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int d
     float half = 0.5f * (c->med[s] + ref);
     float t = dark ? fminf(c->q13[s], half) : fmaxf(c->q23[s], half);
     uint8_t *cand = c->m1;
+    const uint8_t *taken = c->lab + s * wh; /* earlier bones are barriers */
     for (size_t p = 0; p < wh; p++) {
-        int in = !has_body || b[p];
+        int in = (!has_body || b[p]) && !taken[p];
         cand[p] = in && (dark ? pl[p] <= t : pl[p] >= t);
     }
     /* integral image: integ[(y + 1) * (W + 1) + x + 1] = candidates in [0..x] x [0..y] */
@@ -809,20 +816,54 @@ static size_t find_region(seg_ctx *c, size_t s, const double seed[2], const bone
     return d <= fmax(SEED_NEAR_MM, 0.5 * search_mm) ? n : 0;
 }
 
-static void commit(seg_ctx *c, size_t s, const uint8_t *m, uint8_t label, bone_state *bs)
+/* Keeps the 4-connected part of m nearest seed (clipping may have cut the
+ * region in pieces). Returns its size. */
+static size_t keep_nearest(seg_ctx *c, uint8_t *m, const double seed[2])
 {
-    uint8_t *l = c->lab + s * c->wh;
+    double best = INFINITY;
+    size_t bp = 0;
     for (size_t p = 0; p < c->wh; p++)
         if (m[p]) {
-            if (l[p])
-                bs->overlap++;
-            else
-                l[p] = label;
+            double eu = ((double)(p % c->W) - seed[0]) * c->du;
+            double ev = ((double)(p / c->W) - seed[1]) * c->dv;
+            if (eu * eu + ev * ev < best) {
+                best = eu * eu + ev * ev;
+                bp = p;
+            }
         }
+    if (!isfinite(best))
+        return 0;
+    memset(c->m0, 0, c->wh);
+    size_t n = flood(m, 1, c->W, c->H, bp, c->m0, c->queue);
+    memcpy(m, c->m0, c->wh);
+    return n;
+}
+
+/* Writes region m of slice s as label. Pixels an earlier bone took stay
+ * its own (counted in overlap) and the part of m left nearest the seed is
+ * kept, so each bone stays one connected region; m is updated to it. */
+static size_t commit(seg_ctx *c, size_t s, uint8_t *m, const double seed[2], uint8_t label,
+                     bone_state *bs)
+{
+    uint8_t *l = c->lab + s * c->wh;
+    size_t taken = 0;
+    for (size_t p = 0; p < c->wh; p++)
+        if (m[p] && l[p]) {
+            m[p] = 0;
+            taken++;
+        }
+    size_t n = taken ? keep_nearest(c, m, seed) : mask_count(m, c->wh);
+    if (n < MIN_AREA_PX)
+        return 0;
+    bs->overlap += taken;
+    for (size_t p = 0; p < c->wh; p++)
+        if (m[p])
+            l[p] = label;
     if (s < bs->first)
         bs->first = s;
     if (s > bs->last)
         bs->last = s;
+    return n;
 }
 
 /* Clears the pixels of m farther than a box of margin_mm from prev: a bone's
@@ -872,7 +913,7 @@ static void track(seg_ctx *c, size_t s0, int dir, uint8_t label, bone_state *bs,
         size_t area = find_region(c, s, seed, bs, fmax(3.0, 0.5 * r_eq), cur);
         if (area >= MIN_AREA_PX) {
             clip_to_prev(c, prev, cur, fmax(CLIP_MM, c->ds));
-            area = mask_count(cur, c->wh);
+            area = keep_nearest(c, cur, seed);
         }
         if (area < MIN_AREA_PX)
             break;
@@ -884,7 +925,8 @@ static void track(seg_ctx *c, size_t s0, int dir, uint8_t label, bone_state *bs,
             break;
         if ((double)area > GROWTH_MAX * (double)parea + 4 * MIN_AREA_PX)
             break;
-        commit(c, s, cur, label, bs);
+        if ((area = commit(c, s, cur, seed, label, bs)) == 0)
+            break;
         memcpy(prev, cur, c->wh);
         parea = area;
     }
@@ -951,7 +993,11 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
         }
     }
     uint8_t label = (uint8_t)(b + 1);
-    commit(c, s0, reg, label, bs);
+    if ((area = commit(c, s0, reg, seed, label, bs)) == 0) {
+        err_msg(err, "bone %s: the seed (%g, %g, %g) is on a bone segmented before it", bone->name,
+                bone->seed[0], bone->seed[1], bone->seed[2]);
+        return SOLVER_EMISSING;
+    }
     track(c, s0, +1, label, bs, reg, area);
     track(c, s0, -1, label, bs, reg, area);
     return SOLVER_OK;

@@ -11,6 +11,7 @@
 
 #include <cmocka.h>
 
+#include "clients/nifti_io.h"
 #include "solver/segment.h"
 #include "tests/testdata.h"
 #include "tests/testutil.h"
@@ -408,8 +409,185 @@ static void test_progress_reaches_one(void **state)
     solver_volume_free(truth);
 }
 
-int main(void)
+/* ---- the real knee MRI (no ground truth) ----
+ *
+ * knee_dess_echo1_ds2x.nii.gz: sagittal 3T DESS of a right knee, 256 x 256
+ * x 80 voxels of 0.625 x 0.625 x 1.5 mm, i posterior, j inferior, k right.
+ * In this water-excitation sequence marrow is dark and cartilage bright, so
+ * AUTO takes the dark threshold. The seeds were chosen by looking at slice
+ * pictures: slice k = 25 cuts the medial femoral condyle (a dark disc
+ * about 45 x 55 mm bounded by bright cartilage, centre near i 118, j 120) and
+ * below the joint line the medial tibial plateau (centre near i 120,
+ * j 200). */
+
+static const char *bonecap_bin;
+
+#define KNEE "mri/knee_dess_pykneer/knee_dess_echo1_ds2x.nii.gz"
+#define KNEE_DIR "/tmp/bonecap_test_segment_knee"
+
+/* Number of 6-connected components of label l, and the voxel count of the
+ * largest; the centroid (voxel coordinates) of the label in c. */
+static size_t components(const solver_volume *v, float l, double c[3])
 {
+    size_t nx = v->nx, ny = v->ny, nz = v->nz, n = nx * ny * nz, ncomp = 0, cnt = 0;
+    uint8_t *seen = calloc(n, 1);
+    size_t *q = malloc(n * sizeof *q);
+    assert_non_null(seen);
+    assert_non_null(q);
+    c[0] = c[1] = c[2] = 0;
+    for (size_t p = 0; p < n; p++) {
+        if (v->data[p] != l || seen[p])
+            continue;
+        ncomp++;
+        size_t head = 0, tail = 0;
+        q[tail++] = p;
+        seen[p] = 1;
+        while (head < tail) {
+            size_t a = q[head++], i = a % nx, j = (a / nx) % ny, k = a / (nx * ny);
+            c[0] += (double)i;
+            c[1] += (double)j;
+            c[2] += (double)k;
+            cnt++;
+            size_t nb[6];
+            int m = 0;
+            if (i > 0)
+                nb[m++] = a - 1;
+            if (i + 1 < nx)
+                nb[m++] = a + 1;
+            if (j > 0)
+                nb[m++] = a - nx;
+            if (j + 1 < ny)
+                nb[m++] = a + nx;
+            if (k > 0)
+                nb[m++] = a - nx * ny;
+            if (k + 1 < nz)
+                nb[m++] = a + nx * ny;
+            for (int t = 0; t < m; t++)
+                if (!seen[nb[t]] && v->data[nb[t]] == l) {
+                    seen[nb[t]] = 1;
+                    q[tail++] = nb[t];
+                }
+        }
+    }
+    for (int a = 0; a < 3; a++)
+        c[a] /= cnt ? (double)cnt : 1;
+    free(seen);
+    free(q);
+    return ncomp;
+}
+
+static void test_knee_femur_and_tibia(void **state)
+{
+    (void)state;
+    TD_REQUIRE();
+    char knee[1024], cmd[2048];
+    td_path(knee, sizeof knee, KNEE);
+    tu_remove_tree(KNEE_DIR);
+    assert_int_equal(system("mkdir -p " KNEE_DIR), 0);
+    snprintf(cmd, sizeof cmd,
+             "%s mri segment %s --bone femur_r=vox:118,120,25 --bone tibia_r=vox:120,200,25 "
+             "--skin -o " KNEE_DIR "/labels.nii.gz --png " KNEE_DIR "/png --png-every 10",
+             bonecap_bin, knee);
+    int rc = tu_run(cmd, KNEE_DIR);
+    if (rc != 0) {
+        char *e = tu_slurp(KNEE_DIR, "err", NULL);
+        fail_msg("exit %d: %s", rc, e);
+    }
+    solver_volume *lab = NULL;
+    char err[512];
+    if (cli_volume_read(KNEE_DIR "/labels.nii.gz", &lab, err, sizeof err) != 0)
+        fail_msg("%s", err);
+    assert_int_equal(lab->nx, 256);
+    assert_int_equal(lab->nz, 80);
+    double vox_ml = 0.625 * 0.625 * 1.5 / 1000;
+    const double seeds[2][3] = {{118, 120, 25}, {120, 200, 25}};
+    /* distal femur and proximal tibia within a 160 mm field of view */
+    const double ml_lo[2] = {50, 30}, ml_hi[2] = {400, 300};
+    double cw[2][3];
+    for (int b = 0; b < 2; b++) {
+        float l = (float)(b + 1);
+        size_t n = 0, in_seed_slice = 0;
+        for (size_t p = 0; p < lab->nx * lab->ny * lab->nz; p++) {
+            n += lab->data[p] == l;
+            in_seed_slice += lab->data[p] == l && p / (256 * 256) == 25;
+        }
+        double c[3];
+        size_t nc = components(lab, l, c);
+        double ml = (double)n * vox_ml, area = (double)in_seed_slice * 0.625 * 0.625;
+        fprintf(stderr, "knee %s: %.1f ml, %zu component(s), seed-slice area %.0f mm2\n",
+                b ? "tibia" : "femur", ml, nc, area);
+        assert_int_equal(nc, 1);
+        assert_true(ml >= ml_lo[b] && ml <= ml_hi[b]);
+        size_t sp =
+            solver_volume_index(lab, (size_t)seeds[b][0], (size_t)seeds[b][1], (size_t)seeds[b][2]);
+        assert_true(lab->data[sp] == l);
+        /* the femoral condyle's section at the seed: about 45 x 55 mm */
+        if (b == 0)
+            assert_true(area > 1200 && area < 3500);
+        solver_volume_to_world(lab, c, cw[b]);
+    }
+    /* world z is superior (RAS): the femur's centroid is above the tibia's */
+    fprintf(stderr, "knee centroids z: femur %.1f mm, tibia %.1f mm\n", cw[0][2], cw[1][2]);
+    assert_true(cw[0][2] > cw[1][2] + 20);
+    solver_volume_free(lab);
+    tu_assert_file_has(KNEE_DIR, "labels.json", "\"name\": \"femur_r\"");
+    tu_assert_file_has(KNEE_DIR, "labels.json", "\"name\": \"skin\"");
+    tu_assert_file_has(KNEE_DIR, "labels.json", "\"method\": \"threshold\"");
+    size_t len;
+    char *png = tu_slurp(KNEE_DIR "/png", "slice_k0025.png", &len);
+    assert_true(len > 1000);
+    assert_memory_equal(png, "\x89PNG\r\n\x1a\n", 8);
+    free(png);
+    png = tu_slurp(KNEE_DIR "/png", "slice_k0040.png", &len); /* every 10th with bone */
+    free(png);
+    tu_remove_tree(KNEE_DIR);
+}
+
+static void test_cli_rejects_bad_seeds(void **state)
+{
+    (void)state;
+    TD_REQUIRE();
+    char knee[1024], cmd[2048];
+    td_path(knee, sizeof knee, KNEE);
+    tu_remove_tree(KNEE_DIR);
+    assert_int_equal(system("mkdir -p " KNEE_DIR), 0);
+    snprintf(cmd, sizeof cmd, "%s mri segment %s --bone femur_r=1,2 -o " KNEE_DIR "/l.nii.gz",
+             bonecap_bin, knee);
+    assert_int_equal(tu_run(cmd, KNEE_DIR), 2);
+    tu_assert_file_has(KNEE_DIR, "err", "expected three numbers");
+    snprintf(cmd, sizeof cmd,
+             "%s mri segment %s --bone femur_r=vox:118,120,300 -o " KNEE_DIR "/l.nii.gz",
+             bonecap_bin, knee);
+    assert_int_equal(tu_run(cmd, KNEE_DIR), 1);
+    tu_assert_file_has(KNEE_DIR, "err", "bone femur_r: seed (118, 120, 300) is outside");
+    /* a JSON seed file in world mm: the voxel (118, 120, 25) */
+    FILE *f = fopen(KNEE_DIR "/seeds.json", "w");
+    assert_non_null(f);
+    solver_volume *v = NULL;
+    char err[512];
+    if (cli_volume_read(knee, &v, err, sizeof err) != 0)
+        fail_msg("%s", err);
+    double ijk[3] = {118, 120, 25}, xyz[3];
+    solver_volume_to_world(v, ijk, xyz);
+    solver_volume_free(v);
+    fprintf(f, "{\"units\":\"mm\",\"seeds\":[{\"name\":\"femur_r\",\"p\":[%.4f,%.4f,%.4f]}]}\n",
+            xyz[0], xyz[1], xyz[2]);
+    fclose(f);
+    snprintf(cmd, sizeof cmd,
+             "%s mri segment %s --seeds " KNEE_DIR "/seeds.json --quiet -o " KNEE_DIR "/l.nii",
+             bonecap_bin, knee);
+    assert_int_equal(tu_run(cmd, KNEE_DIR), 0);
+    tu_assert_file_has(KNEE_DIR, "l.json", "\"name\": \"femur_r\"");
+    tu_assert_file_has(KNEE_DIR, "out", "femur_r");
+    tu_remove_tree(KNEE_DIR);
+}
+
+int main(int argc, char **argv)
+{
+    (void)argc;
+    static char bin[1024];
+    tu_find_binary(bin, sizeof bin, argv[0], "bonecap");
+    bonecap_bin = bin;
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_long_bones_noiseless_dice_above_095),
         cmocka_unit_test(test_long_bones_with_noise_dice_above_090),
@@ -420,6 +598,8 @@ int main(void)
         cmocka_unit_test(test_errors_name_the_bone_and_leave_the_output),
         cmocka_unit_test(test_dice_counts_overlap),
         cmocka_unit_test(test_progress_reaches_one),
+        cmocka_unit_test(test_knee_femur_and_tibia),
+        cmocka_unit_test(test_cli_rejects_bad_seeds),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
