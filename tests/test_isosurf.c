@@ -717,13 +717,15 @@ static long chaos_op(int op, const solver_volume *v, const solver_mesh *m)
     (void)op;
     (void)v;
     (void)m;
-    skip();
     return 0;
 #endif
 }
 
 static void test_every_allocation_failure_is_a_clean_enomem(void **state)
 {
+#ifndef CHAOS
+    skip(); /* needs glibc's allocator and no sanitizer */
+#endif
     solver_volume *v = solver_volume_new(30, 16, 16);
     assert_non_null(v);
     double a[4] = {8, 7.5, 7.5, 5}, b[4] = {22, 7.5, 7.5, 3};
