@@ -13,6 +13,8 @@
 
 #include <cmocka.h>
 
+#include "solver/phantom.h"
+#include "solver/segment.h"
 #include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/twist.h"
@@ -458,6 +460,141 @@ static void test_model_json_round_trip_and_errors(void **st)
     assert_string_equal(err.path, "$.twist.r_elbow");
 }
 
+/* ---- the MRI phantom: segment, register, fit, predict ---- */
+
+typedef struct ph_scan {
+    double pose;
+    double mk[4][3];
+    double *pts[2]; /* ulna, radius surface points from the segmentation */
+    size_t npts[2];
+    solver_phantom_bone truth[2];
+    double phi_true[2];
+    double dice[2];
+} ph_scan;
+
+static int truth_marker(const solver_phantom_truth *t, const char *name)
+{
+    for (size_t i = 0; i < t->nmarkers; i++)
+        if (strcmp(t->marker_names[i], name) == 0)
+            return (int)i;
+    fail_msg("phantom has no marker %s", name);
+    return -1;
+}
+
+static void phantom_scan(double pose, unsigned seed, ph_scan *sc)
+{
+    solver_phantom_opts o;
+    solver_phantom_opts_init(&o);
+    o.pose_deg = pose;
+    o.seed = seed;
+    solver_volume *img = NULL;
+    solver_phantom_truth t;
+    solver_error err;
+    memset(&t, 0, sizeof t);
+    assert_int_equal(solver_phantom_forearm(&o, &img, &t, &err), SOLVER_OK);
+    sc->pose = pose;
+    for (int k = 0; k < 4; k++)
+        vm_copy(sc->mk[k], t.markers[truth_marker(&t, NAMES[k])]);
+    /* Ulna and radius from the segmenter, seeded where the truth says. */
+    solver_seg_bone sb[2];
+    memset(sb, 0, sizeof sb);
+    for (int b = 0; b < 2; b++) {
+        const solver_phantom_bone *tb = &t.bones[b + 1];
+        snprintf(sb[b].name, sizeof sb[b].name, "%s", tb->name);
+        assert_int_equal(solver_volume_to_voxel(img, tb->seed, sb[b].seed), 0);
+        sb[b].method = SOLVER_SEG_AUTO;
+        sc->truth[b] = *tb;
+        sc->phi_true[b] = t.phi_deg[b + 1];
+    }
+    solver_volume *lab = NULL;
+    int rc = solver_segment(img, sb, 2, NULL, &lab, NULL, &err);
+    if (rc != SOLVER_OK)
+        fail_msg("segment at %g: %s", pose, err.msg);
+    for (int b = 0; b < 2; b++) {
+        sc->dice[b] = solver_dice(lab, (float)(b + 1), t.labels, (float)(t.bones[b + 1].label));
+        assert_int_equal(solver_twist_label_points(lab, b + 1, &sc->pts[b], &sc->npts[b]),
+                         SOLVER_OK);
+        assert_true(sc->npts[b] > 1000);
+    }
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_phantom_truth_fini(&t);
+}
+
+static solver_twist_scan as_scan(const ph_scan *p, int b)
+{
+    solver_twist_scan s;
+    s.nominal_deg = p->pose;
+    memcpy(s.mk, p->mk, sizeof s.mk);
+    s.pts = p->pts[b];
+    s.npts = p->npts[b];
+    return s;
+}
+
+static void test_phantom_laws_predict_unseen_twists(void **st)
+{
+    (void)st;
+    static const double poses[5] = {0, 90, 180, 45, 135};
+    ph_scan ps[5];
+    for (int k = 0; k < 5; k++)
+        phantom_scan(poses[k], 11u + (unsigned)k, &ps[k]);
+    static const char *const bn[2] = {"ulna", "radius"};
+    for (int b = 0; b < 2; b++) {
+        solver_twist_scan sc[3] = {as_scan(&ps[0], b), as_scan(&ps[1], b), as_scan(&ps[2], b)};
+        solver_twist_model m;
+        solver_twist_fit fits[3];
+        solver_error err;
+        const solver_phantom_bone *t0 = &ps[0].truth[b];
+        int rc = solver_twist_calibrate(sc, 3, t0->p, t0->q, NAMES, NULL, &m, fits, &err);
+        if (rc != SOLVER_OK)
+            fail_msg("%s: calibrate %d: %s", bn[b], rc, err.msg);
+        print_message("%s: phi = %.3g t^2 + %.4g t + %.3g; r_w = %.3g t^2 + %.3g t + %.3g\n", bn[b],
+                      m.phi[0], m.phi[1], m.phi[2], m.r_wrist[0], m.r_wrist[1], m.r_wrist[2]);
+        for (int k = 0; k < 3; k++) {
+            print_message("  fit %3.0f: dice %.3f theta %7.2f phi %7.2f (true %7.2f) icp %.2f mm "
+                          "model %.2f deg %.2f mm\n",
+                          poses[k], ps[k].dice[b], fits[k].theta_deg, fits[k].phi_deg,
+                          ps[k].phi_true[b], fits[k].icp_rms_mm, fits[k].model_deg,
+                          fits[k].model_mm);
+            assert_below(fits[k].icp_rms_mm, 3.0);
+            /* The ulna's own roll (a few degrees) is weakly observable in
+             * its nearly round shaft: registration is off by up to 4. */
+            assert_below(fabs(fits[k].phi_deg - ps[k].phi_true[b]), b ? 1.0 : 5.0);
+        }
+        for (int k = 3; k < 5; k++) {
+            solver_twist_scan sk = as_scan(&ps[k], b);
+            solver_twist_fit f;
+            assert_int_equal(solver_twist_measure(&m, &sc[0], &sk, NULL, &f, &err), SOLVER_OK);
+            double law = solver_twist_quad(m.phi, f.theta_deg);
+            double R[9], p[3], Rt[9];
+            assert_int_equal(solver_twist_pose(&m, (const double(*)[3])ps[k].mk, R, p, NULL),
+                             SOLVER_OK);
+            vm_quat_to_mat(Rt, ps[k].truth[b].q);
+            double dR = rot_deg(R, Rt), dp = vm_dist(p, ps[k].truth[b].p);
+            double dl[3], dd[3];
+            vm_sub(dl, ps[k].truth[b].distal, ps[k].truth[b].p);
+            vm_mat_tmulv(dd, Rt, dl); /* distal, bone-local */
+            vm_mat_mulv(dl, R, dd);
+            vm_add(dl, dl, p);
+            double dtip = vm_dist(dl, ps[k].truth[b].distal);
+            print_message("  unseen %3.0f: dice %.3f theta %7.2f law phi %7.2f registered %7.2f "
+                          "true %7.2f; live pose %.2f deg, origin %.2f mm, distal %.2f mm\n",
+                          poses[k], ps[k].dice[b], f.theta_deg, law, f.phi_deg, ps[k].phi_true[b],
+                          dR, dp, dtip);
+            /* Radius: the quadratic through three twists misses the
+             * phantom's S-shaped theta(pose) by up to 2.6 degrees at 135. */
+            assert_below(fabs(law - f.phi_deg), b ? 3.0 : 5.0);
+            assert_below(fabs(law - ps[k].phi_true[b]), b ? 2.5 : 5.0);
+            assert_below(dR, 4.0);
+            assert_below(dp, 5.0);
+            assert_below(dtip, 5.0);
+        }
+    }
+    for (int k = 0; k < 5; k++)
+        for (int b = 0; b < 2; b++)
+            free(ps[k].pts[b]);
+}
+
 /* ---- the solver ---- */
 
 enum { B_HUM, B_ULNA, B_RAD };
@@ -642,6 +779,7 @@ int main(void)
         cmocka_unit_test(test_icp_recovers_rotation_about_an_offset_axis),
         cmocka_unit_test(test_calibration_recovers_laws_and_predicts_unseen_twists),
         cmocka_unit_test(test_model_json_round_trip_and_errors),
+        cmocka_unit_test(test_phantom_laws_predict_unseen_twists),
         cmocka_unit_test(test_solver_poses_radius_from_twist_without_allocating),
         cmocka_unit_test(test_solver_rejects_a_model_naming_unknown_markers),
     };
