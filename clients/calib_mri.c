@@ -12,10 +12,10 @@
  * bone of the OpenSim model (clients/osim.h; metres -> mm) fitted to it by
  * the 3-D RBF transform (solver/rbft.h), the warped generic written as
  * OUTDIR/meshes/<bone>.stl -> the bone's pose in MRI world from the warp W:
- * origin = W(generic origin), axes = the rotation of the polar decomposition
- * of W's Jacobian at the origin (the local frame W carries there; the initial
- * similarity's rotation is recorded beside it), distal joint = W(generic
- * distal joint) -> markers (MRI world, optionally snapped to the skin)
+ * origin = W(generic origin), distal joint = W(generic distal joint), y
+ * axis along the joint line (distal -> proximal, bonecap's convention), x
+ * from the rotation of the polar decomposition of W's Jacobian at the origin
+ * (the local frame W carries there) made orthogonal to y, z = x cross y -> markers (MRI world, optionally snapped to the skin)
  * assigned to bones by the model's marker table, else to the nearest fitted
  * bone surface -> a solver_subject written with cli_save_subject. OUTDIR is
  * the folder of the subject file; mesh fields are relative to it.
@@ -61,6 +61,7 @@
 #define PROG "bonecap calibrate mri"
 
 typedef struct mri_opts {
+    const char *labels;
     const char *volume, *seeds, *model, *markers, *generic, *out, *name;
     bool snap, quiet;
     double sigma;
@@ -70,15 +71,18 @@ typedef struct mri_opts {
 /* What the pipeline learnt about one bone. */
 typedef struct mri_bone {
     char name[SOLVER_NAME_MAX];
-    int body;               /* osim body index */
-    int sub;                /* index in the subject, -1 before it is built */
-    solver_mesh *mri;       /* the subject's own surface */
-    solver_mesh *fitted;    /* the warped generic bone */
-    solver_mesh_index *ix;  /* over fitted, for marker assignment */
-    double origin[3], R[9]; /* pose in MRI world */
-    double distal_local[3]; /* bone-local distal joint */
-    bool distal_from_joint; /* false: the generic mesh's extent along -y */
-    double axes_vs_sim_deg; /* angle between the Jacobian's rotation and the similarity's */
+    int body;                   /* osim body index */
+    int sub;                    /* index in the subject, -1 before it is built */
+    solver_mesh *mri;           /* the subject's own surface */
+    solver_mesh *fitted;        /* the warped generic bone */
+    solver_mesh_index *ix;      /* over fitted, for marker assignment */
+    double origin[3], R[9];     /* pose in MRI world */
+    double distal_local[3];     /* bone-local distal joint */
+    bool distal_from_joint;     /* false: the generic mesh's extent along -y */
+    double axes_vs_sim_deg;     /* angle between the Jacobian's rotation and the similarity's */
+    double g_R[9], g_s, g_t[3]; /* the similarity closest to W over the whole generic bone */
+    double g_origin[3], g_distal[3];
+    double prescale; /* generic -> target length ratio applied before the fit */
     size_t voxels;
     double volume_ml;
     solver_seg_method used;
@@ -131,6 +135,8 @@ static int parse_args(int argc, char **argv, mri_opts *o)
         {"--generic", "FILE", CLI_STRING, &o->generic,
          .help = "OpenSim model with the generic bone meshes\n(default "
                  "$BONECAP_DATA/" GENERIC_REL ")"},
+        {"--labels", "FILE", CLI_STRING, &o->labels,
+         .help = "use this label volume (1..N in seed order) instead of\nsegmenting"},
         {"--snap", NULL, CLI_FLAG, &o->snap, .help = "move each marker onto the skin surface"},
         {"--sigma", "MM", CLI_DOUBLE, &o->sigma, .lo = 0, .lo_open = true, .hi = 1000,
          .bad = "expected a width in (0, 1000] mm, got '%s'",
@@ -303,6 +309,37 @@ static int seg_bones(mri_run *r, solver_seg_bone *sb)
     return 0;
 }
 
+/* --labels: a label volume made elsewhere (bonecap mri segment, a manual
+ * tool), on the volume's grid. */
+static int given_labels(mri_run *r)
+{
+    if (cli_load_volume(r->o->labels, &r->labels) != 0)
+        return -1;
+    const solver_volume *a = r->img, *l = r->labels;
+    if (a->nx != l->nx || a->ny != l->ny || a->nz != l->nz) {
+        fprintf(stderr, PROG ": %s: %zux%zux%zu voxels, the volume has %zux%zux%zu\n", r->o->labels,
+                l->nx, l->ny, l->nz, a->nx, a->ny, a->nz);
+        return -1;
+    }
+    double vox = a->spacing[0] * a->spacing[1] * a->spacing[2];
+    size_t n = a->nx * a->ny * a->nz;
+    for (size_t i = 0; i < n; i++) {
+        float v = l->data[i];
+        if (v >= 1 && v <= (float)r->nseeds && v == floorf(v))
+            r->bones[(size_t)v - 1].voxels++;
+    }
+    for (size_t b = 0; b < r->nseeds; b++) {
+        r->bones[b].volume_ml = (double)r->bones[b].voxels * vox / 1000;
+        r->bones[b].used = SOLVER_SEG_AUTO; /* not segmented here */
+        if (r->bones[b].voxels == 0) {
+            fprintf(stderr, PROG ": %s: no voxel has label %zu (%s)\n", r->o->labels, b + 1,
+                    r->bones[b].name);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 static int segment(mri_run *r)
 {
     if (r->nseeds == 0 || r->nseeds > SOLVER_SEG_MAX_BONES) {
@@ -319,6 +356,10 @@ static int segment(mri_run *r)
     }
     if (seg_bones(r, sb) != 0)
         goto done;
+    if (r->o->labels) {
+        rc = given_labels(r);
+        goto done;
+    }
     solver_seg_opts so;
     solver_seg_opts_init(&so);
     so.skin = 1;
@@ -343,6 +384,11 @@ done:
     free(rep);
     free(sb);
     return rc;
+}
+
+static const char *seg_name(const mri_run *r, const mri_bone *b)
+{
+    return r->o->labels ? "given" : solver_seg_method_name(b->used);
 }
 
 /* ---- meshes ---- */
@@ -444,6 +490,31 @@ fail:
     return -1;
 }
 
+/* Extent of m's vertices along their principal axis (largest variance). */
+static double major_extent(const solver_mesh *m)
+{
+    double c[3] = {0, 0, 0}, C[9] = {0}, w[3];
+    for (size_t i = 0; i < m->nv; i++)
+        vm_add(c, c, &m->v[3 * i]);
+    vm_scale(c, c, 1.0 / (double)m->nv);
+    for (size_t i = 0; i < m->nv; i++) {
+        double d[3];
+        vm_sub(d, &m->v[3 * i], c);
+        for (int a = 0; a < 3; a++)
+            for (int b = 0; b < 3; b++)
+                C[a * 3 + b] += d[a] * d[b];
+    }
+    if (LAPACKE_dsyev(LAPACK_ROW_MAJOR, 'V', 'U', 3, C, 3, w) != 0)
+        return 0;
+    double ax[3] = {C[2], C[5], C[8]}, lo = INFINITY, hi = -INFINITY; /* largest eigenvalue last */
+    for (size_t i = 0; i < m->nv; i++) {
+        double t = vm_dot(&m->v[3 * i], ax);
+        lo = fmin(lo, t);
+        hi = fmax(hi, t);
+    }
+    return hi - lo;
+}
+
 /* R = U V^T of J = U S V^T, a proper rotation. Returns 0 or -1. */
 static int polar_rotation(const double J[9], double R[9])
 {
@@ -495,7 +566,7 @@ static int bone_pose(mri_run *r, mri_bone *b, const solver_rbf *w, const solver_
     b->axes_vs_sim_deg = rot_angle_deg(b->R, b->rep.R);
     double d[3], wd[3], rel[3];
     if (osim_distal(r->osim, b->body, d, NULL) == 0) {
-        vm_scale(d, d, r->osim->length_scale);
+        vm_scale(d, d, r->osim->length_scale * b->prescale); /* in the pre-scaled generic */
         b->distal_from_joint = true;
     } else {
         /* No child joint (a hand): the generic bone's far end along -y. */
@@ -504,6 +575,27 @@ static int bone_pose(mri_run *r, mri_bone *b, const solver_rbf *w, const solver_
         vm_set(d, 0, lo[1], 0);
     }
     solver_rbf_apply(w, d, wd);
+    if (solver_similarity(generic->v, b->fitted->v, NULL, generic->nv, 1, b->g_R, &b->g_s,
+                          b->g_t) == 0) {
+        vm_copy(b->g_origin, b->g_t);
+        double sd[3];
+        vm_mat_mulv(sd, b->g_R, d);
+        vm_axpy(b->g_distal, b->g_t, b->g_s, sd);
+    }
+    /* bonecap's y runs along the bone, distal -> proximal joint
+     * (solver/subject.h); OpenSim's body y is only roughly that (the radius
+     * and ulna shafts lean several degrees). Keep W's x as far as it is
+     * orthogonal to the joint line. */
+    double y[3], x[3], z[3];
+    vm_sub(y, b->origin, wd);
+    if (vm_normalize(y) > 0) {
+        vm_mat_col(x, b->R, 0);
+        vm_axpy(x, x, -vm_dot(x, y), y);
+        if (vm_normalize(x) > 0) {
+            vm_cross(z, x, y);
+            vm_mat_from_axes(b->R, x, y, z);
+        }
+    }
     vm_sub(rel, wd, b->origin);
     vm_mat_tmulv(b->distal_local, b->R, rel);
     return 0;
@@ -517,6 +609,13 @@ static int fit_bone(mri_run *r, mri_bone *b)
     if (generic_mesh(r, b->body, &g) != 0)
         goto done;
     b->generic_nv = g->nv;
+    /* Start the fit at the right size: the generic is scaled by the ratio of
+     * the two bones' lengths along their principal axes before the RBFT, so
+     * its similarity-with-scale ICP starts near scale 1. W below is then
+     * the fit's warp composed with this scaling (the origin is unchanged). */
+    double ge = major_extent(g), te = major_extent(b->mri);
+    b->prescale = ge > 0 && te > 0 ? te / ge : 1;
+    solver_mesh_transform(g, NULL, b->prescale, (double[3]){0, 0, 0});
     solver_rbft_opts ro;
     solver_rbft_opts_init(&ro);
     if (r->o->sigma > 0)
@@ -719,13 +818,17 @@ static json_t *calibration_json(const mri_run *r, const solver_subject *s)
         snprintf(mesh, sizeof mesh, "meshes/%s_mri.stl", b->name);
         json_t *e =
             json_pack("{s:I,s:f,s:s,s:s,s:I,s:b,s:o,s:f,s:s}", "voxels", (json_int_t)b->voxels,
-                      "volume_ml", b->volume_ml, "segment_method", solver_seg_method_name(b->used),
-                      "mri_mesh", mesh, "mri_mesh_triangles", (json_int_t)b->mri->nt,
-                      "mri_mesh_closed", b->topo.closed && b->topo.manifold && b->topo.oriented,
-                      "rbft", rb, "axes_vs_similarity_deg", b->axes_vs_sim_deg, "distal_from",
+                      "volume_ml", b->volume_ml, "segment_method", seg_name(r, b), "mri_mesh", mesh,
+                      "mri_mesh_triangles", (json_int_t)b->mri->nt, "mri_mesh_closed",
+                      b->topo.closed && b->topo.manifold && b->topo.oriented, "rbft", rb,
+                      "axes_vs_similarity_deg", b->axes_vs_sim_deg, "distal_from",
                       b->distal_from_joint ? "generic joint" : "generic mesh extent");
         if (!e || json_object_set_new(bones, b->name, e) != 0)
             goto fail;
+        json_object_set_new(e, "global_similarity",
+                            json_pack("{s:[f,f,f],s:[f,f,f],s:f}", "origin", b->g_origin[0],
+                                      b->g_origin[1], b->g_origin[2], "distal", b->g_distal[0],
+                                      b->g_distal[1], b->g_distal[2], "scale", b->g_s));
     }
     for (size_t i = 0; i < r->nmarkers; i++) {
         const mri_mark *k = &r->marks[i];
@@ -829,9 +932,9 @@ static void print_table(const mri_run *r)
         const solver_bone *sb = &r->s->bones[i];
         const mri_bone *b = &r->bones[bone_by_name(r, sb->name)];
         fprintf(stderr, "%-10s %8zu %8.1f %-9s %6zu %8.2f %9.2f %9.2f %8.2f %7.1f %s\n", b->name,
-                b->voxels, b->volume_ml, solver_seg_method_name(b->used), b->mri->nt,
-                b->rep.feature_rms, b->rep.before.mean, b->rep.after.mean, b->rep.after.p95,
-                sb->length, sb->parent >= 0 ? r->s->bones[sb->parent].name : "-");
+                b->voxels, b->volume_ml, seg_name(r, b), b->mri->nt, b->rep.feature_rms,
+                b->rep.before.mean, b->rep.after.mean, b->rep.after.p95, sb->length,
+                sb->parent >= 0 ? r->s->bones[sb->parent].name : "-");
     }
     fprintf(stderr, "%-8s %-10s %-16s %10s\n", "marker", "bone", "by", "surface_mm");
     for (size_t i = 0; i < r->nmarkers; i++) {

@@ -15,11 +15,22 @@
 #include <string.h>
 
 #include "clients/markers_json.h"
+#include "clients/mri_cmds.h"
+#include "clients/nifti_io.h"
 #include "clients/osim.h"
+#include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/vecmath.h"
 #include "tests/testdata.h"
 #include "tests/testutil.h"
+
+/* The phantom lands with solver/phantom.c (issue 4); until then the end-to-end test skips. */
+#if defined(__has_include)
+#if __has_include("solver/phantom.c")
+#include "solver/phantom.h"
+#define HAVE_PHANTOM 1
+#endif
+#endif
 
 #define HAMNER "bones/opensim_hamner/FullBodyModel_Hamner2010_v2_0.osim"
 
@@ -39,7 +50,8 @@ static osim_model *load_hamner(void)
 {
     char path[512];
     size_t len;
-    char *buf = tu_slurp(NULL, td_path(path, sizeof path, HAMNER), &len);
+    char *buf = tu_slurp(td_dir(), HAMNER, &len);
+    td_path(path, sizeof path, HAMNER);
     osim_model *m = NULL;
     char err[200] = "";
     int rc = osim_parse(buf, len, &m, err, sizeof err);
@@ -285,6 +297,284 @@ static void test_seeds_json_errors_name_line_column_and_path(void **state)
         check_bad(&cases[i], true);
 }
 
+/* ---- end to end on the phantom ---- */
+
+#ifdef HAVE_PHANTOM
+typedef struct e2e {
+    char dir[64];
+    solver_volume *img;
+    solver_phantom_truth truth;
+    solver_subject *s;  /* from the segmented volume: the real pipeline */
+    solver_subject *s2; /* from the truth labels (--labels): the fit's own error */
+} e2e;
+
+static e2e g_e2e; /* built once by the first end-to-end test, shared by the others */
+
+static void e2e_write_inputs(e2e *t)
+{
+    char path[256], err[300];
+    snprintf(path, sizeof path, "%s/volume.nii.gz", t->dir);
+    if (cli_volume_write(path, t->img, CLI_NIFTI_FLOAT32, err, sizeof err) != 0)
+        fail_msg("%s", err);
+    snprintf(path, sizeof path, "%s/labels.nii.gz", t->dir);
+    if (cli_volume_write(path, t->truth.labels, CLI_NIFTI_UINT8, err, sizeof err) != 0)
+        fail_msg("%s", err);
+    cli_seed seeds[3];
+    memset(seeds, 0, sizeof seeds);
+    for (size_t i = 0; i < t->truth.nbones; i++) {
+        snprintf(seeds[i].name, sizeof seeds[i].name, "%s", t->truth.bones[i].name);
+        vm_copy(seeds[i].p, t->truth.bones[i].seed);
+        snprintf(seeds[i].method, sizeof seeds[i].method, "auto");
+    }
+    snprintf(path, sizeof path, "%s/seeds.json", t->dir);
+    assert_int_equal(cli_seeds_write(path, seeds, t->truth.nbones), 0);
+    cli_marker marks[SOLVER_PHANTOM_MAX_MARKERS];
+    for (size_t i = 0; i < t->truth.nmarkers; i++) {
+        snprintf(marks[i].name, sizeof marks[i].name, "%s", t->truth.marker_names[i]);
+        vm_copy(marks[i].p, t->truth.markers[i]);
+        marks[i].diameter_mm = 8;
+        marks[i].fit_rms_mm = NAN;
+    }
+    snprintf(path, sizeof path, "%s/markers.json", t->dir);
+    assert_int_equal(cli_markers_write(path, marks, t->truth.nmarkers), 0);
+}
+
+/* Runs `bonecap calibrate mri` (its very function) on the files, optionally
+ * with a label volume, and loads the subject it wrote. */
+static solver_subject *e2e_calibrate(e2e *t, const char *labels, const char *name)
+{
+    char vol[600], seeds[600], markers[600], out[600];
+    snprintf(vol, sizeof vol, "%.400s/volume.nii.gz", t->dir);
+    snprintf(seeds, sizeof seeds, "%.400s/seeds.json", t->dir);
+    snprintf(markers, sizeof markers, "%.400s/markers.json", t->dir);
+    snprintf(out, sizeof out, "%.400s/%s", t->dir, name);
+    char *argv[16] = {"mri",     "--volume", vol,
+                      "--seeds", seeds,      "--markers",
+                      markers,   "--model",  "configs/models/pig_fullbody.json",
+                      "-o",      out};
+    int argc = 11;
+    if (labels) {
+        argv[argc++] = "--labels";
+        argv[argc++] = (char *)labels;
+    }
+    int64_t t0 = tu_mono_ms();
+    int rc = calib_mri_main(argc, argv);
+    fprintf(stderr, "calibrate mri on the phantom%s: %.1f s\n", labels ? " (truth labels)" : "",
+            (double)(tu_mono_ms() - t0) / 1000);
+    assert_int_equal(rc, 0);
+    size_t len;
+    char *txt = tu_slurp(t->dir, name, &len);
+    solver_subject *s = NULL;
+    solver_error err;
+    int prc = solver_subject_parse(txt, len, out, &s, &err);
+    if (prc != 0)
+        fail_msg("%s:%d:%d: %s: %s", out, err.line, err.column, err.path, err.msg);
+    free(txt);
+    return s;
+}
+
+/* Phantom -> files -> `bonecap calibrate mri` (its very function) -> subject. */
+static e2e *e2e_get(void)
+{
+    e2e *t = &g_e2e;
+    if (t->s)
+        return t;
+    snprintf(t->dir, sizeof t->dir, "/tmp/calmri.XXXXXX");
+    assert_non_null(mkdtemp(t->dir));
+    solver_error err;
+    memset(&err, 0, sizeof err);
+    assert_int_equal(solver_phantom_forearm(NULL, &t->img, &t->truth, &err), 0);
+    e2e_write_inputs(t);
+    t->s = e2e_calibrate(t, NULL, "subject.json");
+    char labels[600];
+    snprintf(labels, sizeof labels, "%.400s/labels.nii.gz", t->dir);
+    t->s2 = e2e_calibrate(t, labels, "subject2.json");
+    return t;
+}
+
+static int e2e_teardown(void **state)
+{
+    e2e *t = &g_e2e;
+    solver_subject_free(t->s);
+    solver_subject_free(t->s2);
+    solver_volume_free(t->img);
+    solver_phantom_truth_fini(&t->truth);
+    int rc = t->dir[0] && !getenv("CALMRI_KEEP") ? tu_remove_tree(t->dir) : 0;
+    memset(t, 0, sizeof *t);
+    return rc;
+}
+#endif
+
+/* The subject has the three bones, the meshes and the calibration record. */
+static void test_e2e_phantom_gives_a_subject_with_meshes(void **state)
+{
+#ifndef HAVE_PHANTOM
+    skip();
+#else
+    TD_REQUIRE();
+    e2e *t = e2e_get();
+    const solver_subject *s = t->s;
+    assert_int_equal(s->nbones, 3);
+    /* Model order, parents first: humerus (a root: the torso was not seeded), ulna, radius. */
+    assert_string_equal(s->bones[0].name, "humerus_r");
+    assert_int_equal(s->bones[0].parent, -1);
+    assert_string_equal(s->bones[1].name, "ulna_r");
+    assert_int_equal(s->bones[1].parent, 0);
+    assert_string_equal(s->bones[2].name, "radius_r");
+    assert_int_equal(s->bones[2].parent, 1);
+    assert_string_equal(s->bones[0].unity, "RightUpperArm");
+    assert_string_equal(s->bones[2].unity, "RightLowerArm");
+    assert_string_equal(s->bones[0].roll_ref >= 0 ? s->markers[s->bones[0].roll_ref].name : "",
+                        "RWRB");
+    assert_int_equal(s->nmarkers, t->truth.nmarkers);
+    assert_near(s->marker_diameter, 8, 1e-9);
+    for (size_t b = 0; b < 3; b++) {
+        char want[64];
+        snprintf(want, sizeof want, "meshes/%s.stl", s->bones[b].name);
+        assert_string_equal(s->bones[b].mesh, want);
+        tu_assert_file_has(t->dir, want, ""); /* exists */
+        snprintf(want, sizeof want, "meshes/%s_mri.stl", s->bones[b].name);
+        tu_assert_file_has(t->dir, want, "");
+    }
+    assert_non_null(s->calibration_json);
+    assert_non_null(strstr(s->calibration_json, "\"method\":\"mri\""));
+    assert_non_null(strstr(s->calibration_json, "\"feature_rms_mm\""));
+#endif
+}
+
+/* Every marker rides the bone it rides in the truth. */
+static void test_e2e_phantom_markers_ride_their_true_bones(void **state)
+{
+#ifndef HAVE_PHANTOM
+    skip();
+#else
+    TD_REQUIRE();
+    e2e *t = e2e_get();
+    for (size_t i = 0; i < t->truth.nmarkers; i++) {
+        int k = solver_subject_marker_find(t->s, t->truth.marker_names[i]);
+        assert_true(k >= 0);
+        const char *got = t->s->bones[t->s->markers[k].bone].name;
+        const char *want = t->truth.bones[t->truth.marker_bone[i]].name;
+        if (strcmp(got, want))
+            fail_msg("marker %s on %s, truth %s", t->truth.marker_names[i], got, want);
+    }
+#endif
+}
+
+/* Pose errors of a calibrated subject against the phantom's truth. */
+static void pose_errors(const e2e *t, const solver_subject *s, const char *what, double origin[3],
+                        double distal[3], double axes[3])
+{
+    for (size_t b = 0; b < t->truth.nbones; b++) {
+        const solver_phantom_bone *tb = &t->truth.bones[b];
+        int k = solver_subject_bone_find(s, tb->name);
+        assert_true(k >= 0);
+        const solver_bone *sb = &s->bones[k];
+        double R[9], dw[3];
+        vm_quat_to_mat(R, sb->rest_q);
+        vm_mat_mulv(dw, R, sb->distal);
+        vm_add(dw, dw, sb->rest_p);
+        origin[b] = vm_dist(sb->rest_p, tb->p);
+        distal[b] = vm_dist(dw, tb->distal);
+        /* The long axis (y) is what the shaft determines; the roll about it
+         * is reported, not bounded (the phantom's bones have few features). */
+        double Rt[9], yf[3], yt[3];
+        vm_quat_to_mat(Rt, tb->q);
+        vm_mat_col(yf, R, 1);
+        vm_mat_col(yt, Rt, 1);
+        double c = vm_dot(yf, yt);
+        axes[b] = acos(c > 1 ? 1 : c) * 180 / M_PI;
+        fprintf(stderr,
+                "  %-14s %-9s origin %5.1f mm, distal %5.1f mm, long axis %5.1f deg, "
+                "all axes %5.1f deg\n",
+                what, tb->name, origin[b], distal[b], axes[b],
+                vm_quat_angle_between(sb->rest_q, tb->q) * 180 / M_PI);
+    }
+}
+
+/* Where the fitted generic bones put the joint centres, against the truth.
+ * The bounds are what the pipeline reaches today (docs/mri.d/calibrate.md):
+ * the segmented surfaces miss the bone ends (the humerus head and
+ * epicondyles, the proximal radius and ulna), which shifts the fitted generic
+ * bones along their shafts; with the truth labels the error left is the
+ * generic-to-phantom shape difference (the phantom's ulna has no olecranon
+ * above the elbow centre, the OpenSim ulna reaches 14 mm above it). */
+static void test_e2e_phantom_bone_origins_near_the_truth(void **state)
+{
+#ifndef HAVE_PHANTOM
+    skip();
+#else
+    TD_REQUIRE();
+    e2e *t = e2e_get();
+    /* humerus, ulna, radius */
+    static const double seg_origin[3] = {40, 55, 20}, seg_distal[3] = {45, 30, 30};
+    static const double lab_origin[3] = {16, 35, 9}, lab_distal[3] = {12, 10, 18};
+    double o[3], d[3], a[3];
+    pose_errors(t, t->s, "segmented", o, d, a);
+    for (int b = 0; b < 3; b++) {
+        assert_true(o[b] < seg_origin[b]);
+        assert_true(d[b] < seg_distal[b]);
+        assert_true(a[b] < 10);
+    }
+    pose_errors(t, t->s2, "truth labels", o, d, a);
+    for (int b = 0; b < 3; b++) {
+        assert_true(o[b] < lab_origin[b]);
+        assert_true(d[b] < lab_distal[b]);
+        assert_true(a[b] < 10);
+    }
+#endif
+}
+
+/* `bonecap solve` on the calibrated subject: the markers moved rigidly move
+ * the humerus by exactly that motion. */
+static void test_e2e_phantom_solve_follows_a_known_motion(void **state)
+{
+#ifndef HAVE_PHANTOM
+    skip();
+#else
+    TD_REQUIRE();
+    e2e *t = e2e_get();
+    const solver_subject *s = t->s;
+    solver *sv = NULL;
+    assert_int_equal(solver_new(s, &sv), 0);
+    double *xyz = calloc(s->nmarkers * 3, sizeof *xyz);
+    solver_pose *p0 = calloc(s->nbones, sizeof *p0), *p1 = calloc(s->nbones, sizeof *p1);
+    for (size_t i = 0; i < t->truth.nmarkers; i++) {
+        int k = solver_subject_marker_find(s, t->truth.marker_names[i]);
+        vm_copy(&xyz[3 * k], t->truth.markers[i]);
+    }
+    assert_int_equal(solver_solve(sv, xyz, 0.0, p0, NULL), 0);
+    int h = solver_subject_bone_find(s, "humerus_r");
+    /* With the calibration markers the humerus sits at its rest pose. */
+    assert_near(vm_dist(p0[h].p, s->bones[h].rest_p), 0, 1e-6);
+    /* 25 degrees about a tilted axis and a translation, applied to every marker. */
+    double axis[3] = {0.3, -0.5, 0.81}, qm[4], Rm[9], tm[3] = {40, -25, 60};
+    vm_normalize(axis);
+    vm_quat_axis_angle(qm, axis, 25 * M_PI / 180);
+    vm_quat_to_mat(Rm, qm);
+    for (size_t k = 0; k < s->nmarkers; k++) {
+        double q[3];
+        vm_mat_mulv(q, Rm, &xyz[3 * k]);
+        vm_add(&xyz[3 * k], q, tm);
+    }
+    assert_int_equal(solver_solve(sv, xyz, 0.01, p1, NULL), 0);
+    double want_p[3], want_q[4];
+    vm_mat_mulv(want_p, Rm, p0[h].p);
+    vm_add(want_p, want_p, tm);
+    vm_quat_mul(want_q, qm, p0[h].q);
+    double dp = vm_dist(p1[h].p, want_p);
+    double dq = vm_quat_angle_between(p1[h].q, want_q) * 180 / M_PI;
+    fprintf(stderr, "  solve: humerus %.4f mm, %.4f deg from the known motion\n", dp, dq);
+    assert_int_equal(p1[h].state, SOLVER_TRACKED);
+    assert_true(dp < 1.0);
+    assert_true(dq < 1.0);
+    free(p1);
+    free(p0);
+    free(xyz);
+    solver_free(sv);
+#endif
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -295,6 +585,14 @@ int main(void)
         cmocka_unit_test(test_seeds_json_reads_world_and_voxel_seeds),
         cmocka_unit_test(test_markers_json_errors_name_line_column_and_path),
         cmocka_unit_test(test_seeds_json_errors_name_line_column_and_path),
+        cmocka_unit_test(test_e2e_phantom_gives_a_subject_with_meshes),
+        cmocka_unit_test(test_e2e_phantom_markers_ride_their_true_bones),
+        cmocka_unit_test(test_e2e_phantom_bone_origins_near_the_truth),
+        cmocka_unit_test(test_e2e_phantom_solve_follows_a_known_motion),
     };
+#ifdef HAVE_PHANTOM
+    return cmocka_run_group_tests(tests, NULL, e2e_teardown);
+#else
     return cmocka_run_group_tests(tests, NULL, NULL);
+#endif
 }
