@@ -41,20 +41,13 @@
 #include "clients/mri_cmds.h"
 #include "clients/nifti_io.h"
 #include "clients/osim.h"
+#include "solver/capsule.h"
 #include "solver/isosurf.h"
 #include "solver/meshdist.h"
 #include "solver/meshops.h"
 #include "solver/rbft.h"
 #include "solver/segment.h"
 #include "solver/vecmath.h"
-
-#if defined(__has_include)
-/* Skin snapping comes with solver/capsule.c (issue 4, markers). */
-#if __has_include("solver/capsule.h") && __has_include("solver/capsule.c")
-#include "solver/capsule.h"
-#define HAVE_CAPSULE 1
-#endif
-#endif
 
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define GENERIC_REL "bones/opensim_hamner/FullBodyModel_Hamner2010_v2_0.osim"
@@ -677,7 +670,6 @@ static int place_markers(mri_run *r)
         mri_mark *k = &r->marks[i];
         k->m = r->markers[i];
         if (r->o->snap) {
-#ifdef HAVE_CAPSULE
             double p[3];
             vm_copy(p, k->m.p);
             if (solver_snap_to_skin(r->img, r->labels, p) == 0) {
@@ -688,10 +680,6 @@ static int place_markers(mri_run *r)
                         k->m.name);
                 return -1;
             }
-#else
-            fprintf(stderr, PROG ": --snap: this build has no skin snapping (solver/capsule.h)\n");
-            return -1;
-#endif
         }
         const char *mb = model_bone_of(r->model, k->m.name);
         k->bone = mb ? bone_by_name(r, mb) : -1;

@@ -18,19 +18,12 @@
 #include "clients/mri_cmds.h"
 #include "clients/nifti_io.h"
 #include "clients/osim.h"
+#include "solver/phantom.h"
 #include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/vecmath.h"
 #include "tests/testdata.h"
 #include "tests/testutil.h"
-
-/* The phantom lands with solver/phantom.c (issue 4); until then the end-to-end test skips. */
-#if defined(__has_include)
-#if __has_include("solver/phantom.c")
-#include "solver/phantom.h"
-#define HAVE_PHANTOM 1
-#endif
-#endif
 
 #define HAMNER "bones/opensim_hamner/FullBodyModel_Hamner2010_v2_0.osim"
 
@@ -299,7 +292,6 @@ static void test_seeds_json_errors_name_line_column_and_path(void **state)
 
 /* ---- end to end on the phantom ---- */
 
-#ifdef HAVE_PHANTOM
 typedef struct e2e {
     char dir[64];
     solver_volume *img;
@@ -403,14 +395,10 @@ static int e2e_teardown(void **state)
     memset(t, 0, sizeof *t);
     return rc;
 }
-#endif
 
 /* The subject has the three bones, the meshes and the calibration record. */
 static void test_e2e_phantom_gives_a_subject_with_meshes(void **state)
 {
-#ifndef HAVE_PHANTOM
-    skip();
-#else
     TD_REQUIRE();
     e2e *t = e2e_get();
     const solver_subject *s = t->s;
@@ -439,15 +427,11 @@ static void test_e2e_phantom_gives_a_subject_with_meshes(void **state)
     assert_non_null(s->calibration_json);
     assert_non_null(strstr(s->calibration_json, "\"method\":\"mri\""));
     assert_non_null(strstr(s->calibration_json, "\"feature_rms_mm\""));
-#endif
 }
 
 /* Every marker rides the bone it rides in the truth. */
 static void test_e2e_phantom_markers_ride_their_true_bones(void **state)
 {
-#ifndef HAVE_PHANTOM
-    skip();
-#else
     TD_REQUIRE();
     e2e *t = e2e_get();
     for (size_t i = 0; i < t->truth.nmarkers; i++) {
@@ -458,7 +442,6 @@ static void test_e2e_phantom_markers_ride_their_true_bones(void **state)
         if (strcmp(got, want))
             fail_msg("marker %s on %s, truth %s", t->truth.marker_names[i], got, want);
     }
-#endif
 }
 
 /* Pose errors of a calibrated subject against the phantom's truth. */
@@ -501,9 +484,6 @@ static void pose_errors(const e2e *t, const solver_subject *s, const char *what,
  * above the elbow centre, the OpenSim ulna reaches 14 mm above it). */
 static void test_e2e_phantom_bone_origins_near_the_truth(void **state)
 {
-#ifndef HAVE_PHANTOM
-    skip();
-#else
     TD_REQUIRE();
     e2e *t = e2e_get();
     /* humerus, ulna, radius */
@@ -522,16 +502,12 @@ static void test_e2e_phantom_bone_origins_near_the_truth(void **state)
         assert_true(d[b] < lab_distal[b]);
         assert_true(a[b] < 10);
     }
-#endif
 }
 
 /* `bonecap solve` on the calibrated subject: the markers moved rigidly move
  * the humerus by exactly that motion. */
 static void test_e2e_phantom_solve_follows_a_known_motion(void **state)
 {
-#ifndef HAVE_PHANTOM
-    skip();
-#else
     TD_REQUIRE();
     e2e *t = e2e_get();
     const solver_subject *s = t->s;
@@ -572,7 +548,6 @@ static void test_e2e_phantom_solve_follows_a_known_motion(void **state)
     free(p0);
     free(xyz);
     solver_free(sv);
-#endif
 }
 
 int main(void)
@@ -590,9 +565,5 @@ int main(void)
         cmocka_unit_test(test_e2e_phantom_bone_origins_near_the_truth),
         cmocka_unit_test(test_e2e_phantom_solve_follows_a_known_motion),
     };
-#ifdef HAVE_PHANTOM
     return cmocka_run_group_tests(tests, NULL, e2e_teardown);
-#else
-    return cmocka_run_group_tests(tests, NULL, NULL);
-#endif
 }
