@@ -41,6 +41,7 @@ typedef struct seg_ctx {
     size_t su, sv, ss;      /* volume strides along the plane's u, v and the slice axis */
     double du, dv;          /* pixel size along u and v, mm */
     double ds;              /* slice spacing, mm */
+    const float *raw;       /* the input voxels (borrowed) */
     float *sm;              /* smoothed planes, ns * wh */
     uint8_t *body;          /* body mask planes (holes filled) */
     uint8_t *lab;           /* label planes */
@@ -435,6 +436,7 @@ static int ctx_init(seg_ctx *c, const solver_volume *img, int axis)
     c->du = img->spacing[a_u] > 0 ? img->spacing[a_u] : 1;
     c->dv = img->spacing[a_v] > 0 ? img->spacing[a_v] : 1;
     c->ds = img->spacing[axis] > 0 ? img->spacing[axis] : 1;
+    c->raw = img->data;
     size_t nv = c->wh * c->ns;
     c->sm = malloc(nv * sizeof *c->sm);
     c->body = calloc(nv, 1);
@@ -595,14 +597,22 @@ static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int d
 
 /* ---- SHELL ---- */
 
-static float sample(const seg_ctx *c, const float *pl, double u, double v)
+/* Bilinear sample of the unsmoothed slice s at plane point (u, v): the 3x3
+ * median would erase a cortex one pixel thin, the rays need it. */
+static float raw_at(const seg_ctx *c, size_t s, size_t x, size_t y)
+{
+    float v = c->raw[s * c->ss + y * c->sv + x * c->su];
+    return isfinite(v) ? v : 0.0f;
+}
+
+static float sample(const seg_ctx *c, size_t s, double u, double v)
 {
     double fu = floor(u), fv = floor(v);
     size_t x = (size_t)fu, y = (size_t)fv;
     double a = u - fu, b = v - fv;
     size_t x1 = x + 1 < c->W ? x + 1 : x, y1 = y + 1 < c->H ? y + 1 : y;
-    double v00 = pl[y * c->W + x], v10 = pl[y * c->W + x1];
-    double v01 = pl[y1 * c->W + x], v11 = pl[y1 * c->W + x1];
+    double v00 = raw_at(c, s, x, y), v10 = raw_at(c, s, x1, y);
+    double v01 = raw_at(c, s, x, y1), v11 = raw_at(c, s, x1, y1);
     return (float)((v00 * (1 - a) + v10 * a) * (1 - b) + (v01 * (1 - a) + v11 * a) * b);
 }
 
@@ -612,7 +622,7 @@ static float sample(const seg_ctx *c, const float *pl, double u, double v)
  * the plane or RAY_MAX_MM without crossing a ring deep enough. */
 static double ray_exit(const seg_ctx *c, size_t s, const double o[2], double cu, double cv, float m)
 {
-    const float *pl = c->sm + s * c->wh;
+
     const uint8_t *b = c->body + s * c->wh;
     double step = 0.25 * fmin(c->du, c->dv);
     int in_ring = 0;
@@ -624,7 +634,7 @@ static double ray_exit(const seg_ctx *c, size_t s, const double o[2], double cu,
         size_t p = (size_t)lround(v) * c->W + (size_t)lround(u);
         if (!b[p] && r > 0)
             return -1;
-        float x = sample(c, pl, u, v);
+        float x = sample(c, s, u, v);
         if (!in_ring) {
             if (x < m)
                 in_ring = 1;

@@ -12,6 +12,7 @@
 #include <cmocka.h>
 
 #include "clients/nifti_io.h"
+#include "solver/phantom.h"
 #include "solver/segment.h"
 #include "tests/testdata.h"
 #include "tests/testutil.h"
@@ -409,6 +410,62 @@ static void test_progress_reaches_one(void **state)
     solver_volume_free(truth);
 }
 
+/* ---- the forearm phantom (solver/phantom.h), with noise ---- */
+
+static void run_phantom(double pose, double noise)
+{
+    solver_phantom_opts po;
+    solver_phantom_opts_init(&po);
+    po.pose_deg = pose;
+    po.noise = noise;
+    solver_volume *img = NULL, *lab = NULL;
+    solver_phantom_truth truth;
+    memset(&truth, 0, sizeof truth);
+    solver_error err = {0};
+    if (solver_phantom_forearm(&po, &img, &truth, &err) != SOLVER_OK)
+        fail_msg("phantom: %s", err.msg);
+    solver_seg_bone bones[3];
+    memset(bones, 0, sizeof bones);
+    for (size_t b = 0; b < truth.nbones; b++) {
+        snprintf(bones[b].name, sizeof bones[b].name, "%s", truth.bones[b].name);
+        assert_int_equal(solver_volume_to_voxel(img, truth.bones[b].seed, bones[b].seed), 0);
+    }
+    solver_seg_opts o;
+    solver_seg_opts_init(&o);
+    o.skin = 1;
+    solver_seg_report rep;
+    int rc = solver_segment(img, bones, truth.nbones, &o, &lab, &rep, &err);
+    if (rc != SOLVER_OK)
+        fail_msg("segment: %s", err.msg);
+    for (size_t b = 0; b < truth.nbones; b++) {
+        float l = (float)truth.bones[b].label;
+        double d = solver_dice(lab, (float)(b + 1), truth.labels, l);
+        fprintf(stderr, "phantom pose %.0f noise %.2f %s: dice %.4f (%s, slices %zu..%zu)\n", pose,
+                noise, bones[b].name, d, solver_seg_method_name(rep.used[b + 1]),
+                rep.first_slice[b + 1], rep.last_slice[b + 1]);
+        if (d < 0.90)
+            fail_msg("%s at pose %.0f: dice %.4f < 0.90", bones[b].name, pose, d);
+    }
+    double ds = solver_dice(lab, (float)(truth.nbones + 1), truth.labels, 4);
+    fprintf(stderr, "phantom pose %.0f skin (body tissue) dice %.4f\n", pose, ds);
+    assert_true(ds >= 0.90);
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_phantom_truth_fini(&truth);
+}
+
+static void test_phantom_twist_0_dice_above_090(void **state)
+{
+    (void)state;
+    run_phantom(0, 0.05);
+}
+
+static void test_phantom_twist_90_dice_above_090(void **state)
+{
+    (void)state;
+    run_phantom(90, 0.05);
+}
+
 /* ---- the real knee MRI (no ground truth) ----
  *
  * knee_dess_echo1_ds2x.nii.gz: sagittal 3T DESS of a right knee, 256 x 256
@@ -598,6 +655,8 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_errors_name_the_bone_and_leave_the_output),
         cmocka_unit_test(test_dice_counts_overlap),
         cmocka_unit_test(test_progress_reaches_one),
+        cmocka_unit_test(test_phantom_twist_0_dice_above_090),
+        cmocka_unit_test(test_phantom_twist_90_dice_above_090),
         cmocka_unit_test(test_knee_femur_and_tibia),
         cmocka_unit_test(test_cli_rejects_bad_seeds),
     };
