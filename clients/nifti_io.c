@@ -246,7 +246,27 @@ static_assert(offsetof(nifti_2_header, dim) == 16 && offsetof(nifti_2_header, pi
                   offsetof(nifti_2_header, xyzt_units) == 500,
               "NIfTI-2 offsets");
 
-/* Checks the decoded fields; n is how many header bytes there were. */
+/* True when the 3x4 affine a has sane finite entries, no column shorter than 1e-9 and is far
+ * from singular (|det| >= 1e-6 times the product of the column lengths). The reader demands it
+ * of an sform and the writer of vox2world, so what is written can be read. */
+static bool affine_is_regular(const double *a)
+{
+    double len[3] = {0, 0, 0};
+    for (int i = 0; i < 12; i++) {
+        if (!isfinite(a[i]) || fabs(a[i]) > 1e9)
+            return false;
+        if (i % 4 < 3)
+            len[i % 4] += a[i] * a[i];
+    }
+    for (int c = 0; c < 3; c++)
+        if (!(sqrt(len[c]) >= 1e-9))
+            return false;
+    double det = a[0] * (a[5] * a[10] - a[6] * a[9]) - a[1] * (a[4] * a[10] - a[6] * a[8]) +
+                 a[2] * (a[4] * a[9] - a[5] * a[8]);
+    return fabs(det) >= 1e-6 * sqrt(len[0] * len[1] * len[2]);
+}
+
+/* Checks the decoded fields. */
 static int check_dims(const char *path, nii_hdr *h, const hdr_offsets *o, char *err, size_t errlen)
 {
     if (h->dim[0] < 1 || h->dim[0] > 7) {
@@ -327,12 +347,12 @@ static int check_geometry(const char *path, nii_hdr *h, const hdr_offsets *o, ch
     }
     for (int i = 1; i <= 3; i++) {
         double p = h->pixdim[i];
-        if (i <= h->dim[0] && !(isfinite(p) && p > 0 && p < 1e9)) {
-            set_err(err, errlen, "%s: pixdim[%d] = %g (header byte %d): must be finite and > 0",
+        if (i <= h->dim[0] && !(isfinite(p) && p >= 1e-9 && p <= 1e9)) {
+            set_err(err, errlen, "%s: pixdim[%d] = %g (header byte %d): must be in [1e-9, 1e9]",
                     path, i, p, o->pixdim + i * o->pixdim_w);
             return -1;
         }
-        if (i > h->dim[0] && !(isfinite(p) && p > 0 && p < 1e9))
+        if (i > h->dim[0] && !(isfinite(p) && p >= 1e-9 && p <= 1e9))
             h->pixdim[i] = 1; /* an axis the file does not have */
     }
     if (h->qform_code < 0 || h->qform_code > 5 || h->sform_code < 0 || h->sform_code > 5) {
@@ -349,12 +369,11 @@ static int check_geometry(const char *path, nii_hdr *h, const hdr_offsets *o, ch
                         path, "xyz"[i / 4], i % 4, h->srow[i], o->srow + i * o->srow_w);
                 return -1;
             }
-        const double *s = h->srow;
-        double det = s[0] * (s[5] * s[10] - s[6] * s[9]) - s[1] * (s[4] * s[10] - s[6] * s[8]) +
-                     s[2] * (s[4] * s[9] - s[5] * s[8]);
-        if (!(fabs(det) > 1e-12)) {
-            set_err(err, errlen, "%s: the sform (srow_x/y/z, header byte %d) is singular", path,
-                    o->srow);
+        if (!affine_is_regular(h->srow)) {
+            set_err(err, errlen,
+                    "%s: the sform (srow_x/y/z, header byte %d) is singular or has a column "
+                    "shorter than 1e-9",
+                    path, o->srow);
             return -1;
         }
     } else if (h->qform_code > 0) {
@@ -1163,11 +1182,13 @@ int cli_volume_write(const char *path, const solver_volume *v, int dtype, char *
                 v->nx, v->ny, v->nz);
         return -1;
     }
-    for (int i = 0; i < 12; i++)
-        if (!isfinite(v->vox2world[i])) {
-            set_err(err, errlen, "%s: vox2world[%d] is not finite", path, i);
-            return -1;
-        }
+    if (!affine_is_regular(v->vox2world)) {
+        set_err(err, errlen,
+                "%s: vox2world is not finite, singular, or has an entry above 1e9 or a column "
+                "shorter than 1e-9 mm",
+                path);
+        return -1;
+    }
     unsigned char hdr[HDR1_SIZE + 4];
     size_t dlen;
     build_header(hdr, v, code, dtype == CLI_NIFTI_UINT8 ? 1 : dtype == CLI_NIFTI_INT16 ? 2 : 4);

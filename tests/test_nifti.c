@@ -371,6 +371,13 @@ static void test_write_refuses_bad_names_and_leaves_no_temp_file(void **state)
     assert_int_equal(cli_volume_write(p, v, CLI_NIFTI_FLOAT32, err, sizeof err), -1);
     assert_err_has(err, "no-such-dir/x.nii");
     tmp_path(p, sizeof p, "t.nii");
+    v->vox2world[1] = v->vox2world[5] = v->vox2world[9] = 0; /* column j of zero length */
+    assert_int_equal(cli_volume_write(p, v, CLI_NIFTI_FLOAT32, err, sizeof err), -1);
+    assert_err_has(err, "singular");
+    oblique_affine(v->vox2world, false);
+    v->vox2world[3] = NAN;
+    assert_int_equal(cli_volume_write(p, v, CLI_NIFTI_FLOAT32, err, sizeof err), -1);
+    oblique_affine(v->vox2world, false);
     assert_int_equal(cli_volume_write(p, v, 99, err, sizeof err), -1);
     assert_err_has(err, "type");
     write_ok(p, v, CLI_NIFTI_FLOAT32);
