@@ -10,7 +10,7 @@ CC      ?= cc
 OPT     ?= -O2 -g
 CFLAGS  += $(OPT) -std=c11 -Wall -Wextra -Wpedantic -Wstrict-prototypes -Wshadow \
            -Wno-unused-parameter -MMD -MP
-CPPFLAGS += -I. -D_DEFAULT_SOURCE
+CPPFLAGS += -I. -D_DEFAULT_SOURCE -I/usr/include/nifti
 LDLIBS_SOLVER = -ljansson -llapacke -llapack -lblas -lm
 # File formats: NIfTI (nifticlib, gzip through znzlib/zlib), PNG overlays, XML.
 LDLIBS_FORMATS = -lnifti2 -lznz -lz -lpng -lexpat
