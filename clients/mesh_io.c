@@ -1057,7 +1057,12 @@ typedef struct vtp_ctx {
     vtp_target target;
     int arr_depth;
     const vtp_type *type;
-    bool binary;
+    bool binary, appended;
+    size_t app_off; /* appended: offset attribute */
+    /* <AppendedData>: the bytes after its '_' up to </AppendedData> */
+    const uint8_t *app;
+    size_t app_len;
+    bool have_app, app_b64;
     long arr_line;
     bbuf text;
 } vtp_ctx;
@@ -1190,16 +1195,26 @@ static void vtp_start_array(vtp_ctx *c, const XML_Char **attr)
         vtp_fail(c, PROTO_EFORMAT, 0, "%s DataArray must hold integers, not %s", name, type);
         return;
     }
-    if (fmt && !strcmp(fmt, "appended")) {
-        vtp_fail(c, PROTO_EUNSUP, 0, "DataArray format=\"appended\" is not supported");
-        return;
-    }
-    if (fmt && strcmp(fmt, "ascii") && strcmp(fmt, "binary")) {
+    c->appended = fmt && !strcmp(fmt, "appended");
+    if (c->appended) {
+        const char *o = vtp_attr(attr, "offset");
+        long long off;
+        if (!c->have_app) {
+            vtp_fail(c, PROTO_EFORMAT, 0, "DataArray format=\"appended\" without AppendedData");
+            return;
+        }
+        if (!o || !parse_i64(o, &off) || off < 0 || (unsigned long long)off > c->app_len) {
+            vtp_fail(c, PROTO_EFORMAT, 0, "DataArray: offset \"%.40s\" outside AppendedData",
+                     o ? o : "");
+            return;
+        }
+        c->app_off = (size_t)off;
+    } else if (fmt && strcmp(fmt, "ascii") && strcmp(fmt, "binary")) {
         vtp_fail(c, PROTO_EFORMAT, 0, "DataArray: unknown format \"%.40s\"", fmt);
         return;
     }
     c->binary = fmt && !strcmp(fmt, "binary");
-    if (c->binary && c->compressor[0] && !c->zlib) {
+    if ((c->binary || c->appended) && c->compressor[0] && !c->zlib) {
         vtp_fail(c, PROTO_EUNSUP, 0, "compressor \"%.40s\" is not supported (zlib only)",
                  c->compressor);
         return;
@@ -1410,15 +1425,10 @@ static int vtp_inflate_blocks(vtp_ctx *c, const uint8_t *d, size_t n, bbuf *outb
     return 0;
 }
 
-static int vtp_decode_binary(vtp_ctx *c, vtp_arr *a)
+/* A decoded binary stream d[0..n): header, then raw or zlib data (bytes past
+ * the array are ignored: appended arrays follow one another). */
+static int vtp_decode_stream(vtp_ctx *c, const uint8_t *d, size_t n, vtp_arr *a)
 {
-    size_t bad = 0;
-    long n = b64_decode(c->text.b, c->text.n, &bad);
-    if (n < 0) {
-        vtp_fail(c, PROTO_EFORMAT, c->arr_line, "DataArray: bad base64 at character %zu", bad);
-        return -1;
-    }
-    const uint8_t *d = c->text.b;
     unsigned hs = c->header64 ? 8 : 4;
     if (c->zlib) {
         bbuf raw = {0};
@@ -1439,6 +1449,32 @@ static int vtp_decode_binary(vtp_ctx *c, vtp_arr *a)
         return -1;
     }
     return vtp_convert(c, d + hs, (size_t)nbytes, a);
+}
+
+static int vtp_decode_binary(vtp_ctx *c, vtp_arr *a)
+{
+    size_t bad = 0;
+    long n = b64_decode(c->text.b, c->text.n, &bad);
+    if (n < 0) {
+        vtp_fail(c, PROTO_EFORMAT, c->arr_line, "DataArray: bad base64 at character %zu", bad);
+        return -1;
+    }
+    return vtp_decode_stream(c, c->text.b, (size_t)n, a);
+}
+
+/* An appended array: raw bytes at app_off, or base64 from app_off on (each
+ * array is its own padded stream, so decoding to the end is safe). */
+static int vtp_decode_appended(vtp_ctx *c, vtp_arr *a)
+{
+    if (!c->app_b64)
+        return vtp_decode_stream(c, c->app + c->app_off, c->app_len - c->app_off, a);
+    c->text.n = 0;
+    bbuf_put(&c->text, c->app + c->app_off, c->app_len - c->app_off);
+    if (c->text.nomem) {
+        vtp_fail(c, PROTO_ENOMEM, 0, "out of memory");
+        return -1;
+    }
+    return vtp_decode_binary(c, a);
 }
 
 static int vtp_decode_ascii(vtp_ctx *c, vtp_arr *a)
@@ -1496,7 +1532,9 @@ static void vtp_end_array(vtp_ctx *c)
         return;
     }
     c->target = tg; /* decoders read it */
-    int rc = c->binary ? vtp_decode_binary(c, a) : vtp_decode_ascii(c, a);
+    int rc = c->appended ? vtp_decode_appended(c, a)
+             : c->binary ? vtp_decode_binary(c, a)
+                         : vtp_decode_ascii(c, a);
     c->target = VT_NONE;
     if (rc)
         return;
@@ -1611,6 +1649,74 @@ static void vtp_end_cb(void *arg, const XML_Char *el)
     c->depth--;
 }
 
+/* First occurrence of needle in h[0..n), or NULL. */
+static const uint8_t *find_bytes(const uint8_t *h, size_t n, const char *needle)
+{
+    size_t k = strlen(needle);
+    for (size_t i = 0; k <= n && i <= n - k; i++)
+        if (h[i] == (uint8_t)needle[0] && !memcmp(h + i, needle, k))
+            return h + i;
+    return NULL;
+}
+
+/* Locates <AppendedData encoding="raw|base64"> _DATA </AppendedData>. The XML
+ * before it is parsed alone (raw bytes are not XML); returns the length of
+ * that part (len when there is no AppendedData) or a negative code. */
+static long vtp_find_appended(vtp_ctx *c, const uint8_t *buf, size_t len)
+{
+    const uint8_t *a = find_bytes(buf, len, "<AppendedData");
+    if (!a)
+        return (long)len;
+    size_t at = (size_t)(a - buf);
+    const uint8_t *gt = memchr(a, '>', len - at);
+    if (!gt)
+        return BYTE_ERR(c->e, PROTO_ETRUNC, at, "AppendedData tag not closed");
+    size_t tag = (size_t)(gt - a);
+    if (find_bytes(a, tag, "encoding=\"base64\""))
+        c->app_b64 = true;
+    else if (!find_bytes(a, tag, "encoding=\"raw\""))
+        return BYTE_ERR(c->e, PROTO_EUNSUP, at, "AppendedData encoding must be raw or base64");
+    const uint8_t *p = gt + 1, *end = buf + len;
+    while (p < end && is_space(*p))
+        p++;
+    if (p >= end || *p != '_')
+        return BYTE_ERR(c->e, PROTO_EFORMAT, p - buf, "AppendedData does not start with '_'");
+    p++;
+    const uint8_t *close = NULL;
+    for (const uint8_t *q = end; q - 15 >= p && !close; q--) /* the last one */
+        if (!memcmp(q - 15, "</AppendedData>", 15))
+            close = q - 15;
+    if (!close)
+        return BYTE_ERR(c->e, PROTO_ETRUNC, len, "AppendedData not closed");
+    c->app = p;
+    c->app_len = (size_t)(close - p);
+    c->have_app = true;
+    return (long)at;
+}
+
+/* Feeds n bytes to expat; 0 or the error code (recorded). */
+static int vtp_feed(vtp_ctx *c, const uint8_t *p, size_t n, bool final)
+{
+    size_t off = 0;
+    do { /* XML_Parse takes an int length */
+        size_t k = n - off > (1u << 30) ? (1u << 30) : n - off;
+        if (XML_Parse(c->xp, (const char *)p + off, (int)k, final && off + k == n) ==
+            XML_STATUS_OK) {
+            off += k;
+            continue;
+        }
+        if (c->rc)
+            return c->rc;
+        enum XML_Error x = XML_GetErrorCode(c->xp);
+        return seterr(c->e,
+                      x == XML_ERROR_NO_ELEMENTS || x == XML_ERROR_UNCLOSED_TOKEN ? PROTO_ETRUNC
+                                                                                  : PROTO_EFORMAT,
+                      (long)XML_GetCurrentByteIndex(c->xp), (long)XML_GetCurrentLineNumber(c->xp),
+                      "XML: %s", XML_ErrorString(x));
+    } while (off < n);
+    return c->rc;
+}
+
 static int vtp_parse(const uint8_t *buf, size_t len, solver_mesh **out, proto_error *e)
 {
     vtp_ctx c;
@@ -1626,27 +1732,17 @@ static int vtp_parse(const uint8_t *buf, size_t len, solver_mesh **out, proto_er
     XML_SetUserData(c.xp, &c);
     XML_SetElementHandler(c.xp, vtp_start_cb, vtp_end_cb);
     XML_SetCharacterDataHandler(c.xp, vtp_text_cb);
-    size_t off = 0;
-    do { /* XML_Parse takes an int length */
-        size_t n = len - off > (1u << 30) ? (1u << 30) : len - off;
-        if (XML_Parse(c.xp, (const char *)buf + off, (int)n, off + n == len) != XML_STATUS_OK) {
-            if (c.rc)
-                rc = c.rc;
-            else
-                rc = seterr(e,
-                            XML_GetErrorCode(c.xp) == XML_ERROR_NO_ELEMENTS ||
-                                    XML_GetErrorCode(c.xp) == XML_ERROR_UNCLOSED_TOKEN
-                                ? PROTO_ETRUNC
-                                : PROTO_EFORMAT,
-                            (long)XML_GetCurrentByteIndex(c.xp),
-                            (long)XML_GetCurrentLineNumber(c.xp), "XML: %s",
-                            XML_ErrorString(XML_GetErrorCode(c.xp)));
+    long xml = vtp_find_appended(&c, buf, len);
+    if (xml < 0) {
+        rc = (int)xml;
+        goto fail;
+    }
+    if (c.have_app) { /* the XML around the AppendedData element, without it */
+        const uint8_t *rest = c.app + c.app_len + 15;
+        if ((rc = vtp_feed(&c, buf, (size_t)xml, false)) ||
+            (rc = vtp_feed(&c, rest, len - (size_t)(rest - buf), true)))
             goto fail;
-        }
-        off += n;
-    } while (off < len);
-    if (c.rc) { /* stopped without an expat error (cannot happen, kept safe) */
-        rc = c.rc;
+    } else if ((rc = vtp_feed(&c, buf, len, true))) {
         goto fail;
     }
     if (!c.seen_root) {

@@ -29,7 +29,8 @@
  * binary_little_endian/big_endian (vertex x,y,z of any numeric type, face list
  * with any count/index types; other elements and properties skipped).
  * On success *out is a new mesh (free with solver_mesh_free) and 0 is
- * returned. On failure *out is untouched, a negative PROTO_* code is returned
+ * returned; it may hold no triangles (an OBJ of only "v" lines, a PLY point
+ * cloud, an empty binary STL), so callers that need a surface check m->nt. On failure *out is untouched, a negative PROTO_* code is returned
  * and err (optional) names the place: err->line (1-based, text formats and
  * VTP) or err->offset (byte offset, binary formats; -1 otherwise) and
  * err->msg what was wrong. */

@@ -333,41 +333,92 @@ static size_t raw_array(uint8_t *out, const void *src, size_t n, unsigned size, 
     return n * size;
 }
 
-/* One binary DataArray: header + data, header and data base64'd apart as
- * VTK does (split) or in one stream; zlib in blocks of block bytes. */
-static void vtp_bin_array(char *s, const uint8_t *raw, size_t n, unsigned hs, bool big, bool zl,
-                          size_t block, bool split)
+/* The binary stream of one array into out: header + data, zlib in blocks of
+ * block bytes. Returns its length; *hlen is the header's. */
+static size_t bin_stream(uint8_t *out, const uint8_t *raw, size_t n, unsigned hs, bool big, bool zl,
+                         size_t block, size_t *hlen)
 {
-    uint8_t buf[4096], hdr[256];
+    uint8_t buf[4096];
     size_t hn = 0, dn = 0;
     if (!zl) {
-        put_uint(hdr, n, hs, big);
+        put_uint(out, n, hs, big);
         hn = hs;
         memcpy(buf, raw, n);
         dn = n;
     } else {
         size_t nb = (n + block - 1) / block;
-        put_uint(hdr, nb, hs, big);
-        put_uint(hdr + hs, block, hs, big);
-        put_uint(hdr + 2 * hs, n % block, hs, big);
+        put_uint(out, nb, hs, big);
+        put_uint(out + hs, block, hs, big);
+        put_uint(out + 2 * hs, n % block, hs, big);
         hn = 3 * hs + nb * hs;
         for (size_t b = 0; b < nb; b++) {
             uLongf cl = sizeof buf - dn;
             size_t len = b + 1 < nb || n % block == 0 ? block : n % block;
             assert_int_equal(compress(buf + dn, &cl, raw + b * block, len), Z_OK);
-            put_uint(hdr + 3 * hs + b * hs, cl, hs, big);
+            put_uint(out + 3 * hs + b * hs, cl, hs, big);
             dn += cl;
         }
     }
+    memcpy(out + hn, buf, dn);
+    *hlen = hn;
+    return hn + dn;
+}
+
+/* One binary DataArray's base64: header and data encoded apart as VTK does
+ * (split) or as one stream. */
+static void vtp_bin_array(char *s, const uint8_t *raw, size_t n, unsigned hs, bool big, bool zl,
+                          size_t block, bool split)
+{
+    uint8_t st[4096 + 256];
+    size_t hn, len = bin_stream(st, raw, n, hs, big, zl, block, &hn);
     if (split) {
-        b64_append(s, hdr, hn);
-        b64_append(s, buf, dn);
+        b64_append(s, st, hn);
+        b64_append(s, st + hn, len - hn);
     } else {
-        uint8_t all[4096 + 256];
-        memcpy(all, hdr, hn);
-        memcpy(all + hn, buf, dn);
-        b64_append(s, all, hn + dn);
+        b64_append(s, st, len);
     }
+}
+
+/* The tetrahedron with appended data, raw or base64, zlib or not; returns
+ * the file length (raw data may hold NULs). */
+static size_t vtp_appended(uint8_t *f, bool b64, bool zl)
+{
+    uint8_t raw[3][256], app[4096];
+    size_t rn[3] = {raw_array(raw[0], tet_p, 12, 4, true, false),
+                    raw_array(raw[1], tet_c, 12, 4, false, false),
+                    raw_array(raw[2], tet_o, 4, 8, false, false)};
+    size_t off[3], an = 0;
+    char *t = (char *)app;
+    t[0] = 0;
+    for (int i = 0; i < 3; i++) {
+        uint8_t st[4096];
+        size_t hn, len = bin_stream(st, raw[i], rn[i], 8, false, zl, 16, &hn);
+        off[i] = b64 ? strlen(t) : an;
+        if (b64) {
+            b64_append(t, st, hn);
+            b64_append(t, st + hn, len - hn);
+        } else {
+            memcpy(app + an, st, len);
+            an += len;
+        }
+    }
+    if (b64)
+        an = strlen(t);
+    int n = snprintf((char *)f, 2048,
+                     "<?xml version=\"1.0\"?>\n<VTKFile type=\"PolyData\" version=\"1.0\" "
+                     "byte_order=\"LittleEndian\" header_type=\"UInt64\"%s>\n<PolyData>\n"
+                     "<Piece NumberOfPoints=\"4\" NumberOfPolys=\"4\">\n<PointData/>\n"
+                     "<Points><DataArray type=\"Float32\" NumberOfComponents=\"3\" "
+                     "format=\"appended\" offset=\"%zu\"/></Points>\n<Polys>\n"
+                     "<DataArray type=\"Int32\" Name=\"connectivity\" format=\"appended\" "
+                     "offset=\"%zu\"/>\n<DataArray type=\"Int64\" Name=\"offsets\" "
+                     "format=\"appended\" offset=\"%zu\"/>\n</Polys>\n</Piece>\n</PolyData>\n"
+                     "<AppendedData encoding=\"%s\">\n   _",
+                     zl ? " compressor=\"vtkZLibDataCompressor\"" : "", off[0], off[1], off[2],
+                     b64 ? "base64" : "raw");
+    memcpy(f + n, app, an);
+    memcpy(f + n + an, "\n</AppendedData>\n</VTKFile>\n", 28);
+    return (size_t)n + an + 28;
 }
 
 /* A binary VTP of the tetrahedron. */
@@ -433,6 +484,32 @@ static void test_vtp_binary_base64_every_header_order_and_zlib(void **state)
     assert_int_equal(variants, 32);
 }
 
+static void test_vtp_appended_raw_and_base64_as_vtk_writes_them(void **state)
+{
+    uint8_t f[8192];
+    for (int b64 = 0; b64 < 2; b64++)
+        for (int zl = 0; zl < 2; zl++) {
+            size_t n = vtp_appended(f, b64, zl);
+            solver_mesh *m = parse_ok("vtp", f, n);
+            assert_tet(m);
+            solver_mesh_free(m);
+            /* every truncation before the closing '>' fails */
+            for (size_t k = 0; k < n - 1; k++) {
+                solver_mesh *sentinel = (solver_mesh *)(uintptr_t)0x1234, *r = sentinel;
+                proto_error e;
+                int rc = cli_mesh_parse(f, k, "vtp", &r, &e);
+                if (rc >= 0)
+                    fail_msg("appended b64 %d zlib %d cut at %zu of %zu parsed", b64, zl, k, n);
+                assert_ptr_equal(r, sentinel);
+                assert_true(e.line > 0 || e.offset >= 0);
+            }
+            /* an offset that is not one (the points' offset="0" -> "x") */
+            size_t at = (size_t)(strstr((char *)f, "offset=\"") - (char *)f) + 8;
+            f[at] = 'x';
+            parse_fails("vtp", f, n, PROTO_EFORMAT, 6, -1, "outside AppendedData");
+        }
+}
+
 static void test_vtp_rejects_bad_arrays_with_their_line(void **state)
 {
     static const char head[] =
@@ -474,7 +551,7 @@ static void test_vtp_rejects_bad_arrays_with_their_line(void **state)
         {"<VTKFile type=\"PolyData\"><PolyData><Piece NumberOfPoints=\"1\"><Points><DataArray "
          "type=\"Float32\" NumberOfComponents=\"3\" format=\"appended\" offset=\"0\"/></Points>"
          "</Piece></PolyData></VTKFile>",
-         "appended"},
+         "without AppendedData"},
         {"<VTKFile type=\"PolyData\" compressor=\"vtkLZ4DataCompressor\"><PolyData><Piece "
          "NumberOfPoints=\"1\"><Points><DataArray type=\"Float32\" NumberOfComponents=\"3\" "
          "format=\"binary\">AAAA</DataArray></Points></Piece></PolyData></VTKFile>",
@@ -483,7 +560,7 @@ static void test_vtp_rejects_bad_arrays_with_their_line(void **state)
         {"<VTKFile type=\"PolyData\"><PolyData><Piece NumberOfPoints=\"-1\">", "not a count"},
     };
     parse_fails("vtp", bad[0][0], strlen(bad[0][0]), PROTO_EUNSUP, 1, -1, bad[0][1]);
-    parse_fails("vtp", bad[1][0], strlen(bad[1][0]), PROTO_EUNSUP, 1, -1, bad[1][1]);
+    parse_fails("vtp", bad[1][0], strlen(bad[1][0]), PROTO_EFORMAT, 1, -1, bad[1][1]);
     parse_fails("vtp", bad[2][0], strlen(bad[2][0]), PROTO_EUNSUP, 1, -1, bad[2][1]);
     parse_fails("vtp", bad[3][0], strlen(bad[3][0]), PROTO_EFORMAT, 1, -1, bad[3][1]);
     parse_fails("vtp", bad[4][0], strlen(bad[4][0]), PROTO_EFORMAT, 1, -1, bad[4][1]);
@@ -1053,6 +1130,7 @@ int main(void)
         cmocka_unit_test(test_vtp_femur_is_a_closed_outward_surface),
         cmocka_unit_test(test_vtp_ascii_quads_fan_strips_alternate_and_pieces_concatenate),
         cmocka_unit_test(test_vtp_binary_base64_every_header_order_and_zlib),
+        cmocka_unit_test(test_vtp_appended_raw_and_base64_as_vtk_writes_them),
         cmocka_unit_test(test_vtp_rejects_bad_arrays_with_their_line),
         cmocka_unit_test(test_vtp_binary_lying_sizes_are_errors),
         cmocka_unit_test(test_obj_quads_fan_and_references_resolve),
