@@ -248,10 +248,12 @@ static int apply_methods(const seg_cfg *c, seed_arg *a, size_t n)
 
 /* ---- progress ---- */
 
+/* arg is an int: 1 while a progress line is open on stderr. */
 static void progress_cb(double done, void *arg)
 {
-    (void)arg;
+    int *open = arg;
     fprintf(stderr, "\r" PROG ": %3.0f%%", 100 * done);
+    *open = done < 1;
     if (done >= 1)
         fprintf(stderr, "\n");
     fflush(stderr);
@@ -512,14 +514,19 @@ int mri_segment_main(int argc, char **argv)
     solver_seg_opts_init(&o);
     o.skin = c.skin;
     o.slice_axis = c.axis;
-    if (!c.quiet)
+    int line_open = 0;
+    if (!c.quiet) {
         o.progress_cb = progress_cb;
+        o.arg = &line_open;
+    }
     solver_seg_report rep;
     solver_error err;
     memset(&err, 0, sizeof err);
     double t0 = cli_now_s();
     int src = solver_segment(img, bones, nb, &o, &lab, &rep, &err);
     if (src != SOLVER_OK) {
+        if (line_open)
+            fprintf(stderr, "\n");
         fprintf(stderr, PROG ": %s: %s\n", c.vol, err.msg[0] ? err.msg : solver_strerror(src));
         goto fail;
     }
@@ -544,7 +551,7 @@ int mri_segment_main(int argc, char **argv)
                solver_seg_method_name(rep.used[b + 1]), rep.voxels[b + 1],
                rep.volume_mm3[b + 1] / 1000, rep.first_slice[b + 1], rep.last_slice[b + 1]);
     if (c.skin)
-        printf("%-6zu %-20s %-10s %10zu %10.2f\n", nb + 1, "skin", "otsu", rep.voxels[nb + 1],
+        printf("%-6zu %-20s %-10s %10zu %10.2f\n", nb + 1, "skin", "outline", rep.voxels[nb + 1],
                rep.volume_mm3[nb + 1] / 1000);
     if (!c.quiet) {
         fprintf(stderr, PROG ": %.2f s; wrote %s and %s", dt, c.out, side);

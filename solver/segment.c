@@ -203,7 +203,7 @@ static void fill_holes(uint8_t *mask, size_t W, size_t H, uint8_t *tmp, size_t *
             mask[p] = 1;
 }
 
-/* Keeps the 4-connected regions of mask at least 1/32 the size of the
+/* Keeps the 4-connected regions of mask at least 1/256 the size of the
  * largest (and at least MIN_BODY_PX): a limb cut by dark bone into two parts
  * keeps both, noise specks go. Returns the pixels kept. */
 static size_t keep_large(seg_ctx *c, uint8_t *mask)
@@ -242,7 +242,7 @@ static size_t keep_large(seg_ctx *c, uint8_t *mask)
     for (size_t i = 1; i <= n; i++)
         if (c->ccsize[i] > big)
             big = c->ccsize[i];
-    size_t min = big / 32 > MIN_BODY_PX ? big / 32 : MIN_BODY_PX;
+    size_t min = big / 256 > MIN_BODY_PX ? big / 256 : MIN_BODY_PX;
     for (size_t p = 0; p < wh; p++) {
         mask[p] = c->cc[p] && c->ccsize[c->cc[p]] >= min;
         kept += mask[p];
