@@ -10,7 +10,7 @@
  * Return codes are the PROTO_* codes of protocol/trial.h: PROTO_OK (0),
  * PROTO_ETRUNC (input ends early), PROTO_EFORMAT (impossible value: index out
  * of range, NaN coordinate, count overflow, bad token), PROTO_EUNSUP (valid
- * but unsupported: VTP appended data, an unknown compressor), PROTO_ENOMEM,
+ * but unsupported: a VTP compressor other than zlib), PROTO_ENOMEM,
  * PROTO_EINVAL (bad arguments, unknown format). */
 #ifndef BONECAP_CLIENTS_MESH_IO_H
 #define BONECAP_CLIENTS_MESH_IO_H
@@ -24,7 +24,8 @@
 /* format: "vtp", "obj", "stl", "ply" (case-insensitive). Parses buf[0..len)
  * (borrowed; need not be NUL-terminated). Polygons with more than 3 vertices
  * are fan-triangulated (v0 vi vi+1); VTP <Polys> (connectivity/offsets) and
- * <Strips> of every <Piece>, concatenated; STL ASCII and binary (vertices
+ * <Strips> of every <Piece>, concatenated (arrays ascii, inline base64 or
+ * appended raw/base64, uncompressed or zlib); STL ASCII and binary (vertices
  * welded by exact coordinates, so the topology is recovered); PLY ascii and
  * binary_little_endian/big_endian (vertex x,y,z of any numeric type, face list
  * with any count/index types; other elements and properties skipped).
