@@ -214,10 +214,17 @@ static void knot_at(const bonedef *d, double s, knot *o)
     for (size_t i = 1; i < d->nk; i++) {
         if (s <= k[i].s) {
             double t = (s - k[i - 1].s) / (k[i].s - k[i - 1].s);
-            const double *a = &k[i - 1].s, *b = &k[i].s;
-            double *r = &o->s;
-            for (size_t f = 0; f < sizeof(knot) / sizeof(double); f++)
-                r[f] = a[f] + t * (b[f] - a[f]);
+            const knot *a = &k[i - 1], *b = &k[i];
+#define LERP(f) o->f = a->f + t * (b->f - a->f)
+            LERP(s);
+            LERP(cx);
+            LERP(cz);
+            LERP(ax);
+            LERP(az);
+            LERP(rot);
+            LERP(bh);
+            LERP(ba);
+            LERP(tc);
             return;
         }
     }
@@ -289,10 +296,14 @@ static void skin_at(double z, skin_knot *o)
     for (size_t i = 1; i < NSKIN; i++) {
         if (z <= skin_k[i].z) {
             double t = (z - skin_k[i - 1].z) / (skin_k[i].z - skin_k[i - 1].z);
-            const double *a = &skin_k[i - 1].z, *b = &skin_k[i].z;
-            double *r = &o->z;
-            for (size_t f = 0; f < sizeof(skin_knot) / sizeof(double); f++)
-                r[f] = a[f] + t * (b[f] - a[f]);
+            const skin_knot *a = &skin_k[i - 1], *b = &skin_k[i];
+            LERP(z);
+            LERP(cx);
+            LERP(cy);
+            LERP(ax);
+            LERP(ay);
+            LERP(fat);
+#undef LERP
             return;
         }
     }
