@@ -521,10 +521,10 @@ static int read_brick(const char *path, gzFile z, const nii_hdr *h, size_t pos, 
         if (r == 0) {
             free(buf);
             set_err(err, errlen,
-                    "%s: truncated: %s at byte %zu, the first volume ends at byte %zu (vox_offset "
-                    "%lld + %lld voxels x %d bytes)",
-                    path, zwhy(z), (size_t)h->vox_offset + have, (size_t)h->vox_offset + need,
-                    (long long)h->vox_offset, (long long)h->nvox3, h->dt->bytes);
+                    "%s: truncated: the first volume ends at byte %zu (vox_offset %lld + %lld "
+                    "voxels x %d bytes) but the data stops at byte %zu (%s)",
+                    path, (size_t)h->vox_offset + need, (long long)h->vox_offset,
+                    (long long)h->nvox3, h->dt->bytes, (size_t)h->vox_offset + have, zwhy(z));
             return -1;
         }
     }

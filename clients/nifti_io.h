@@ -1,13 +1,13 @@
-/* nifti_io.h - volumes on disk: NIfTI-1/2 (.nii, .nii.gz) through nifticlib,
- * DICOM series folders through dcm2niix, into and out of solver_volume.
+/* nifti_io.h - volumes on disk: NIfTI-1/2 (.nii, .nii.gz), DICOM series folders through
+ * dcm2niix, into and out of solver_volume.
  *
- * The reader validates the header itself before nifticlib sees the file
- * (sizeof_hdr and magic, dims, datatype and bitpix, vox_offset, pixdim, the
- * xform fields, and that the file really holds vox_offset + the data, for
- * .gz by inflating the whole stream and checking its trailer), so corrupt
- * or truncated input gives an error naming the file and the header field or
- * byte offset instead of a crash, a hang or nifticlib's own messages.
- * Single-threaded (nifticlib keeps global options): call from main's thread. */
+ * The reader decodes the header itself (at the offsets of nifticlib's nifti1.h/nifti2.h
+ * structs, in either byte order) and checks sizeof_hdr and magic, dims, datatype and bitpix,
+ * vox_offset, pixdim and the xform fields, and that the file really holds vox_offset + the
+ * data (for .gz by inflating the whole stream and checking its trailer), so corrupt or
+ * truncated input gives an error naming the file and the header field or byte offset, never
+ * a crash, a hang, a huge allocation or a message on stderr (nifti_io.c says why nifticlib's
+ * reader is not used). Call from one thread at a time; no globals. */
 #ifndef BONECAP_CLIENTS_NIFTI_IO_H
 #define BONECAP_CLIENTS_NIFTI_IO_H
 
@@ -21,8 +21,9 @@
 #define CLI_NIFTI_UINT8 2
 #define CLI_NIFTI_INT16 3
 
-/* Reads a .nii / .nii.gz (NIfTI-1 or -2, nifti2_io.h) or a DICOM series folder (converted with
- * dcm2niix into a private temp dir, then read, temp removed). Applies scl_slope/scl_inter; first
+/* Reads a .nii / .nii.gz (NIfTI-1 or -2) or a DICOM series folder (converted with
+ * dcm2niix into a private temp dir under $TMPDIR or /tmp, then read, temp removed; when the
+ * folder holds several series the first NIfTI by name is read). Applies scl_slope/scl_inter; first
  * 3-D volume of a 4-D file; vox2world from sform (code > 0), else qform, else pixdim scaling
  * (xform "sform"/"qform"/"pixdim"), in mm (honour xyzt_units: metres/microns converted).
  * All dtypes nifticlib reads except complex/RGB (clear error). On failure returns -1 and writes
