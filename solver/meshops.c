@@ -565,20 +565,28 @@ static void deci_fini(deci *d)
     free(d->heap);
 }
 
+/* Room for one more queued collapse. */
+static int heap_reserve(deci *d)
+{
+    if (d->hn < d->hcap)
+        return 0;
+    size_t cap = d->hcap ? 2 * d->hcap : 1024;
+    dq_item *h = realloc(d->heap, cap * sizeof *h);
+    if (!h)
+        return -1;
+    d->heap = h;
+    d->hcap = cap;
+    return 0;
+}
+
 static int heap_push(deci *d, double cost, uint32_t u, uint32_t v)
 {
-    if (d->hn == d->hcap) {
-        size_t cap = d->hcap ? 2 * d->hcap : 1024;
-        dq_item *h = realloc(d->heap, cap * sizeof *h);
-        if (!h)
-            return -1;
-        d->heap = h;
-        d->hcap = cap;
-    }
+    if (heap_reserve(d) != 0)
+        return -1;
     dq_item it = {cost, u, v, d->stamp[u], d->stamp[v]};
     size_t i = d->hn++;
     while (i > 0) {
-        size_t p = (i - 1) / 2;
+        size_t p = (i - 1) / 4;
         if (d->heap[p].cost <= cost)
             break;
         d->heap[i] = d->heap[p];
@@ -588,23 +596,30 @@ static int heap_push(deci *d, double cost, uint32_t u, uint32_t v)
     return 0;
 }
 
+/* Puts it at slot i and moves it down to where it belongs among the first n. The heap is 4-ary:
+ * half the depth of a binary one, and the four children share cache lines. */
+static void sift_down(dq_item *h, size_t n, size_t i, dq_item it)
+{
+    for (;;) {
+        size_t c = 4 * i + 1, end = c + 4 < n ? c + 4 : n;
+        if (c >= n)
+            break;
+        for (size_t k = c + 1; k < end; k++)
+            if (h[k].cost < h[c].cost)
+                c = k;
+        if (h[c].cost >= it.cost)
+            break;
+        h[i] = h[c];
+        i = c;
+    }
+    h[i] = it;
+}
+
 static dq_item heap_pop(deci *d)
 {
     dq_item top = d->heap[0], last = d->heap[--d->hn];
-    size_t i = 0, n = d->hn;
-    for (;;) {
-        size_t c = 2 * i + 1;
-        if (c >= n)
-            break;
-        if (c + 1 < n && d->heap[c + 1].cost < d->heap[c].cost)
-            c++;
-        if (d->heap[c].cost >= last.cost)
-            break;
-        d->heap[i] = d->heap[c];
-        i = c;
-    }
-    if (n)
-        d->heap[i] = last;
+    if (d->hn)
+        sift_down(d->heap, d->hn, 0, last);
     return top;
 }
 
@@ -917,6 +932,7 @@ static int deci_init(deci *d, const solver_mesh *m)
     return 0;
 }
 
+/* Queues every collapsible edge once, then orders the heap in one linear pass. */
 static int queue_all(deci *d)
 {
     d->hn = 0;
@@ -926,10 +942,17 @@ static int queue_all(deci *d)
         const uint32_t *tv = d->t + 3 * t;
         for (int e = 0; e < 3; e++) {
             uint32_t a = tv[e], b = tv[(e + 1) % 3];
-            if (a < b && !d->fixed[a] && !d->fixed[b] && queue_edge(d, a, b) != 0)
+            if (a > b || d->fixed[a] || d->fixed[b])
+                continue;
+            if (heap_reserve(d) != 0)
                 return -1;
+            double p[3];
+            dq_item it = {edge_target(d, a, b, p), a, b, d->stamp[a], d->stamp[b]};
+            d->heap[d->hn++] = it;
         }
     }
+    for (size_t i = d->hn / 4 + 1; i-- > 0;)
+        sift_down(d->heap, d->hn, i, d->heap[i]);
     return 0;
 }
 
