@@ -669,7 +669,9 @@ static double line_offset(const double la[3], const double lb[3], const double c
 }
 
 /* Registers scan k's bone: the best of three starts about the forearm
- * axis. *turn gets the start's rotation (degrees). */
+ * axis, in order of growing turn, a later start winning only with a
+ * residual under 80 % of the best so far. *turn gets the start's rotation
+ * (degrees). */
 static int register_scan(const solver_twist_scan *s0, const solver_twist_scan *sk, double dtheta,
                          const solver_twist_opts *o, solver_twist_fit *f, double *turn)
 {
@@ -700,7 +702,9 @@ static int register_scan(const solver_twist_scan *s0, const solver_twist_scan *s
         if (rc == SOLVER_ENOMEM || rc == SOLVER_EINVAL)
             return rc;
         last = rc;
-        if (rc == SOLVER_OK && rms < best) {
+        /* A nearly round bone (an ulna) fits about as well at any roll:
+         * a larger turn must beat the smaller ones clearly. */
+        if (rc == SOLVER_OK && rms < 0.8 * best) {
             best = rms;
             memcpy(f->R, R, sizeof f->R);
             vm_copy(f->t, t);
