@@ -1121,7 +1121,9 @@ int solver_twist_model_parse(const char *models_json, const solver_subject *subj
     json_error_t je;
     json_t *root = json_loads(models_json, JSON_REJECT_DUPLICATES, &je);
     if (!root)
-        return jerr(err, SOLVER_EPARSE, "$", je.text);
+        return jerr(
+            err, json_error_code(&je) == json_error_out_of_memory ? SOLVER_ENOMEM : SOLVER_EPARSE,
+            "$", je.text);
     int rc = 0;
     const json_t *t = json_is_object(root) ? json_object_get(root, "twist") : NULL;
     if (!json_is_object(root)) {
