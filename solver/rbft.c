@@ -18,14 +18,18 @@
  * changing W by less than that tolerance.
  *
  * The automatic fit (solver_rbft) is: feature points by farthest-point
- * sampling; an initial similarity from principal axes (four sign flips) and
- * symmetric ICP with scale; then rounds of symmetric closest-point pairing
+ * sampling; an initial similarity from principal axes (four sign flips) or
+ * from a caller's orientation prior (seven starts around it, the good fit
+ * closest to the prior wins: a symmetric shaft fits about as well rolled by
+ * 180 degrees, and only the prior tells which roll is right) and symmetric
+ * ICP with scale; then rounds of symmetric closest-point pairing
  * and a fresh RBF fit from the original generic coordinates. */
 #include "solver/rbft.h"
 
 #include <lapacke.h>
 #include <math.h>
 #include <stdarg.h>
+#include <stdbool.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -38,10 +42,12 @@
 #define RBF_COINCIDE 1e-9   /* relative to the RMS radius: same point */
 #define RBF_FLAT 1e-10      /* smallest / largest principal variance: flat */
 #define ICP_ROUNDS 30
-#define SIGMA_SPACING 2.5 /* automatic sigma: times the mean feature spacing */
-#define SIGMA_DIAG 0.08   /* ... and at least this fraction of the diagonal */
-#define LAMBDA_AUTO 1e-3  /* automatic lambda of the automatic pairing */
-#define SIGMA_COARSE 4.0  /* first round's sigma, times the final one */
+#define SIGMA_SPACING 2.5              /* automatic sigma: times the mean feature spacing */
+#define SIGMA_DIAG 0.08                /* ... and at least this fraction of the diagonal */
+#define LAMBDA_AUTO 1e-3               /* automatic lambda of the automatic pairing */
+#define SIGMA_COARSE 4.0               /* first round's sigma, times the final one */
+#define PRIOR_TURN (30.0 * M_PI / 180) /* the prior's perturbed starts */
+#define PRIOR_ORTHO 1e-6               /* |R^T R - I| allowed of a prior rotation */
 
 struct solver_rbf {
     size_t n;
@@ -471,6 +477,10 @@ void solver_rbft_opts_init(solver_rbft_opts *o)
     o->npoints = 500;
     o->iterations = 10;
     o->with_scale = 1;
+    o->use_prior = 0;
+    memset(o->prior_R, 0, sizeof o->prior_R);
+    o->prior_R[0] = o->prior_R[4] = o->prior_R[8] = 1;
+    o->prior_tol = 0.1;
 }
 
 /* The current generic -> target map: the similarity, or a fitted W. */
@@ -647,14 +657,83 @@ static double icp_pass(fitws *ws, xmap *x, int with_scale, int refit)
     return 0.5 * (fsum / (double)ws->nf + bsum / (double)ws->nq);
 }
 
-/* Principal axes, four proper sign flips, ICP from each; keeps the best. */
-static int initial_alignment(fitws *ws, int with_scale, xmap *best, solver_error *err)
+/* ICP with scale from rotation R and scale s0, the generic's centroid cg on
+ * the target's ct. Writes the result to *x; returns its symmetric distance. */
+static double icp_from(fitws *ws, int with_scale, const double R[9], double s0, const double cg[3],
+                       const double ct[3], xmap *x)
+{
+    xmap y = {.s = s0};
+    memcpy(y.R, R, sizeof y.R);
+    double rc[3];
+    vm_mat_mulv(rc, R, cg);
+    vm_axpy(y.t, ct, -y.s, rc);
+    double score = INFINITY;
+    for (int it = 0; it < ICP_ROUNDS; it++) {
+        double sc = icp_pass(ws, &y, with_scale, 1);
+        if (fabs(score - sc) <= 1e-6 * sc)
+            break;
+        score = sc;
+    }
+    *x = y;
+    return icp_pass(ws, &y, with_scale, 0);
+}
+
+/* Angle between two rotations, radians. */
+static double rot_angle(const double A[9], const double B[9])
+{
+    double t[9];
+    vm_mat_tmul(t, A, B);
+    double c = 0.5 * (t[0] + t[4] + t[8] - 1);
+    return acos(c > 1 ? 1 : c < -1 ? -1 : c);
+}
+
+/* From the prior: ICP from it and from it turned by PRIOR_TURN either way
+ * about each of its own axes; among the starts within tol of the best
+ * distance, the one closest to the prior. */
+static void align_from_prior(fitws *ws, const solver_rbft_opts *o, double s0, const double cg[3],
+                             const double ct[3], xmap *best)
+{
+    xmap cand[7];
+    double score[7], lo = INFINITY;
+    for (int k = 0; k < 7; k++) {
+        double R[9], T[9], ax[3] = {0, 0, 0};
+        memcpy(R, o->prior_R, sizeof R);
+        if (k > 0) {
+            ax[(k - 1) / 2] = 1;
+            double q[4];
+            vm_quat_axis_angle(q, ax, (k & 1 ? 1 : -1) * PRIOR_TURN);
+            vm_quat_to_mat(T, q);
+            vm_mat_mul(R, o->prior_R, T); /* about the generic's own axis */
+        }
+        score[k] = icp_from(ws, o->with_scale, R, s0, cg, ct, &cand[k]);
+        lo = fmin(lo, score[k]);
+    }
+    int pick = 0;
+    double pick_ang = INFINITY;
+    for (int k = 0; k < 7; k++) {
+        double a = rot_angle(cand[k].R, o->prior_R);
+        if (score[k] <= lo * (1 + o->prior_tol) && a < pick_ang) {
+            pick_ang = a;
+            pick = k;
+        }
+    }
+    *best = cand[pick];
+}
+
+/* Principal axes, four proper sign flips, ICP from each, keeping the best;
+ * or the orientation prior (align_from_prior). */
+static int initial_alignment(fitws *ws, const solver_rbft_opts *o, xmap *best, solver_error *err)
 {
     double cg[3], ct[3], Eg[9], Et[9], vg, vt;
     if (principal_axes(ws->generic, cg, Eg, &vg) != SOLVER_OK ||
         principal_axes(ws->target, ct, Et, &vt) != SOLVER_OK) {
         set_err(err, "a mesh has no area: cannot align the generic bone to the target");
         return SOLVER_ESINGULAR;
+    }
+    double s0 = o->with_scale ? sqrt(vt / vg) : 1.0;
+    if (o->use_prior) {
+        align_from_prior(ws, o, s0, cg, ct, best);
+        return SOLVER_OK;
     }
     double best_score = INFINITY;
     for (int flip = 0; flip < 8; flip++) {
@@ -666,21 +745,8 @@ static int initial_alignment(fitws *ws, int with_scale, xmap *best, solver_error
                                Et[3 * i + 2] * D[2] * Eg[3 * j + 2];
         if (vm_mat_det(R) < 0)
             continue;
-        xmap x = {.s = with_scale ? sqrt(vt / vg) : 1.0};
-        memcpy(x.R, R, sizeof R);
-        double rc[3];
-        vm_mat_mulv(rc, R, cg);
-        vm_axpy(x.t, ct, -x.s, rc);
-        double score = INFINITY;
-        for (int it = 0; it < ICP_ROUNDS; it++) {
-            double sc = icp_pass(ws, &x, with_scale, 1);
-            if (fabs(score - sc) <= 1e-6 * sc) {
-                score = sc;
-                break;
-            }
-            score = sc;
-        }
-        score = icp_pass(ws, &x, with_scale, 0);
+        xmap x;
+        double score = icp_from(ws, o->with_scale, R, s0, cg, ct, &x);
         if (score < best_score) {
             best_score = score;
             *best = x;
@@ -798,6 +864,18 @@ static double auto_sigma(const double *p, size_t n, const solver_mesh *generic)
     return fmax(SIGMA_SPACING * mean_spacing(p, n), SIGMA_DIAG * mesh_diag(generic));
 }
 
+static bool is_rotation(const double R[9])
+{
+    if (!all_finite(R, 9))
+        return false;
+    double t[9];
+    vm_mat_tmul(t, R, R);
+    for (int i = 0; i < 9; i++)
+        if (!(fabs(t[i] - (i % 4 == 0 ? 1.0 : 0.0)) <= PRIOR_ORTHO))
+            return false;
+    return vm_mat_det(R) > 0;
+}
+
 static int check_inputs(const solver_mesh *g, const solver_mesh *t, const solver_rbft_opts *o,
                         const double *lg, const double *lt, size_t nlm, solver_error *err)
 {
@@ -822,6 +900,15 @@ static int check_inputs(const solver_mesh *g, const solver_mesh *t, const solver
     if (!isfinite(o->sigma) || !isfinite(o->lambda) || o->iterations < 1 || o->npoints < 4) {
         set_err(err, "bad options: sigma %g, lambda %g, iterations %d (>= 1), points %zu (>= 4)",
                 o->sigma, o->lambda, o->iterations, o->npoints);
+        return SOLVER_EINVAL;
+    }
+    if (o->use_prior && !is_rotation(o->prior_R)) {
+        set_err(err, "prior_R is not a proper rotation (orthonormal within %g, det +1)",
+                PRIOR_ORTHO);
+        return SOLVER_EINVAL;
+    }
+    if (!(o->prior_tol >= 0 && o->prior_tol <= 10)) {
+        set_err(err, "bad options: prior_tol %g (expected 0 .. 10)", o->prior_tol);
         return SOLVER_EINVAL;
     }
     if (nlm && (!lg || !lt)) {
@@ -853,9 +940,22 @@ static int finish_report(const fitws *ws, const xmap *sim, const solver_rbf *w, 
     if (!aligned)
         return SOLVER_ENOMEM;
     solver_mesh_transform(aligned, sim->R, sim->s, sim->t);
+    solver_mesh_index *aix = NULL, *wix = NULL;
     int rc = solver_mesh_distance(aligned, ws->tix, &rep->before);
     if (rc == SOLVER_OK)
         rc = solver_mesh_distance(warped, ws->tix, &rep->after);
+    if (rc == SOLVER_OK)
+        rc = solver_mesh_index_new(aligned, &aix);
+    if (rc == SOLVER_OK)
+        rc = solver_mesh_index_new(warped, &wix);
+    if (rc == SOLVER_OK)
+        rc = solver_mesh_distance(ws->target, aix, &rep->before_back);
+    if (rc == SOLVER_OK)
+        rc = solver_mesh_distance(ws->target, wix, &rep->after_back);
+    rep->sym_mean = 0.5 * (rep->after.mean + rep->after_back.mean);
+    rep->sym_max = fmax(rep->after.max, rep->after_back.max);
+    solver_mesh_index_free(wix);
+    solver_mesh_index_free(aix);
     solver_mesh_free(aligned);
     return rc;
 }
@@ -904,7 +1004,7 @@ static int fit_auto(fitws *ws, const solver_rbft_opts *o, xmap *sim, solver_rbf 
         set_err(err, "could not sample 4 distinct points on each mesh");
         return ws->nf && ws->nq ? SOLVER_ESINGULAR : SOLVER_ENOMEM;
     }
-    int rc = initial_alignment(ws, o->with_scale, sim, err);
+    int rc = initial_alignment(ws, o, sim, err);
     if (rc != SOLVER_OK)
         return rc;
     double sigma = o->sigma > 0 ? o->sigma : auto_sigma(ws->f, ws->nf, ws->generic);
@@ -1001,6 +1101,8 @@ int solver_rbft(const solver_mesh *generic, const solver_mesh *target, const dou
         set_err(err, "out of memory measuring the surface distance");
         goto fail;
     }
+    if (o->use_prior && !nlm)
+        r.prior_deg = rot_angle(sim.R, o->prior_R) * 180 / M_PI;
     fitws_fini(&ws);
     if (rep)
         *rep = r;

@@ -62,48 +62,68 @@ int solver_similarity(const double *src, const double *dst, const double *w, siz
                       int with_scale, double R[9], double *s, double t[3]);
 
 typedef struct solver_rbft_opts {
-    double sigma;   /* Gaussian width; <= 0: automatic, 2.5 times the mean
+    double sigma;      /* Gaussian width; <= 0: automatic, 2.5 times the mean
                        nearest-neighbour spacing of the feature points, and at
                        least 8% of the generic's bounding-box diagonal, both in
                        the generic's coordinates (where the Gaussians live) */
-    double lambda;  /* regularisation (0 = exact interpolation); < 0:
+    double lambda;     /* regularisation (0 = exact interpolation); < 0:
                        automatic, 0 with landmarks, 0.001 for the automatic
                        pairing (closest-point pairs are noisy) */
-    size_t npoints; /* feature points for the automatic pairing (default 500) */
-    int iterations; /* pairing/fit rounds (default 10) */
-    int with_scale; /* similarity with scale in the initial alignment (default 1) */
+    size_t npoints;    /* feature points for the automatic pairing (default 500) */
+    int iterations;    /* pairing/fit rounds (default 10) */
+    int with_scale;    /* similarity with scale in the initial alignment (default 1) */
+    int use_prior;     /* 1: start the alignment from prior_R instead of the
+                       principal-axis sign flips (default 0) */
+    double prior_R[9]; /* orientation prior, generic -> target, row-major
+                          proper rotation (read when use_prior) */
+    double prior_tol;  /* with the prior: fits whose symmetric ICP distance
+                          is within this fraction of the best one count as
+                          good, and the good one closest to the prior wins
+                          (default 0.1) */
 } solver_rbft_opts;
 
 /* Defaults: sigma 0 (automatic), lambda -1 (automatic), npoints 500,
- * iterations 10, with_scale 1. */
+ * iterations 10, with_scale 1, use_prior 0, prior_R identity, prior_tol 0.1. */
 void solver_rbft_opts_init(solver_rbft_opts *o);
 
 typedef struct solver_rbft_report {
     double R[9], scale, t[3];        /* initial similarity, generic -> target */
     double feature_rms, feature_max; /* |W(p_i) - p'_i| at the feature points */
     solver_dist_stats before, after; /* generic (aligned) / warped vertices -> target surface */
-    int iterations;                  /* pairing/fit rounds run (0 with landmarks) */
-    double sigma, lambda;            /* the values used (after the automatic rules) */
-    size_t nfeatures;                /* feature points of the final fit */
+    solver_dist_stats before_back, after_back; /* target vertices -> aligned / warped generic */
+    double sym_mean;                           /* (after.mean + after_back.mean) / 2 */
+    double sym_max;       /* max(after.max, after_back.max): the Hausdorff distance */
+    double prior_deg;     /* angle of R from prior_R (with use_prior; else 0) */
+    int iterations;       /* pairing/fit rounds run (0 with landmarks) */
+    double sigma, lambda; /* the values used (after the automatic rules) */
+    size_t nfeatures;     /* feature points of the final fit */
 } solver_rbft_report;
 
 /* Fits the generic bone to the target surface.
  *
  * landmarks: optional nlm x 3 generic / target pairs (NULL, 0 = automatic).
  * With landmarks, W is fitted on them (exact unless lambda > 0) and the
- * reported similarity is the landmarks' Umeyama fit. Without: align (principal
- * axes and ICP with scale, trying the four proper sign flips of the principal
- * axes and keeping the best), then for o->iterations rounds sample npoints
- * feature points spread over the generic (farthest-point sampling), pair
- * each with the closest point of the target surface and, symmetrically, each
- * of npoints target samples with the closest point of the warped generic
- * (its displacement is credited to the nearest feature point, so thin parts
- * of the target are not missed), and fit W on the averaged pairs.
+ * reported similarity is the landmarks' Umeyama fit (the prior is unused).
+ * Without, first the alignment: principal axes and ICP with scale, trying the
+ * four proper sign flips of the principal axes and keeping the best; or, with
+ * o->use_prior, from o->prior_R: the generic's centroid on the target's, the
+ * scale from the variances, ICP from the prior and from the prior turned by
+ * 30 degrees either way about each of its axes, keeping, among the starts
+ * that end within prior_tol of the best distance, the one whose rotation is
+ * closest to the prior. Then for o->iterations rounds: sample npoints feature
+ * points spread over the generic (farthest-point sampling), pair each with
+ * the closest point of the target surface and, symmetrically, each of npoints
+ * target samples with the closest point of the warped generic (its
+ * displacement is credited to the nearest feature point, so thin parts of the
+ * target are not missed), and fit W on the averaged pairs.
  *
  * W maps ORIGINAL generic coordinates to target coordinates (it includes the
  * similarity), so callers can warp other points of the generic bone (joint
  * centres, its origin) with solver_rbf_apply(). Borrows generic, target, the
- * landmarks and o (NULL = defaults). Writes, only on success: *w (may be
+ * landmarks and o (NULL = defaults). The report measures both ways: the
+ * generic's vertices to the target (before, after) and the target's vertices
+ * to the generic (before_back, after_back), since a warped bone covering only
+ * part of the target has a small one-sided figure. Writes, only on success: *w (may be
  * NULL: not returned), *warped (may be NULL; a new copy of generic with W
  * applied to every vertex, free with solver_mesh_free), *rep (may be NULL).
  * Returns SOLVER_OK, SOLVER_EINVAL (a mesh without triangles or with fewer

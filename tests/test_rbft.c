@@ -601,6 +601,108 @@ static void test_rbft_fits_the_opensim_femur_to_a_bent_copy(void **state)
     solver_mesh_free(g);
 }
 
+/* Rotation about a unit axis by deg degrees. */
+static void rot_deg(double R[9], double x, double y, double z, double deg)
+{
+    double a[3] = {x, y, z}, q[4];
+    vm_normalize(a);
+    vm_quat_axis_angle(q, a, deg * M_PI / 180);
+    vm_quat_to_mat(R, q);
+}
+
+static double angle_deg(const double A[9], const double B[9])
+{
+    double t[9];
+    vm_mat_tmul(t, A, B);
+    double c = 0.5 * (t[0] + t[4] + t[8] - 1);
+    return acos(c > 1 ? 1 : c < -1 ? -1 : c) * 180 / M_PI;
+}
+
+/* An ellipsoid fits itself equally well rolled 180 degrees about any axis:
+ * only the prior can say which of those is right. The fit follows the prior
+ * it is given, both ways, from 20 degrees off. */
+static void test_rbft_prior_picks_the_roll_a_symmetric_shape_leaves_open(void **state)
+{
+    (void)state;
+    solver_mesh *g = ellipsoid(24, 120, 16, 16, 24), *t = solver_mesh_copy(g);
+    assert_non_null(t);
+    double Rt[9], tt[3] = {40, -30, 200};
+    rot_deg(Rt, 0.2, 1, -0.4, 75);
+    solver_mesh_transform(t, Rt, 1.0, tt);
+    double roll[9], Ralt[9], off[9];
+    rot_deg(roll, 0, 1, 0, 180); /* the other equally good answer */
+    vm_mat_mul(Ralt, Rt, roll);
+    rot_deg(off, 1, 0.3, 0.5, 20);
+    const double *want[2] = {Rt, Ralt};
+    for (int k = 0; k < 2; k++) {
+        solver_rbft_opts o;
+        solver_rbft_opts_init(&o);
+        o.use_prior = 1;
+        o.iterations = 2;
+        vm_mat_mul(o.prior_R, want[k], off);
+        solver_rbft_report rep;
+        solver_error err;
+        assert_int_equal(solver_rbft(g, t, NULL, NULL, 0, &o, NULL, NULL, &rep, &err), SOLVER_OK);
+        double e = angle_deg(rep.R, want[k]);
+        print_message("  prior %d: %.3f deg from the rotation it points to, %.2f from the prior, "
+                      "scale %.4f\n",
+                      k, e, rep.prior_deg, rep.scale);
+        assert_below(e, 1.0);
+        assert_near(rep.prior_deg, 20, 1.0);
+        assert_near(rep.scale, 1, 0.01);
+    }
+    /* a prior that is not a rotation */
+    solver_rbft_opts o;
+    solver_rbft_opts_init(&o);
+    o.use_prior = 1;
+    o.prior_R[0] = 2;
+    solver_error err;
+    assert_int_equal(solver_rbft(g, t, NULL, NULL, 0, &o, NULL, NULL, NULL, &err), SOLVER_EINVAL);
+    assert_non_null(strstr(err.msg, "prior_R"));
+    o.prior_R[0] = -1; /* orthonormal but a reflection */
+    assert_int_equal(solver_rbft(g, t, NULL, NULL, 0, &o, NULL, NULL, NULL, &err), SOLVER_EINVAL);
+    solver_mesh_free(t);
+    solver_mesh_free(g);
+}
+
+/* A generic covering only the upper half of the target is 0 mm from it one
+ * way and a whole half-length the other: the report shows both. */
+static void test_rbft_report_measures_both_ways(void **state)
+{
+    (void)state;
+    solver_mesh *t = ellipsoid(20, 100, 15, 20, 24), *g = solver_mesh_copy(t);
+    assert_non_null(g);
+    size_t keep = 0;
+    for (size_t k = 0; k < g->nt; k++) {
+        const uint32_t *tri = g->t + 3 * k;
+        if (g->v[3 * tri[0] + 1] > 0 && g->v[3 * tri[1] + 1] > 0 && g->v[3 * tri[2] + 1] > 0)
+            memmove(g->t + 3 * keep++, tri, 3 * sizeof *tri);
+    }
+    g->nt = keep;
+    enum { N = 8 };
+    double lm[3 * N];
+    for (size_t i = 0; i < N; i++)
+        memcpy(lm + 3 * i, g->v + 3 * (1 + i * 29), 3 * sizeof(double)); /* upper rows */
+    for (size_t i = 0; i < N; i++)
+        assert_true(lm[3 * i + 1] > 0);
+    solver_rbft_report rep;
+    solver_error err;
+    assert_int_equal(solver_rbft(g, t, lm, lm, N, NULL, NULL, NULL, &rep, &err), SOLVER_OK);
+    print_message("  one way mean %.3f max %.3f; back mean %.2f max %.2f; sym %.2f / %.2f\n",
+                  rep.after.mean, rep.after.max, rep.after_back.mean, rep.after_back.max,
+                  rep.sym_mean, rep.sym_max);
+    assert_below(rep.after.max, 1e-6);
+    /* the lowest target point is 100 mm below the generic's lowest ring at y > 0 */
+    assert_near(rep.after_back.max, 100, 6);
+    assert_below(20, rep.after_back.mean);
+    assert_near(rep.sym_mean, 0.5 * (rep.after.mean + rep.after_back.mean), 1e-12);
+    assert_near(rep.sym_max, rep.after_back.max, 0);
+    assert_near(rep.before_back.max, rep.after_back.max, 1e-6); /* W is the identity here */
+    assert_near(rep.prior_deg, 0, 0);
+    solver_mesh_free(g);
+    solver_mesh_free(t);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -617,6 +719,8 @@ int main(void)
         cmocka_unit_test(test_rbft_rejects_meshes_without_triangles),
         cmocka_unit_test(test_rbft_automatic_fit_of_a_bent_ellipsoid),
         cmocka_unit_test(test_rbft_fits_the_opensim_femur_to_a_bent_copy),
+        cmocka_unit_test(test_rbft_prior_picks_the_roll_a_symmetric_shape_leaves_open),
+        cmocka_unit_test(test_rbft_report_measures_both_ways),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
