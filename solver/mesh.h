@@ -1,4 +1,5 @@
-/* mesh.h - a triangle surface in millimetres (bones, skin).
+/* mesh.h - a triangle surface (bones, skin); bonecap works in millimetres,
+ * but readers return coordinates as stored (OpenSim meshes are in metres).
  *
  * The one mesh type of bonecap: readers and writers in clients/mesh_io.c,
  * the isosurface, smoothing, decimation and distances in solver/. Triangles
