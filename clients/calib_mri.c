@@ -52,11 +52,15 @@
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define GENERIC_REL "bones/opensim_hamner/FullBodyModel_Hamner2010_v2_0.osim"
 #define PROG "bonecap calibrate mri"
+#define DEFAULT_ORIENTATION "+y,+z,+x"
 
 typedef struct mri_opts {
     const char *labels;
     const char *volume, *seeds, *model, *markers, *generic, *out, *name;
+    const char *orientation;
     bool snap, quiet;
+    bool use_prior;    /* false: --orientation auto */
+    double prior_R[9]; /* generic body frame -> MRI world */
     double sigma;
     long max_tris, smooth;
 } mri_opts;
@@ -110,6 +114,37 @@ typedef struct mri_run {
 
 /* ---- options ---- */
 
+/* "+y,+z,+x": the world axes of the generic body frame's x (anterior),
+ * y (superior) and z (right), as the columns of o->prior_R; "auto": none. */
+static int parse_orientation(const char *txt, mri_opts *o)
+{
+    o->use_prior = strcmp(txt, "auto") != 0;
+    if (!o->use_prior)
+        return 0;
+    double c[3][3];
+    const char *p = txt;
+    for (int k = 0; k < 3; k++) {
+        if ((p[0] != '+' && p[0] != '-') || p[1] < 'x' || p[1] > 'z' ||
+            p[2] != (k < 2 ? ',' : '\0'))
+            goto bad;
+        vm_set(c[k], 0, 0, 0);
+        c[k][p[1] - 'x'] = p[0] == '+' ? 1 : -1;
+        p += 3;
+    }
+    vm_mat_from_axes(o->prior_R, c[0], c[1], c[2]);
+    if (vm_mat_det(o->prior_R) > 0.5)
+        return 0;
+    fprintf(stderr, PROG ": --orientation '%s': the three axes must be distinct and right-handed\n",
+            txt);
+    return -1;
+bad:
+    fprintf(stderr,
+            PROG
+            ": --orientation: expected A,S,R as three of +x -x +y -y +z -z, or auto, got '%s'\n",
+            txt);
+    return -1;
+}
+
 static int parse_args(int argc, char **argv, mri_opts *o)
 {
     memset(o, 0, sizeof *o);
@@ -130,6 +165,11 @@ static int parse_args(int argc, char **argv, mri_opts *o)
                  "$BONECAP_DATA/" GENERIC_REL ")"},
         {"--labels", "FILE", CLI_STRING, &o->labels,
          .help = "use this label volume (1..N in seed order) instead of\nsegmenting"},
+        {"--orientation", "A,S,R", CLI_STRING, &o->orientation,
+         .help = "world axes of the generic's anterior, superior and right\n"
+                 "axes, each +x -x +y -y +z -z (default +y,+z,+x: NIfTI's\n"
+                 "RAS world, subject in the anatomical pose), or auto\n"
+                 "(principal axes, no prior)"},
         {"--snap", NULL, CLI_FLAG, &o->snap, .help = "move each marker onto the skin surface"},
         {"--sigma", "MM", CLI_DOUBLE, &o->sigma, .lo = 0, .lo_open = true, .hi = 1000,
          .bad = "expected a width in (0, 1000] mm, got '%s'",
@@ -170,6 +210,8 @@ static int parse_args(int argc, char **argv, mri_opts *o)
         fprintf(stderr, PROG ": %s is required\n", need);
         return CLI_EUSAGE;
     }
+    if (parse_orientation(o->orientation ? o->orientation : DEFAULT_ORIENTATION, o) != 0)
+        return CLI_EUSAGE;
     return 0;
 }
 
@@ -613,6 +655,8 @@ static int fit_bone(mri_run *r, mri_bone *b)
     solver_rbft_opts_init(&ro);
     if (r->o->sigma > 0)
         ro.sigma = r->o->sigma;
+    ro.use_prior = r->o->use_prior;
+    memcpy(ro.prior_R, r->o->prior_R, sizeof ro.prior_R);
     solver_error e;
     memset(&e, 0, sizeof e);
     int src = solver_rbft(g, b->mri, NULL, NULL, 0, &ro, &w, &b->fitted, &b->rep, &e);
@@ -798,10 +842,15 @@ static json_t *calibration_json(const mri_run *r, const solver_subject *s)
         return NULL;
     for (size_t i = 0; i < r->nseeds; i++) {
         const mri_bone *b = &r->bones[i];
-        json_t *rb = json_pack(
-            "{s:f,s:f,s:o,s:o,s:f,s:f,s:i}", "feature_rms_mm", b->rep.feature_rms, "sigma_mm",
-            b->rep.sigma, "before", dist_json(&b->rep.before), "after", dist_json(&b->rep.after),
-            "scale", b->rep.scale, "lambda", b->rep.lambda, "iterations", b->rep.iterations);
+        json_t *rb = json_pack("{s:f,s:f,s:o,s:o,s:o,s:o,s:f,s:f,s:f,s:f,s:i}", "feature_rms_mm",
+                               b->rep.feature_rms, "sigma_mm", b->rep.sigma, "before",
+                               dist_json(&b->rep.before), "after", dist_json(&b->rep.after),
+                               "before_back", dist_json(&b->rep.before_back), "after_back",
+                               dist_json(&b->rep.after_back), "symmetric_mean_mm", b->rep.sym_mean,
+                               "symmetric_max_mm", b->rep.sym_max, "scale", b->rep.scale, "lambda",
+                               b->rep.lambda, "iterations", b->rep.iterations);
+        if (rb && r->o->use_prior)
+            json_object_set_new(rb, "prior_deg", json_real(b->rep.prior_deg));
         char mesh[96];
         snprintf(mesh, sizeof mesh, "meshes/%s_mri.stl", b->name);
         json_t *e =
@@ -914,14 +963,17 @@ static void print_table(const mri_run *r)
 {
     if (r->o->quiet)
         return;
-    fprintf(stderr, "%-10s %8s %8s %-9s %6s %8s %9s %9s %8s %7s %s\n", "bone", "voxels", "ml",
-            "method", "tris", "feat_rms", "before_mm", "after_mm", "p95_mm", "len_mm", "parent");
+    fprintf(stderr, "%-10s %8s %8s %-9s %6s %8s %9s %9s %8s %8s %8s %8s %7s %s\n", "bone", "voxels",
+            "ml", "method", "tris", "feat_rms", "before_mm", "after_mm", "back_mm", "sym_mm",
+            "sym_max", "prior_d", "len_mm", "parent");
     for (size_t i = 0; i < r->s->nbones; i++) {
         const solver_bone *sb = &r->s->bones[i];
         const mri_bone *b = &r->bones[bone_by_name(r, sb->name)];
-        fprintf(stderr, "%-10s %8zu %8.1f %-9s %6zu %8.2f %9.2f %9.2f %8.2f %7.1f %s\n", b->name,
-                b->voxels, b->volume_ml, seg_name(r, b), b->mri->nt, b->rep.feature_rms,
-                b->rep.before.mean, b->rep.after.mean, b->rep.after.p95, sb->length,
+        fprintf(stderr,
+                "%-10s %8zu %8.1f %-9s %6zu %8.2f %9.2f %9.2f %8.2f %8.2f %8.2f %8.1f %7.1f %s\n",
+                b->name, b->voxels, b->volume_ml, seg_name(r, b), b->mri->nt, b->rep.feature_rms,
+                b->rep.before.mean, b->rep.after.mean, b->rep.after_back.mean, b->rep.sym_mean,
+                b->rep.sym_max, b->rep.prior_deg, sb->length,
                 sb->parent >= 0 ? r->s->bones[sb->parent].name : "-");
     }
     fprintf(stderr, "%-8s %-10s %-16s %10s\n", "marker", "bone", "by", "surface_mm");
