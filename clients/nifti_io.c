@@ -1,26 +1,30 @@
 /* nifti_io.c - NIfTI-1/2 and DICOM volumes in and out of solver_volume (see nifti_io.h).
  *
- * DESIGN. nifticlib trusts its input (a bit-flipped dim or vox_offset makes it
- * allocate what the header claims), prints to stderr, and its nifti_image_write
- * reports no errors; its nifti2_io.h also needs -I/usr/include/nifti, which the
- * Makefile does not pass. So the file format is handled here, in one pass over a
- * zlib stream (zlib reads uncompressed files unchanged): the header is decoded in
- * either byte order at the offsets of nifticlib's own nifti1.h/nifti2.h structs
- * and every field we rely on is checked; the size is checked against stat for a
- * .nii before anything is allocated; the first 3-D volume is read into a buffer
- * that grows only as data really arrives; and for a .gz the rest of the stream is
- * inflated to its end so a short file or a bad trailer (CRC, length) is an error.
- * The writer builds the 348-byte NIfTI-1 header and writes it to a temporary
- * file with checked stdio/zlib calls, then renames it into place. A DICOM folder
- * is converted by dcm2niix (run without a shell) into a private temporary folder
- * that is removed afterwards. */
+ * DESIGN. nifticlib (nifti2_io) does the file format: it parses the header (either
+ * version, either byte order), computes the qform and sform matrices, reads the first
+ * 3-D volume through znzlib (.nii or .nii.gz) swapped to host order, and writes the
+ * NIfTI-1 file. It is kept quiet (debug level 0) and it trusts its input: a bit-flipped
+ * dim or vox_offset makes it allocate what the header claims, and its reader reports
+ * neither a short .gz stream past the bytes it needs nor a bad gzip trailer. So before
+ * nifticlib sees a file, a thin pre-check of ours reads the header bytes (gzip or not),
+ * lets nifticlib swap them into its own nifti_1_header / nifti_2_header struct, checks
+ * every field we rely on (sizeof_hdr, magic, dims, datatype and bitpix, vox_offset,
+ * pixdim, xform codes, sform, quaternion), and checks that the file really holds
+ * vox_offset + all the voxels: a .nii by its size, a .nii.gz by inflating the whole
+ * stream (which also checks the CRC and length in the trailer). Only then is the file
+ * handed to nifti_image_read, and the bytes nifticlib loads are compared with what the
+ * header promised. What stays here is what nifticlib does not do: the conversion of
+ * every stored type to float with scl_slope/scl_inter, the choice of sform / qform /
+ * pixdim and the unit scaling, and, for writing, the temporary name, the fsync and the
+ * rename that make a write atomic, plus a re-check of the written file before the rename.
+ * A DICOM folder is converted by dcm2niix (run without a shell) into a private temporary
+ * folder that is removed afterwards. */
 #include "clients/nifti_io.h"
 
 #include <dirent.h>
 #include <errno.h>
 #include <fcntl.h>
 #include <stddef.h>
-#include <assert.h>
 #include <math.h>
 #include <signal.h>
 #include <stdarg.h>
@@ -34,8 +38,7 @@
 #include <unistd.h>
 #include <zlib.h>
 
-#include <nifti/nifti1.h>
-#include <nifti/nifti2.h>
+#include <nifti2_io.h>
 
 #define HDR1_SIZE 348
 #define HDR2_SIZE 540
@@ -56,142 +59,28 @@ static void set_err(char *err, size_t errlen, const char *fmt, ...)
     va_end(ap);
 }
 
-/* ---- datatypes ---- */
-
-typedef struct dtype_desc {
-    int code;
-    int bytes;
-    const char *name;
-    bool ok; /* we convert it to float */
-} dtype_desc;
-
-static const dtype_desc dtypes[] = {
-    {DT_UINT8, 1, "UINT8", true},
-    {DT_INT16, 2, "INT16", true},
-    {DT_INT32, 4, "INT32", true},
-    {DT_FLOAT32, 4, "FLOAT32", true},
-    {DT_FLOAT64, 8, "FLOAT64", true},
-    {DT_INT8, 1, "INT8", true},
-    {DT_UINT16, 2, "UINT16", true},
-    {DT_UINT32, 4, "UINT32", true},
-    {DT_INT64, 8, "INT64", true},
-    {DT_UINT64, 8, "UINT64", true},
-    {DT_FLOAT128, 16, "FLOAT128", true},
-    {DT_COMPLEX64, 8, "COMPLEX64", false},
-    {DT_COMPLEX128, 16, "COMPLEX128", false},
-    {DT_COMPLEX256, 32, "COMPLEX256", false},
-    {DT_RGB24, 3, "RGB24", false},
-    {DT_RGBA32, 4, "RGBA32", false},
-    {DT_BINARY, 0, "BINARY", false},
-};
-
-static const dtype_desc *dtype_find(int code)
+static bool has_suffix(const char *s, const char *suf)
 {
-    for (size_t i = 0; i < sizeof dtypes / sizeof dtypes[0]; i++)
-        if (dtypes[i].code == code)
-            return &dtypes[i];
-    return NULL;
+    size_t n = strlen(s), m = strlen(suf);
+    return n >= m && !strcasecmp(s + n - m, suf);
 }
 
-/* ---- header decoding (either byte order) ---- */
+/* ---- the pre-check: header fields ---- */
 
+/* The header fields we check, copied from nifticlib's struct (host order). */
 typedef struct nii_hdr {
     int version; /* 1 or 2 */
     bool swapped;
     int64_t dim[8];
-    int datatype, bitpix;
+    int datatype, bitpix, bytes; /* bytes per voxel */
     double pixdim[8];
     int64_t vox_offset;
-    double scl_slope, scl_inter;
     int qform_code, sform_code;
     double quatern[6]; /* b c d, qoffset x y z */
     double srow[12];   /* srow_x, srow_y, srow_z */
-    int xyzt_units;
-    const dtype_desc *dt;
-    int64_t nvox_all; /* all volumes */
-    int64_t nvox3;    /* first 3-D volume */
+    int64_t nvox_all;  /* all volumes */
+    int64_t nvox3;     /* first 3-D volume */
 } nii_hdr;
-
-static uint64_t get_u(const unsigned char *p, int n, bool swap)
-{
-    uint64_t v = 0;
-    for (int i = 0; i < n; i++) {
-        int b = swap ? i : n - 1 - i; /* little-endian on disk unless swapped */
-        v = (v << 8) | p[b];
-    }
-    return v;
-}
-
-static int16_t get_i16(const unsigned char *b, size_t off, bool swap)
-{
-    return (int16_t)get_u(b + off, 2, swap);
-}
-static int32_t get_i32(const unsigned char *b, size_t off, bool swap)
-{
-    return (int32_t)get_u(b + off, 4, swap);
-}
-static int64_t get_i64(const unsigned char *b, size_t off, bool swap)
-{
-    return (int64_t)get_u(b + off, 8, swap);
-}
-static double get_f32(const unsigned char *b, size_t off, bool swap)
-{
-    uint32_t u = (uint32_t)get_u(b + off, 4, swap);
-    float f;
-    memcpy(&f, &u, sizeof f);
-    return f;
-}
-static double get_f64(const unsigned char *b, size_t off, bool swap)
-{
-    uint64_t u = get_u(b + off, 8, swap);
-    double d;
-    memcpy(&d, &u, sizeof d);
-    return d;
-}
-
-/* Little-endian reads of the host: the formats are defined that way unless
- * swapped, and get_u() assembles bytes explicitly, so no host assumption. */
-
-static void decode_v1(const unsigned char *b, bool sw, nii_hdr *h)
-{
-    for (int i = 0; i < 8; i++) {
-        h->dim[i] = get_i16(b, 40 + 2 * (size_t)i, sw);
-        h->pixdim[i] = get_f32(b, 76 + 4 * (size_t)i, sw);
-    }
-    h->datatype = get_i16(b, 70, sw);
-    h->bitpix = get_i16(b, 72, sw);
-    double vo = get_f32(b, 108, sw);
-    h->vox_offset = (isfinite(vo) && vo >= 0 && vo < 1e15 && vo == floor(vo)) ? (int64_t)vo : -1;
-    h->scl_slope = get_f32(b, 112, sw);
-    h->scl_inter = get_f32(b, 116, sw);
-    h->xyzt_units = b[123];
-    h->qform_code = get_i16(b, 252, sw);
-    h->sform_code = get_i16(b, 254, sw);
-    for (int i = 0; i < 6; i++)
-        h->quatern[i] = get_f32(b, 256 + 4 * (size_t)i, sw);
-    for (int i = 0; i < 12; i++)
-        h->srow[i] = get_f32(b, 280 + 4 * (size_t)i, sw);
-}
-
-static void decode_v2(const unsigned char *b, bool sw, nii_hdr *h)
-{
-    for (int i = 0; i < 8; i++) {
-        h->dim[i] = get_i64(b, 16 + 8 * (size_t)i, sw);
-        h->pixdim[i] = get_f64(b, 104 + 8 * (size_t)i, sw);
-    }
-    h->datatype = get_i16(b, 12, sw);
-    h->bitpix = get_i16(b, 14, sw);
-    h->vox_offset = get_i64(b, 168, sw);
-    h->scl_slope = get_f64(b, 176, sw);
-    h->scl_inter = get_f64(b, 184, sw);
-    h->qform_code = get_i32(b, 344, sw);
-    h->sform_code = get_i32(b, 348, sw);
-    for (int i = 0; i < 6; i++)
-        h->quatern[i] = get_f64(b, 352 + 8 * (size_t)i, sw);
-    for (int i = 0; i < 12; i++)
-        h->srow[i] = get_f64(b, 400 + 8 * (size_t)i, sw);
-    h->xyzt_units = get_i32(b, 500, sw);
-}
 
 /* Byte offsets of the fields, for messages. */
 typedef struct hdr_offsets {
@@ -228,23 +117,53 @@ static const hdr_offsets offs2 = {O2(dim),
                                   O2(srow_x),
                                   8};
 
-/* The decoders use literal offsets; nifticlib's structs pin them. */
-static_assert(sizeof(nifti_1_header) == HDR1_SIZE, "NIfTI-1 header size");
-static_assert(sizeof(nifti_2_header) == HDR2_SIZE, "NIfTI-2 header size");
-static_assert(offsetof(nifti_1_header, dim) == 40 && offsetof(nifti_1_header, pixdim) == 76 &&
-                  offsetof(nifti_1_header, vox_offset) == 108 &&
-                  offsetof(nifti_1_header, xyzt_units) == 123 &&
-                  offsetof(nifti_1_header, qform_code) == 252 &&
-                  offsetof(nifti_1_header, quatern_b) == 256 &&
-                  offsetof(nifti_1_header, srow_x) == 280 && offsetof(nifti_1_header, magic) == 344,
-              "NIfTI-1 offsets");
-static_assert(offsetof(nifti_2_header, dim) == 16 && offsetof(nifti_2_header, pixdim) == 104 &&
-                  offsetof(nifti_2_header, vox_offset) == 168 &&
-                  offsetof(nifti_2_header, qform_code) == 344 &&
-                  offsetof(nifti_2_header, quatern_b) == 352 &&
-                  offsetof(nifti_2_header, srow_x) == 400 &&
-                  offsetof(nifti_2_header, xyzt_units) == 500,
-              "NIfTI-2 offsets");
+_Static_assert(sizeof(nifti_1_header) == HDR1_SIZE, "NIfTI-1 header size");
+_Static_assert(sizeof(nifti_2_header) == HDR2_SIZE, "NIfTI-2 header size");
+
+static void copy_v1(const nifti_1_header *s, nii_hdr *h)
+{
+    for (int i = 0; i < 8; i++) {
+        h->dim[i] = s->dim[i];
+        h->pixdim[i] = s->pixdim[i];
+    }
+    h->datatype = s->datatype;
+    h->bitpix = s->bitpix;
+    double vo = s->vox_offset;
+    h->vox_offset = (isfinite(vo) && vo >= 0 && vo < 1e15 && vo == floor(vo)) ? (int64_t)vo : -1;
+    h->qform_code = s->qform_code;
+    h->sform_code = s->sform_code;
+    const float q[6] = {s->quatern_b, s->quatern_c, s->quatern_d,
+                        s->qoffset_x, s->qoffset_y, s->qoffset_z};
+    for (int i = 0; i < 6; i++)
+        h->quatern[i] = q[i];
+    for (int i = 0; i < 4; i++) {
+        h->srow[i] = s->srow_x[i];
+        h->srow[4 + i] = s->srow_y[i];
+        h->srow[8 + i] = s->srow_z[i];
+    }
+}
+
+static void copy_v2(const nifti_2_header *s, nii_hdr *h)
+{
+    for (int i = 0; i < 8; i++) {
+        h->dim[i] = s->dim[i];
+        h->pixdim[i] = s->pixdim[i];
+    }
+    h->datatype = s->datatype;
+    h->bitpix = s->bitpix;
+    h->vox_offset = s->vox_offset;
+    h->qform_code = s->qform_code;
+    h->sform_code = s->sform_code;
+    const double q[6] = {s->quatern_b, s->quatern_c, s->quatern_d,
+                         s->qoffset_x, s->qoffset_y, s->qoffset_z};
+    for (int i = 0; i < 6; i++)
+        h->quatern[i] = q[i];
+    for (int i = 0; i < 4; i++) {
+        h->srow[i] = s->srow_x[i];
+        h->srow[4 + i] = s->srow_y[i];
+        h->srow[8 + i] = s->srow_z[i];
+    }
+}
 
 /* True when the 3x4 affine a has sane finite entries, no column shorter than 1e-9 and is far
  * from singular (|det| >= 1e-6 times the product of the column lengths). The reader demands it
@@ -266,7 +185,6 @@ static bool affine_is_regular(const double *a)
     return fabs(det) >= 1e-6 * sqrt(len[0] * len[1] * len[2]);
 }
 
-/* Checks the decoded fields. */
 static int check_dims(const char *path, nii_hdr *h, const hdr_offsets *o, char *err, size_t errlen)
 {
     if (h->dim[0] < 1 || h->dim[0] > 7) {
@@ -291,12 +209,9 @@ static int check_dims(const char *path, nii_hdr *h, const hdr_offsets *o, char *
             return -1;
         }
         n *= h->dim[i];
-        if (i == 3)
-            h->nvox3 = n;
     }
-    if (h->dim[0] < 3)
-        h->nvox3 = n;
     h->nvox_all = n;
+    h->nvox3 = h->dim[1] * h->dim[2] * h->dim[3];
     if (h->nvox3 > MAX_VOXELS) {
         set_err(err, errlen,
                 "%s: %lld x %lld x %lld voxels (dim, header byte %d): more than 2^31 in one "
@@ -307,34 +222,98 @@ static int check_dims(const char *path, nii_hdr *h, const hdr_offsets *o, char *
     return 0;
 }
 
+/* Complex, RGB and binary voxels are not intensities. */
+static bool dtype_is_intensity(int dt)
+{
+    return dt != DT_COMPLEX64 && dt != DT_COMPLEX128 && dt != DT_COMPLEX256 && dt != DT_RGB24 &&
+           dt != DT_RGBA32 && dt != DT_BINARY;
+}
+
 static int check_type(const char *path, nii_hdr *h, const hdr_offsets *o, char *err, size_t errlen)
 {
-    h->dt = dtype_find(h->datatype);
-    if (!h->dt) {
+    int swapsize = 0;
+    h->bytes = 0;
+    if (h->datatype != DT_BINARY && nifti_is_valid_datatype(h->datatype))
+        nifti_datatype_sizes(h->datatype, &h->bytes, &swapsize);
+    if (h->datatype != DT_BINARY && h->bytes <= 0) {
         set_err(err, errlen, "%s: datatype %d (header byte %d) is not a NIfTI datatype", path,
                 h->datatype, o->datatype);
         return -1;
     }
-    if (!h->dt->ok) {
+    if (!dtype_is_intensity(h->datatype)) {
         set_err(err, errlen,
                 "%s: datatype %s (%d, header byte %d) is not supported (complex, RGB and binary "
                 "volumes cannot be read as intensities)",
-                path, h->dt->name, h->datatype, o->datatype);
+                path, nifti_datatype_string(h->datatype), h->datatype, o->datatype);
         return -1;
     }
-    if (h->bitpix != 8 * h->dt->bytes) {
+    if (h->bitpix != 8 * h->bytes) {
         set_err(err, errlen, "%s: bitpix %d (header byte %d) does not match datatype %s (%d bits)",
-                path, h->bitpix, o->bitpix, h->dt->name, 8 * h->dt->bytes);
+                path, h->bitpix, o->bitpix, nifti_datatype_string(h->datatype), 8 * h->bytes);
         return -1;
     }
-    if (h->nvox_all > INT64_MAX / 2 / h->dt->bytes) {
+    if (h->nvox_all > INT64_MAX / 2 / h->bytes) {
         set_err(err, errlen, "%s: data size overflows (dim, header byte %d)", path, o->dim);
         return -1;
     }
     return 0;
 }
 
-static int check_geometry(const char *path, nii_hdr *h, const hdr_offsets *o, char *err,
+static int check_codes(const char *path, const nii_hdr *h, const hdr_offsets *o, char *err,
+                       size_t errlen)
+{
+    bool qbad = h->qform_code < 0 || h->qform_code > 5;
+    if (qbad || h->sform_code < 0 || h->sform_code > 5) {
+        set_err(err, errlen, "%s: %s_code %d (header byte %d): must be 0..5", path,
+                qbad ? "qform" : "sform", qbad ? h->qform_code : h->sform_code,
+                qbad ? o->qform : o->sform);
+        return -1;
+    }
+    return 0;
+}
+
+static int check_sform(const char *path, const nii_hdr *h, const hdr_offsets *o, char *err,
+                       size_t errlen)
+{
+    for (int i = 0; i < 12; i++)
+        if (!isfinite(h->srow[i]) || fabs(h->srow[i]) > 1e9) {
+            set_err(err, errlen, "%s: srow_%c[%d] = %g (header byte %d) is not a sane number", path,
+                    "xyz"[i / 4], i % 4, h->srow[i], o->srow + i * o->srow_w);
+            return -1;
+        }
+    if (!affine_is_regular(h->srow)) {
+        set_err(err, errlen,
+                "%s: the sform (srow_x/y/z, header byte %d) is singular or has a column "
+                "shorter than 1e-9",
+                path, o->srow);
+        return -1;
+    }
+    return 0;
+}
+
+static int check_qform(const char *path, const nii_hdr *h, const hdr_offsets *o, char *err,
+                       size_t errlen)
+{
+    static const char *const names[6] = {"quatern_b", "quatern_c", "quatern_d",
+                                         "qoffset_x", "qoffset_y", "qoffset_z"};
+    for (int i = 0; i < 6; i++)
+        if (!isfinite(h->quatern[i]) || fabs(h->quatern[i]) > 1e9) {
+            set_err(err, errlen, "%s: %s = %g (header byte %d) is not a sane number", path,
+                    names[i], h->quatern[i], o->quatern + i * o->quatern_w);
+            return -1;
+        }
+    double bcd = h->quatern[0] * h->quatern[0] + h->quatern[1] * h->quatern[1] +
+                 h->quatern[2] * h->quatern[2];
+    if (bcd > 1.0 + 1e-4) {
+        set_err(err, errlen,
+                "%s: quatern_b/c/d (header byte %d) are not a unit quaternion (b^2+c^2+d^2 = %g)",
+                path, o->quatern, bcd);
+        return -1;
+    }
+    return 0;
+}
+
+static int check_geometry(const char *path, const nii_hdr *h, const hdr_offsets *o, char *err,
                           size_t errlen)
 {
     int64_t min_off = h->version == 1 ? HDR1_SIZE + 4 : HDR2_SIZE + 4;
@@ -345,60 +324,37 @@ static int check_geometry(const char *path, nii_hdr *h, const hdr_offsets *o, ch
                 path, o->vox_offset, (long long)min_off);
         return -1;
     }
-    for (int i = 1; i <= 3; i++) {
+    for (int i = 1; i <= 3 && i <= h->dim[0]; i++) {
         double p = h->pixdim[i];
-        if (i <= h->dim[0] && !(isfinite(p) && p >= 1e-9 && p <= 1e9)) {
+        if (!(isfinite(p) && p >= 1e-9 && p <= 1e9)) {
             set_err(err, errlen, "%s: pixdim[%d] = %g (header byte %d): must be in [1e-9, 1e9]",
                     path, i, p, o->pixdim + i * o->pixdim_w);
             return -1;
         }
-        if (i > h->dim[0] && !(isfinite(p) && p >= 1e-9 && p <= 1e9))
-            h->pixdim[i] = 1; /* an axis the file does not have */
     }
-    if (h->qform_code < 0 || h->qform_code > 5 || h->sform_code < 0 || h->sform_code > 5) {
-        set_err(err, errlen, "%s: %s_code %d (header byte %d): must be 0..5", path,
-                (h->qform_code < 0 || h->qform_code > 5) ? "qform" : "sform",
-                (h->qform_code < 0 || h->qform_code > 5) ? h->qform_code : h->sform_code,
-                (h->qform_code < 0 || h->qform_code > 5) ? o->qform : o->sform);
+    if (check_codes(path, h, o, err, errlen))
         return -1;
-    }
-    if (h->sform_code > 0) {
-        for (int i = 0; i < 12; i++)
-            if (!isfinite(h->srow[i]) || fabs(h->srow[i]) > 1e9) {
-                set_err(err, errlen, "%s: srow_%c[%d] = %g (header byte %d) is not a sane number",
-                        path, "xyz"[i / 4], i % 4, h->srow[i], o->srow + i * o->srow_w);
-                return -1;
-            }
-        if (!affine_is_regular(h->srow)) {
-            set_err(err, errlen,
-                    "%s: the sform (srow_x/y/z, header byte %d) is singular or has a column "
-                    "shorter than 1e-9",
-                    path, o->srow);
-            return -1;
-        }
-    } else if (h->qform_code > 0) {
-        for (int i = 0; i < 6; i++)
-            if (!isfinite(h->quatern[i]) || fabs(h->quatern[i]) > 1e9) {
-                set_err(err, errlen, "%s: %s = %g (header byte %d) is not a sane number", path,
-                        (const char *[]){"quatern_b", "quatern_c", "quatern_d", "qoffset_x",
-                                         "qoffset_y", "qoffset_z"}[i],
-                        h->quatern[i], o->quatern + i * o->quatern_w);
-                return -1;
-            }
-        double bcd = h->quatern[0] * h->quatern[0] + h->quatern[1] * h->quatern[1] +
-                     h->quatern[2] * h->quatern[2];
-        if (bcd > 1.0 + 1e-4) {
-            set_err(err, errlen,
-                    "%s: quatern_b/c/d (header byte %d) are not a unit quaternion (b^2+c^2+d^2 = "
-                    "%g)",
-                    path, o->quatern, bcd);
-            return -1;
-        }
-    }
+    if (h->sform_code > 0)
+        return check_sform(path, h, o, err, errlen);
+    if (h->qform_code > 0)
+        return check_qform(path, h, o, err, errlen);
     return 0;
 }
 
-/* Decodes and checks the first n bytes of a file. */
+/* The version and byte order from sizeof_hdr (byte 0), or 0. */
+static int header_version(const unsigned char *b, bool *swapped)
+{
+    int32_t le;
+    memcpy(&le, b, 4);
+    int32_t sw = le;
+    nifti_swap_4bytes(1, &sw);
+    *swapped = le != HDR1_SIZE && le != HDR2_SIZE;
+    int32_t sz = *swapped ? sw : le;
+    return sz == HDR1_SIZE ? 1 : sz == HDR2_SIZE ? 2 : 0;
+}
+
+/* Checks the first n bytes of a file: magic, then nifticlib swaps the header into its struct
+ * and we check the fields. */
 static int parse_header(const char *path, const unsigned char *b, size_t n, nii_hdr *h, char *err,
                         size_t errlen)
 {
@@ -407,14 +363,10 @@ static int parse_header(const char *path, const unsigned char *b, size_t n, nii_
         set_err(err, errlen, "%s: not a NIfTI file: %zu bytes, shorter than a header", path, n);
         return -1;
     }
-    int32_t le = get_i32(b, 0, false), be = get_i32(b, 0, true);
-    if (le == HDR1_SIZE || be == HDR1_SIZE) {
-        h->version = 1;
-        h->swapped = le != HDR1_SIZE;
-    } else if (le == HDR2_SIZE || be == HDR2_SIZE) {
-        h->version = 2;
-        h->swapped = le != HDR2_SIZE;
-    } else {
+    h->version = header_version(b, &h->swapped);
+    if (!h->version) {
+        int32_t le;
+        memcpy(&le, b, 4);
         set_err(err, errlen, "%s: not a NIfTI file: sizeof_hdr (byte 0) is %d, not 348 or 540",
                 path, le);
         return -1;
@@ -426,23 +378,31 @@ static int parse_header(const char *path, const unsigned char *b, size_t n, nii_
         return -1;
     }
     if (h->version == 1) {
-        if (memcmp(b + 344, "n+1", 4)) {
+        if (memcmp(b + offsetof(nifti_1_header, magic), "n+1", 4)) {
             set_err(err, errlen,
                     "%s: magic (byte 344) is not \"n+1\": not a single-file NIfTI-1 (.hdr/.img "
                     "pairs and ANALYZE are not read)",
                     path);
             return -1;
         }
-        decode_v1(b, h->swapped, h);
+        nifti_1_header s;
+        memcpy(&s, b, sizeof s);
+        if (h->swapped)
+            swap_nifti_header(&s, 1);
+        copy_v1(&s, h);
     } else {
-        if (memcmp(b + 4, "n+2\0\r\n\032\n", 8)) {
+        if (memcmp(b + offsetof(nifti_2_header, magic), "n+2\0\r\n\032\n", 8)) {
             set_err(err, errlen,
                     "%s: magic (byte 4) is not \"n+2\\0\\r\\n\\032\\n\": not a single-file "
                     "NIfTI-2",
                     path);
             return -1;
         }
-        decode_v2(b, h->swapped, h);
+        nifti_2_header s;
+        memcpy(&s, b, sizeof s);
+        if (h->swapped)
+            swap_nifti_header(&s, 2);
+        copy_v2(&s, h);
     }
     const hdr_offsets *o = h->version == 1 ? &offs1 : &offs2;
     if (check_dims(path, h, o, err, errlen) || check_type(path, h, o, err, errlen) ||
@@ -451,13 +411,7 @@ static int parse_header(const char *path, const unsigned char *b, size_t n, nii_
     return 0;
 }
 
-/* ---- reading a file ---- */
-
-static bool has_suffix(const char *s, const char *suf)
-{
-    size_t n = strlen(s), m = strlen(suf);
-    return n >= m && !strcasecmp(s + n - m, suf);
-}
+/* ---- the pre-check: the bytes are really there ---- */
 
 /* Reads up to len bytes; returns how many (short only at the end of the data or on error). */
 static size_t zread(gzFile z, void *buf, size_t len)
@@ -485,59 +439,12 @@ static const char *zwhy(gzFile z)
     return e == Z_ERRNO ? strerror(errno) : m;
 }
 
-/* Reads the first 3-D volume's bytes at vox_offset into a buffer that grows as data arrives
- * (a bit-flipped dim in a short .gz cannot make us allocate its claim). */
-static int read_brick(const char *path, gzFile z, const nii_hdr *h, size_t pos, unsigned char **out,
-                      char *err, size_t errlen)
-{
-    unsigned char skip[4096];
-    while (pos < (size_t)h->vox_offset) {
-        size_t n = (size_t)h->vox_offset - pos;
-        size_t r = zread(z, skip, n > sizeof skip ? sizeof skip : n);
-        pos += r;
-        if (r == 0) {
-            set_err(err, errlen, "%s: %s at byte %zu, before vox_offset %lld", path, zwhy(z), pos,
-                    (long long)h->vox_offset);
-            return -1;
-        }
-    }
-    size_t need = (size_t)h->nvox3 * (size_t)h->dt->bytes, have = 0, cap = 0;
-    unsigned char *buf = NULL;
-    while (have < need) {
-        if (have == cap) {
-            size_t ncap = cap ? cap * 2 : ((size_t)1 << 20);
-            ncap = ncap > need ? need : ncap;
-            unsigned char *nb = realloc(buf, ncap);
-            if (!nb) {
-                free(buf);
-                set_err(err, errlen, "%s: out of memory for %zu bytes of voxels", path, need);
-                return -1;
-            }
-            buf = nb;
-            cap = ncap;
-        }
-        size_t r = zread(z, buf + have, cap - have);
-        have += r;
-        if (r == 0) {
-            free(buf);
-            set_err(err, errlen,
-                    "%s: truncated: the first volume ends at byte %zu (vox_offset %lld + %lld "
-                    "voxels x %d bytes) but the data stops at byte %zu (%s)",
-                    path, (size_t)h->vox_offset + need, (long long)h->vox_offset,
-                    (long long)h->nvox3, h->dt->bytes, (size_t)h->vox_offset + have, zwhy(z));
-            return -1;
-        }
-    }
-    *out = buf;
-    return 0;
-}
-
-/* For .gz: inflates the rest of the stream, checking its length against the header's and its
- * trailer (CRC, size). pos is the uncompressed bytes read so far. */
+/* For .gz: inflates the rest of the stream (pos bytes read so far) to its end, which checks
+ * the trailer (CRC, size), and checks its length against the header's. */
 static int check_gz_rest(const char *path, gzFile z, const nii_hdr *h, int64_t pos, char *err,
                          size_t errlen)
 {
-    int64_t need = h->vox_offset + h->nvox_all * h->dt->bytes;
+    int64_t need = h->vox_offset + h->nvox_all * h->bytes;
     enum { CHUNK = 1 << 18 };
     unsigned char *chunk = malloc(CHUNK);
     if (!chunk) {
@@ -550,6 +457,14 @@ static int check_gz_rest(const char *path, gzFile z, const nii_hdr *h, int64_t p
     free(chunk);
     int e;
     gzerror(z, &e);
+    if (e == Z_BUF_ERROR && pos < need) {
+        set_err(err, errlen,
+                "%s: truncated: the data ends at byte %lld (vox_offset %lld + %lld voxels x %d "
+                "bytes) but the data stops at byte %lld (truncated gzip stream)",
+                path, (long long)need, (long long)h->vox_offset, (long long)h->nvox_all, h->bytes,
+                (long long)pos);
+        return -1;
+    }
     if (e != Z_OK) {
         set_err(err, errlen, "%s: %s at uncompressed byte %lld", path, zwhy(z), (long long)pos);
         return -1;
@@ -558,17 +473,16 @@ static int check_gz_rest(const char *path, gzFile z, const nii_hdr *h, int64_t p
         set_err(err, errlen,
                 "%s: truncated: the data ends at byte %lld (vox_offset %lld + %lld voxels x %d "
                 "bytes) but the uncompressed stream has %lld",
-                path, (long long)need, (long long)h->vox_offset, (long long)h->nvox_all,
-                h->dt->bytes, (long long)pos);
+                path, (long long)need, (long long)h->vox_offset, (long long)h->nvox_all, h->bytes,
+                (long long)pos);
         return -1;
     }
     return 0;
 }
 
-/* Opens path, decodes and checks the header, checks the size, and reads the first volume's
- * bytes (as stored: file byte order) into *data. */
-static int load_file(const char *path, nii_hdr *h, bool *gz, unsigned char **data, char *err,
-                     size_t errlen)
+/* Opens path, checks the header and that the file holds all the data it claims; nothing is
+ * allocated from the header's numbers. */
+static int precheck_file(const char *path, nii_hdr *h, bool *gz, char *err, size_t errlen)
 {
     FILE *f = fopen(path, "rb");
     if (!f) {
@@ -606,83 +520,118 @@ static int load_file(const char *path, nii_hdr *h, bool *gz, unsigned char **dat
     }
     if (parse_header(path, hb, nh, h, err, errlen))
         goto fail;
-    int64_t need = h->vox_offset + h->nvox_all * h->dt->bytes;
+    int64_t need = h->vox_offset + h->nvox_all * h->bytes;
     if (!*gz && (int64_t)st.st_size < need) {
         set_err(err, errlen,
                 "%s: truncated: the data ends at byte %lld (vox_offset %lld + %lld voxels x %d "
                 "bytes) but the file has %lld",
-                path, (long long)need, (long long)h->vox_offset, (long long)h->nvox_all,
-                h->dt->bytes, (long long)st.st_size);
+                path, (long long)need, (long long)h->vox_offset, (long long)h->nvox_all, h->bytes,
+                (long long)st.st_size);
         goto fail;
     }
-    /* A NIfTI-1 header was read past its end when the data starts early; step back. */
-    size_t pos = nh;
-    if ((int64_t)nh > h->vox_offset) {
-        if (gzseek(z, (z_off_t)h->vox_offset, SEEK_SET) < 0) {
-            set_err(err, errlen, "%s: cannot seek to vox_offset %lld", path,
-                    (long long)h->vox_offset);
-            goto fail;
-        }
-        pos = (size_t)h->vox_offset;
-    }
-    unsigned char *buf;
-    if (read_brick(path, z, h, pos, &buf, err, errlen))
+    if (*gz && check_gz_rest(path, z, h, (int64_t)nh, err, errlen))
         goto fail;
-    if (*gz && check_gz_rest(path, z, h, h->vox_offset + h->nvox3 * h->dt->bytes, err, errlen)) {
-        free(buf);
-        goto fail;
-    }
-    *data = buf;
     rc = 0;
 fail:
     if (gzclose_r(z) != Z_OK && rc == 0) {
-        free(*data);
         set_err(err, errlen, "%s: read error (truncated or corrupt gzip stream)", path);
         rc = -1;
     }
     return rc;
 }
 
-/* Voxel i of the stored bytes as a double. */
-static double voxel_value(const unsigned char *data, size_t i, int dt, int bytes, bool swap)
+/* ---- reading through nifticlib ---- */
+
+/* nifticlib prints diagnostics unless told otherwise (its default level is 1). */
+static void nifti_quiet(void) { nifti_set_debug_level(0); }
+
+/* nifticlib's image must describe what the pre-check accepted. */
+static bool nim_matches(const nifti_image *nim, const nii_hdr *h)
 {
-    const unsigned char *p = data + i * (size_t)bytes;
-    if (dt == DT_FLOAT128) {
-        unsigned char t[16];
-        for (int k = 0; k < 16; k++)
-            t[k] = swap ? p[15 - k] : p[k];
-        long double ld;
-        memcpy(&ld, t, sizeof ld < 16 ? sizeof ld : 16);
-        return (double)ld;
+    /* nifticlib names a single-file NIfTI-2 read from a .nii NIFTI_FTYPE_NIFTI1_1. */
+    bool onefile =
+        nim->nifti_type == NIFTI_FTYPE_NIFTI1_1 || nim->nifti_type == NIFTI_FTYPE_NIFTI2_1;
+    if (!onefile || nim->datatype != h->datatype || nim->nbyper != h->bytes ||
+        nim->iname_offset != h->vox_offset || nim->nvox != h->nvox_all)
+        return false;
+    for (int i = 1; i <= 3; i++)
+        if (nim->dim[i] != h->dim[i])
+            return false;
+    return true;
+}
+
+/* Reads the header with nifticlib and loads the first 3-D volume (host byte order) into
+ * *data (malloc'd by nifticlib). */
+static int nifti_load(const char *path, const nii_hdr *h, nifti_image **out, void **data, char *err,
+                      size_t errlen)
+{
+    nifti_quiet();
+    nifti_image *nim = nifti_image_read(path, 0);
+    if (!nim) {
+        set_err(err, errlen, "%s: nifticlib could not read the header", path);
+        return -1;
     }
-    uint64_t u = get_u(p, bytes, swap);
+    if (!nim_matches(nim, h)) {
+        set_err(err, errlen,
+                "%s: nifticlib read the header differently (dims, datatype or "
+                "vox_offset)",
+                path);
+        nifti_image_free(nim);
+        return -1;
+    }
+    /* -1: the whole axis; 0: the first index of the others (the first 3-D volume). */
+    const int64_t dims[8] = {0, -1, -1, -1, 0, 0, 0, 0};
+    void *d = NULL;
+    int64_t want = h->nvox3 * h->bytes;
+    int64_t got = nifti_read_collapsed_image(nim, dims, &d);
+    if (got != want) {
+        set_err(err, errlen,
+                "%s: truncated: nifticlib read %lld of the %lld bytes of the first volume "
+                "(vox_offset %lld)",
+                path, (long long)(got < 0 ? 0 : got), (long long)want, (long long)h->vox_offset);
+        free(d);
+        nifti_image_free(nim);
+        return -1;
+    }
+    *out = nim;
+    *data = d;
+    return 0;
+}
+
+/* Voxel i of host-order data of type dt as a double. */
+static double voxel_value(const void *data, size_t i, int dt)
+{
+    const unsigned char *p = data;
+#define VOX(type)                                                                                  \
+    do {                                                                                           \
+        type x;                                                                                    \
+        memcpy(&x, p + i * sizeof x, sizeof x);                                                    \
+        return (double)x;                                                                          \
+    } while (0)
     switch (dt) {
-    case DT_UINT8:
-    case DT_UINT16:
-    case DT_UINT32:
-    case DT_UINT64: return (double)u;
-    case DT_INT8: return (int8_t)u;
-    case DT_INT16: return (int16_t)u;
-    case DT_INT32: return (int32_t)u;
-    case DT_INT64: return (double)(int64_t)u;
-    case DT_FLOAT32: {
-        uint32_t w = (uint32_t)u;
-        float f;
-        memcpy(&f, &w, sizeof f);
-        return f;
-    }
-    case DT_FLOAT64: {
-        double d;
-        memcpy(&d, &u, sizeof d);
-        return d;
+    case DT_UINT8: VOX(uint8_t);
+    case DT_INT8: VOX(int8_t);
+    case DT_INT16: VOX(int16_t);
+    case DT_UINT16: VOX(uint16_t);
+    case DT_INT32: VOX(int32_t);
+    case DT_UINT32: VOX(uint32_t);
+    case DT_INT64: VOX(int64_t);
+    case DT_UINT64: VOX(uint64_t);
+    case DT_FLOAT32: VOX(float);
+    case DT_FLOAT64: VOX(double);
+    case DT_FLOAT128: {
+        long double x = 0;
+        memcpy(&x, p + 16 * i, sizeof x < 16 ? sizeof x : 16);
+        return (double)x;
     }
     default: return NAN;
     }
+#undef VOX
 }
 
-static double units_factor(int xyzt_units, const char **name)
+static double units_factor(int xyz_units, const char **name)
 {
-    switch (xyzt_units & 7) {
+    switch (xyz_units) {
     case NIFTI_UNITS_METER: *name = "m"; return 1000.0;
     case NIFTI_UNITS_MM: *name = "mm"; return 1.0;
     case NIFTI_UNITS_MICRON: *name = "um"; return 0.001;
@@ -690,60 +639,34 @@ static double units_factor(int xyzt_units, const char **name)
     }
 }
 
-/* The qform matrix (3x4) from the quaternion, pixdim and qfac (NIfTI-1 section on method 2:
- * R from the unit quaternion (a, b, c, d), a = sqrt(1 - b^2 - c^2 - d^2), columns scaled by
- * pixdim[1..3], the third also by qfac). */
-static void qform_matrix(const nii_hdr *h, double m[12])
+/* vox2world from nifticlib's sto_xyz (sform_code > 0) or qto_xyz (the quaternion when
+ * qform_code > 0, else nifticlib's pixdim diagonal), times f (units to mm). */
+static int set_affine(solver_volume *v, const nifti_image *nim, const nii_hdr *h, double f)
 {
-    double b = h->quatern[0], c = h->quatern[1], d = h->quatern[2];
-    double a2 = 1.0 - (b * b + c * c + d * d);
-    double a;
-    if (a2 < 1e-7) { /* a 180 degree rotation: renormalise b, c, d */
-        double s = sqrt(b * b + c * c + d * d);
-        b /= s;
-        c /= s;
-        d /= s;
-        a = 0;
-    } else {
-        a = sqrt(a2);
-    }
-    double r[9] = {a * a + b * b - c * c - d * d, 2 * (b * c - a * d),
-                   2 * (b * d + a * c),           2 * (b * c + a * d),
-                   a * a + c * c - b * b - d * d, 2 * (c * d - a * b),
-                   2 * (b * d - a * c),           2 * (c * d + a * b),
-                   a * a + d * d - b * b - c * c};
-    double qfac = h->pixdim[0] < 0 ? -1 : 1;
-    double s[3] = {h->pixdim[1], h->pixdim[2], h->pixdim[3] * qfac};
-    for (int row = 0; row < 3; row++) {
-        for (int col = 0; col < 3; col++)
-            m[row * 4 + col] = r[row * 3 + col] * s[col];
-        m[row * 4 + 3] = h->quatern[3 + row];
-    }
-}
-
-/* vox2world from the checked header. */
-static void set_affine(solver_volume *v, const nii_hdr *h, double f)
-{
-    if (h->sform_code > 0) {
-        for (int i = 0; i < 12; i++)
-            v->vox2world[i] = h->srow[i] * f;
-        snprintf(v->xform, sizeof v->xform, "sform");
-    } else if (h->qform_code > 0) {
-        qform_matrix(h, v->vox2world);
-        for (int i = 0; i < 12; i++)
-            v->vox2world[i] *= f;
-        snprintf(v->xform, sizeof v->xform, "qform");
-    } else {
-        memset(v->vox2world, 0, sizeof v->vox2world);
-        for (int r = 0; r < 3; r++)
-            v->vox2world[r * 4 + r] = h->pixdim[r + 1] * f;
-        snprintf(v->xform, sizeof v->xform, "pixdim");
+    const nifti_dmat44 *m = nim->sform_code > 0 ? &nim->sto_xyz : &nim->qto_xyz;
+    for (int r = 0; r < 3; r++)
+        for (int c = 0; c < 4; c++)
+            v->vox2world[r * 4 + c] = m->m[r][c];
+    snprintf(v->xform, sizeof v->xform, "%s",
+             nim->sform_code > 0   ? "sform"
+             : nim->qform_code > 0 ? "qform"
+                                   : "pixdim");
+    /* An axis the file does not have may carry any pixdim; it is one voxel thick. */
+    if (nim->sform_code <= 0 && nim->qform_code <= 0)
+        for (int c = (int)h->dim[0]; c < 3; c++)
+            if (!(v->vox2world[c * 4 + c] >= 1e-9 && v->vox2world[c * 4 + c] <= 1e9))
+                v->vox2world[c * 4 + c] = 1;
+    for (int i = 0; i < 12; i++) {
+        v->vox2world[i] *= f;
+        if (!isfinite(v->vox2world[i]))
+            return -1;
     }
     solver_volume_update_spacing(v);
+    return 0;
 }
 
-static void fill_info(cli_volume_info *info, const nii_hdr *h, bool gz, double slope, double inter,
-                      double f, const char *uname)
+static void fill_info(cli_volume_info *info, const nii_hdr *h, const nifti_image *nim, bool gz,
+                      double slope, double inter, double f, const char *uname)
 {
     memset(info, 0, sizeof *info);
     snprintf(info->format, sizeof info->format, "NIfTI-%d", h->version);
@@ -751,15 +674,16 @@ static void fill_info(cli_volume_info *info, const nii_hdr *h, bool gz, double s
     info->gz = gz;
     info->swapped = h->swapped;
     memcpy(info->dim, h->dim, sizeof info->dim);
-    info->datatype = h->datatype;
-    snprintf(info->datatype_name, sizeof info->datatype_name, "%s", h->dt->name);
+    info->datatype = nim->datatype;
+    snprintf(info->datatype_name, sizeof info->datatype_name, "%s",
+             nifti_datatype_string(nim->datatype));
     info->scl_slope = slope;
     info->scl_inter = inter;
-    info->qform_code = h->qform_code;
-    info->sform_code = h->sform_code;
+    info->qform_code = nim->qform_code;
+    info->sform_code = nim->sform_code;
     info->unit_to_mm = f;
     snprintf(info->units, sizeof info->units, "%s", uname);
-    info->vox_offset = h->vox_offset;
+    info->vox_offset = nim->iname_offset;
 }
 
 static int read_nifti(const char *path, solver_volume **out, cli_volume_info *info, char *err,
@@ -767,36 +691,45 @@ static int read_nifti(const char *path, solver_volume **out, cli_volume_info *in
 {
     nii_hdr h;
     bool gz;
-    unsigned char *data = NULL;
     if (!has_suffix(path, ".nii") && !has_suffix(path, ".nii.gz")) {
         set_err(err, errlen, "%s: not a volume: a NIfTI file is named .nii or .nii.gz", path);
         return -1;
     }
-    if (load_file(path, &h, &gz, &data, err, errlen))
+    if (precheck_file(path, &h, &gz, err, errlen))
         return -1;
+    nifti_image *nim;
+    void *data;
+    if (nifti_load(path, &h, &nim, &data, err, errlen))
+        return -1;
+    int rc = -1;
     solver_volume *v = solver_volume_new((size_t)h.dim[1], (size_t)h.dim[2], (size_t)h.dim[3]);
     if (!v) {
-        free(data);
         set_err(err, errlen, "%s: out of memory for %lld voxels", path, (long long)h.nvox3);
-        return -1;
+        goto fail;
     }
-    double slope = h.scl_slope, inter = h.scl_inter;
+    double slope = nim->scl_slope, inter = nim->scl_inter;
     if (!isfinite(slope) || slope == 0 || !isfinite(inter)) {
         slope = 1;
         inter = 0;
     }
     for (size_t i = 0; i < (size_t)h.nvox3; i++)
-        v->data[i] =
-            (float)(voxel_value(data, i, h.datatype, h.dt->bytes, h.swapped) * slope + inter);
-    free(data);
+        v->data[i] = (float)(voxel_value(data, i, nim->datatype) * slope + inter);
     const char *uname;
-    double f = units_factor(h.xyzt_units, &uname);
-    set_affine(v, &h, f);
+    double f = units_factor(nim->xyz_units, &uname);
+    if (set_affine(v, nim, &h, f)) {
+        set_err(err, errlen, "%s: the %s affine is not finite in mm", path, v->xform);
+        solver_volume_free(v);
+        goto fail;
+    }
     snprintf(v->source, sizeof v->source, "%s", path);
     if (info)
-        fill_info(info, &h, gz, slope, inter, f, uname);
+        fill_info(info, &h, nim, gz, slope, inter, f, uname);
     *out = v;
-    return 0;
+    rc = 0;
+fail:
+    free(data);
+    nifti_image_free(nim);
+    return rc;
 }
 
 /* ---- DICOM through dcm2niix ---- */
@@ -978,21 +911,7 @@ int cli_load_volume(const char *path, solver_volume **out)
     return 0;
 }
 
-/* ---- writing ---- */
-
-static void put_u(unsigned char *b, size_t off, uint64_t v, int n)
-{
-    for (int i = 0; i < n; i++)
-        b[off + (size_t)i] = (unsigned char)(v >> (8 * i));
-}
-static void put_i16(unsigned char *b, size_t off, int v) { put_u(b, off, (uint16_t)(int16_t)v, 2); }
-static void put_f32(unsigned char *b, size_t off, double d)
-{
-    float f = (float)d;
-    uint32_t u;
-    memcpy(&u, &f, sizeof u);
-    put_u(b, off, u, 4);
-}
+/* ---- writing through nifticlib ---- */
 
 /* True when the columns of A's 3x3 part are orthogonal (a rotation times a scale). */
 static bool is_rotation_scale(const double *a, const double *s)
@@ -1011,96 +930,6 @@ static bool is_rotation_scale(const double *a, const double *s)
     return true;
 }
 
-/* The NIfTI quaternion (b, c, d; a >= 0 implied) and qfac of A = R diag(s) [diag(1,1,qfac)],
- * A's columns orthogonal with norms s. */
-static void rotation_to_quatern(const double *a, const double *s, double *qb, double *qc,
-                                double *qd, double *qfac)
-{
-    double r[3][3];
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++)
-            r[i][j] = a[i * 4 + j] / s[j];
-    double det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) -
-                 r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0]) +
-                 r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
-    *qfac = det < 0 ? -1 : 1;
-    if (det < 0)
-        for (int i = 0; i < 3; i++)
-            r[i][2] = -r[i][2];
-    double tr = r[0][0] + r[1][1] + r[2][2], qa, b, c, d;
-    if (tr > 0) {
-        qa = 0.5 * sqrt(1 + tr);
-        b = (r[2][1] - r[1][2]) / (4 * qa);
-        c = (r[0][2] - r[2][0]) / (4 * qa);
-        d = (r[1][0] - r[0][1]) / (4 * qa);
-    } else if (r[0][0] >= r[1][1] && r[0][0] >= r[2][2]) {
-        b = 0.5 * sqrt(1 + r[0][0] - r[1][1] - r[2][2]);
-        qa = (r[2][1] - r[1][2]) / (4 * b);
-        c = (r[0][1] + r[1][0]) / (4 * b);
-        d = (r[0][2] + r[2][0]) / (4 * b);
-    } else if (r[1][1] >= r[2][2]) {
-        c = 0.5 * sqrt(1 + r[1][1] - r[0][0] - r[2][2]);
-        qa = (r[0][2] - r[2][0]) / (4 * c);
-        b = (r[0][1] + r[1][0]) / (4 * c);
-        d = (r[1][2] + r[2][1]) / (4 * c);
-    } else {
-        d = 0.5 * sqrt(1 + r[2][2] - r[0][0] - r[1][1]);
-        qa = (r[1][0] - r[0][1]) / (4 * d);
-        b = (r[0][2] + r[2][0]) / (4 * d);
-        c = (r[1][2] + r[2][1]) / (4 * d);
-    }
-    double sign = qa < 0 ? -1 : 1; /* NIfTI stores the quaternion with a >= 0 */
-    *qb = sign * b;
-    *qc = sign * c;
-    *qd = sign * d;
-}
-
-/* The 348-byte header plus the 4-byte extension flag (no extensions). */
-static void build_header(unsigned char *b, const solver_volume *v, int code, int bytes)
-{
-    memset(b, 0, HDR1_SIZE + 4);
-    put_u(b, 0, HDR1_SIZE, 4);
-    put_i16(b, 40, 3);
-    put_i16(b, 42, (int)v->nx);
-    put_i16(b, 44, (int)v->ny);
-    put_i16(b, 46, (int)v->nz);
-    for (int i = 4; i < 8; i++)
-        put_i16(b, 40 + 2 * (size_t)i, 1);
-    put_i16(b, 70, code);
-    put_i16(b, 72, 8 * bytes);
-    double s[3];
-    for (int c = 0; c < 3; c++) {
-        double q = 0;
-        for (int r = 0; r < 3; r++)
-            q += v->vox2world[r * 4 + c] * v->vox2world[r * 4 + c];
-        s[c] = sqrt(q);
-    }
-    const double *a = v->vox2world;
-    double qfac = 1;
-    double qb = 0, qc = 0, qd = 0;
-    bool rot = is_rotation_scale(a, s);
-    if (rot)
-        rotation_to_quatern(a, s, &qb, &qc, &qd, &qfac);
-    put_f32(b, 76, qfac);
-    for (int c = 0; c < 3; c++)
-        put_f32(b, 80 + 4 * (size_t)c, s[c] > 0 ? s[c] : 1);
-    put_f32(b, 108, HDR1_SIZE + 4);
-    put_f32(b, 112, 1); /* scl_slope */
-    put_f32(b, 116, 0); /* scl_inter */
-    b[123] = NIFTI_UNITS_MM;
-    memcpy(b + 148, "bonecap", 7); /* descrip */
-    put_i16(b, 252, rot ? NIFTI_XFORM_SCANNER_ANAT : NIFTI_XFORM_UNKNOWN);
-    put_i16(b, 254, NIFTI_XFORM_SCANNER_ANAT);
-    put_f32(b, 256, qb);
-    put_f32(b, 260, qc);
-    put_f32(b, 264, qd);
-    for (int r = 0; r < 3; r++)
-        put_f32(b, 268 + 4 * (size_t)r, a[r * 4 + 3]);
-    for (int i = 0; i < 12; i++)
-        put_f32(b, 280 + 4 * (size_t)i, a[i]);
-    memcpy(b + 344, "n+1", 4);
-}
-
 static double clampd(double x, double lo, double hi)
 {
     if (!(x == x))
@@ -1108,72 +937,153 @@ static double clampd(double x, double lo, double hi)
     return x < lo ? lo : x > hi ? hi : x;
 }
 
-/* The voxels in the file's type and byte order (little-endian). */
-static unsigned char *encode_data(const solver_volume *v, int dtype, size_t n, size_t *len)
+/* The voxels in the file's type, host byte order (nifticlib records the order). */
+static void *encode_data(const solver_volume *v, int dtype, size_t n)
 {
     int bytes = dtype == CLI_NIFTI_UINT8 ? 1 : dtype == CLI_NIFTI_INT16 ? 2 : 4;
     unsigned char *d = malloc(n * (size_t)bytes);
     if (!d)
         return NULL;
+    if (dtype == CLI_NIFTI_FLOAT32) {
+        memcpy(d, v->data, n * sizeof(float));
+        return d;
+    }
     for (size_t i = 0; i < n; i++) {
-        double x = v->data[i];
+        double x = nearbyint(v->data[i]);
         if (dtype == CLI_NIFTI_UINT8) {
-            d[i] = (unsigned char)clampd(nearbyint(x), 0, 255);
-        } else if (dtype == CLI_NIFTI_INT16) {
-            put_u(d, 2 * i, (uint16_t)(int16_t)clampd(nearbyint(x), -32768, 32767), 2);
+            d[i] = (unsigned char)clampd(x, 0, 255);
         } else {
-            uint32_t u;
-            memcpy(&u, &v->data[i], sizeof u);
-            put_u(d, 4 * i, u, 4);
+            int16_t s = (int16_t)clampd(x, -32768, 32767);
+            memcpy(d + 2 * i, &s, 2);
         }
     }
-    *len = n * (size_t)bytes;
     return d;
 }
 
-static int write_bytes(int fd, bool gz, const unsigned char *hdr, size_t hlen,
-                       const unsigned char *data, size_t dlen)
+/* Sets nim's geometry from vox2world: the sform always (code 1), the qform (code 1) through
+ * nifticlib's nifti_dmat44_to_quatern when the columns are orthogonal, pixdim the column
+ * lengths, units mm. */
+static void set_nim_geometry(nifti_image *nim, const double *a)
 {
-    if (gz) {
-        gzFile z = gzdopen(fd, "wb6");
-        if (!z) {
-            close(fd);
-            return -1;
-        }
-        bool ok = gzwrite(z, hdr, (unsigned)hlen) == (int)hlen;
-        for (size_t off = 0; ok && off < dlen;) {
-            size_t n = dlen - off > (1u << 24) ? (1u << 24) : dlen - off;
-            ok = gzwrite(z, data + off, (unsigned)n) == (int)n;
-            off += n;
-        }
-        return (gzclose_w(z) == Z_OK && ok) ? 0 : -1;
+    nifti_dmat44 m;
+    memset(&m, 0, sizeof m);
+    for (int r = 0; r < 3; r++)
+        for (int c = 0; c < 4; c++)
+            m.m[r][c] = a[r * 4 + c];
+    m.m[3][3] = 1;
+    double s[3];
+    for (int c = 0; c < 3; c++)
+        s[c] = sqrt(a[c] * a[c] + a[4 + c] * a[4 + c] + a[8 + c] * a[8 + c]);
+    nim->sform_code = NIFTI_XFORM_SCANNER_ANAT;
+    nim->sto_xyz = m;
+    nim->sto_ijk = nifti_dmat44_inverse(m);
+    nim->dx = nim->pixdim[1] = s[0];
+    nim->dy = nim->pixdim[2] = s[1];
+    nim->dz = nim->pixdim[3] = s[2];
+    nim->qfac = 1;
+    nim->quatern_b = nim->quatern_c = nim->quatern_d = 0;
+    nim->qoffset_x = a[3];
+    nim->qoffset_y = a[7];
+    nim->qoffset_z = a[11];
+    nim->qform_code = NIFTI_XFORM_UNKNOWN;
+    if (is_rotation_scale(a, s)) {
+        double dx, dy, dz;
+        nifti_dmat44_to_quatern(m, &nim->quatern_b, &nim->quatern_c, &nim->quatern_d,
+                                &nim->qoffset_x, &nim->qoffset_y, &nim->qoffset_z, &dx, &dy, &dz,
+                                &nim->qfac);
+        nim->qform_code = NIFTI_XFORM_SCANNER_ANAT;
+        nim->qto_xyz = m;
+        nim->qto_ijk = nim->sto_ijk;
     }
-    FILE *f = fdopen(fd, "wb");
-    if (!f) {
-        close(fd);
-        return -1;
-    }
-    bool ok = fwrite(hdr, 1, hlen, f) == hlen && fwrite(data, 1, dlen, f) == dlen &&
-              fflush(f) == 0 && fsync(fileno(f)) == 0;
-    return (fclose(f) == 0 && ok) ? 0 : -1;
+    nim->pixdim[0] = nim->qfac;
+    nim->xyz_units = NIFTI_UNITS_MM;
+    nim->time_units = NIFTI_UNITS_UNKNOWN;
 }
 
-int cli_volume_write(const char *path, const solver_volume *v, int dtype, char *err, size_t errlen)
+/* A NIfTI-1 single-file image of v for nifticlib to write to fname; data is taken (freed with
+ * the image). NULL when out of memory. */
+static nifti_image *make_nim(const solver_volume *v, int code, void *data, const char *fname)
+{
+    const int64_t dims[8] = {3, (int64_t)v->nx, (int64_t)v->ny, (int64_t)v->nz, 1, 1, 1, 1};
+    nifti_image *nim = nifti_make_new_nim(dims, code, 0);
+    if (!nim) {
+        free(data);
+        return NULL;
+    }
+    nim->data = data;
+    nim->nifti_type = NIFTI_FTYPE_NIFTI1_1;
+    nim->scl_slope = 1;
+    nim->scl_inter = 0;
+    snprintf(nim->descrip, sizeof nim->descrip, "bonecap");
+    set_nim_geometry(nim, v->vox2world);
+    if (nifti_set_filenames(nim, fname, 0, 1)) {
+        nifti_image_free(nim);
+        return NULL;
+    }
+    return nim;
+}
+
+/* nifticlib writes nim (header and data) to its fname; 0 when every call reported success
+ * and the file is on disk (fsync). */
+static int nim_write(nifti_image *nim)
+{
+    nifti_quiet();
+    /* 1: write the data, 2: leave the file open, so a failed close is seen. */
+    znzFile fp = nifti_image_write_hdr_img(nim, 3, "wb");
+    if (znz_isnull(fp))
+        return -1;
+    if (znzclose(fp) != 0)
+        return -1;
+    int fd = open(nim->fname, O_RDONLY);
+    if (fd < 0)
+        return -1;
+    int rc = fsync(fd);
+    return close(fd) == 0 && rc == 0 ? 0 : -1;
+}
+
+/* path + ".tmpXXXXXX" + the extension nifticlib needs to choose the format, created empty
+ * (mode 0644). Returns a malloc'd name or NULL with err. */
+static char *make_temp(const char *path, bool gz, char *err, size_t errlen)
+{
+    const char *ext = gz ? ".nii.gz" : ".nii";
+    size_t plen = strlen(path) + 32;
+    char *tmp = malloc(plen);
+    if (!tmp) {
+        set_err(err, errlen, "%s: out of memory", path);
+        return NULL;
+    }
+    snprintf(tmp, plen, "%s.tmpXXXXXX%s", path, ext);
+    int fd = mkstemps(tmp, (int)strlen(ext));
+    if (fd < 0) {
+        set_err(err, errlen, "%s: cannot create %s: %s", path, tmp, strerror(errno));
+        free(tmp);
+        return NULL;
+    }
+    if (fchmod(fd, 0644) != 0 || close(fd) != 0) {
+        set_err(err, errlen, "%s: cannot create %s: %s", path, tmp, strerror(errno));
+        unlink(tmp);
+        free(tmp);
+        return NULL;
+    }
+    return tmp;
+}
+
+static int check_write_args(const char *path, const solver_volume *v, int dtype, int *code,
+                            char *err, size_t errlen)
 {
     if (!path || !v || !v->data) {
         set_err(err, errlen, "%s: nothing to write", path ? path : "(null)");
         return -1;
     }
-    bool gz = has_suffix(path, ".nii.gz");
-    if (!gz && !has_suffix(path, ".nii")) {
+    if (!has_suffix(path, ".nii.gz") && !has_suffix(path, ".nii")) {
         set_err(err, errlen, "%s: the name must end in .nii or .nii.gz", path);
         return -1;
     }
-    int code = dtype == CLI_NIFTI_FLOAT32 ? DT_FLOAT32
-               : dtype == CLI_NIFTI_UINT8 ? DT_UINT8
-               : dtype == CLI_NIFTI_INT16 ? DT_INT16
-                                          : 0;
-    if (!code) {
+    *code = dtype == CLI_NIFTI_FLOAT32 ? DT_FLOAT32
+            : dtype == CLI_NIFTI_UINT8 ? DT_UINT8
+            : dtype == CLI_NIFTI_INT16 ? DT_INT16
+                                       : 0;
+    if (!*code) {
         set_err(err, errlen, "%s: unknown output type %d", path, dtype);
         return -1;
     }
@@ -1189,41 +1099,55 @@ int cli_volume_write(const char *path, const solver_volume *v, int dtype, char *
                 path);
         return -1;
     }
-    unsigned char hdr[HDR1_SIZE + 4];
-    size_t dlen;
-    build_header(hdr, v, code, dtype == CLI_NIFTI_UINT8 ? 1 : dtype == CLI_NIFTI_INT16 ? 2 : 4);
-    unsigned char *data = encode_data(v, dtype, v->nx * v->ny * v->nz, &dlen);
+    return 0;
+}
+
+int cli_volume_write(const char *path, const solver_volume *v, int dtype, char *err, size_t errlen)
+{
+    int code;
+    if (check_write_args(path, v, dtype, &code, err, errlen))
+        return -1;
+    bool gz = has_suffix(path, ".nii.gz");
+    void *data = encode_data(v, dtype, v->nx * v->ny * v->nz);
     if (!data) {
         set_err(err, errlen, "%s: out of memory", path);
         return -1;
     }
-    int rc = -1;
-    size_t plen = strlen(path) + 16;
-    char *tmp = malloc(plen);
+    char *tmp = make_temp(path, gz, err, errlen);
     if (!tmp) {
+        free(data);
+        return -1;
+    }
+    int rc = -1;
+    nifti_image *nim = make_nim(v, code, data, tmp);
+    if (!nim) {
         set_err(err, errlen, "%s: out of memory", path);
         goto fail;
     }
-    snprintf(tmp, plen, "%s.tmpXXXXXX", path);
-    int fd = mkstemp(tmp);
-    if (fd < 0) {
-        set_err(err, errlen, "%s: cannot create %s: %s", path, tmp, strerror(errno));
+    errno = 0;
+    if (nim_write(nim) != 0) {
+        set_err(err, errlen, "%s: write error on %s: %s", path, tmp,
+                errno ? strerror(errno) : "nifticlib reported a failure");
         goto fail;
     }
-    if (fchmod(fd, 0644) != 0 || write_bytes(fd, gz, hdr, sizeof hdr, data, dlen) != 0) {
-        set_err(err, errlen, "%s: write error: %s", path, errno ? strerror(errno) : "short write");
-        unlink(tmp);
+    /* What goes into place must pass our own reader's checks (size, gzip trailer). */
+    nii_hdr h;
+    bool zgz;
+    char why[512];
+    if (precheck_file(tmp, &h, &zgz, why, sizeof why)) {
+        set_err(err, errlen, "%s: the file nifticlib wrote does not check: %s", path, why);
         goto fail;
     }
     if (rename(tmp, path) != 0) {
         set_err(err, errlen, "%s: cannot rename %s into place: %s", path, tmp, strerror(errno));
-        unlink(tmp);
         goto fail;
     }
     rc = 0;
 fail:
+    if (rc)
+        unlink(tmp);
     free(tmp);
-    free(data);
+    nifti_image_free(nim);
     return rc;
 }
 

@@ -9,6 +9,8 @@
 #include <stdint.h>
 #include <cmocka.h>
 
+#include <fcntl.h>
+
 #include <jansson.h>
 #include <math.h>
 #include <stdio.h>
@@ -90,12 +92,50 @@ static void assert_affine_close(const solver_volume *a, const double *b, double 
     }
 }
 
+/* Sends stderr to tmpdir/stderr.log until quiet_end, which fails the test if anything was
+ * printed there: nifticlib must stay quiet whatever the file. */
+static int quiet_begin(void)
+{
+    char log[128];
+    snprintf(log, sizeof log, "%s/stderr.log", tmpdir);
+    fflush(stderr);
+    int saved = dup(2);
+    int fd = open(log, O_WRONLY | O_CREAT | O_TRUNC, 0600);
+    assert_true(saved >= 0 && fd >= 0);
+    assert_int_equal(dup2(fd, 2), 2);
+    assert_int_equal(close(fd), 0);
+    return saved;
+}
+
+static void quiet_end(int saved, const char *what)
+{
+    char log[128];
+    snprintf(log, sizeof log, "%s/stderr.log", tmpdir);
+    fflush(stderr);
+    assert_int_equal(dup2(saved, 2), 2);
+    assert_int_equal(close(saved), 0);
+    size_t len;
+    char *s = tu_slurp(NULL, log, &len);
+    if (len)
+        fail_msg("%s printed %zu bytes to stderr: %s", what, len, s);
+    free(s);
+}
+
+/* cli_volume_read, checked to print nothing. */
+static int read_quiet(const char *path, solver_volume **v, char *err, size_t errlen)
+{
+    int saved = quiet_begin();
+    int rc = cli_volume_read(path, v, err, errlen);
+    quiet_end(saved, path);
+    return rc;
+}
+
 /* Reads a file expected to be good. */
 static solver_volume *read_ok(const char *path)
 {
     solver_volume *v = NULL;
     char err[1024] = "";
-    if (cli_volume_read(path, &v, err, sizeof err))
+    if (read_quiet(path, &v, err, sizeof err))
         fail_msg("reading %s: %s", path, err);
     assert_non_null(v);
     return v;
@@ -107,7 +147,7 @@ static void read_bad(const char *path, const char *needle)
     solver_volume *sentinel = (solver_volume *)&sentinel;
     solver_volume *v = sentinel;
     char err[1024] = "";
-    int rc = cli_volume_read(path, &v, err, sizeof err);
+    int rc = read_quiet(path, &v, err, sizeof err);
     if (rc != -1)
         fail_msg("%s was read (rc %d), expected an error with \"%s\"", path, rc, needle);
     assert_ptr_equal(v, sentinel);
@@ -119,7 +159,10 @@ static void read_bad(const char *path, const char *needle)
 static void write_ok(const char *path, const solver_volume *v, int dtype)
 {
     char err[1024] = "";
-    if (cli_volume_write(path, v, dtype, err, sizeof err))
+    int saved = quiet_begin();
+    int rc = cli_volume_write(path, v, dtype, err, sizeof err);
+    quiet_end(saved, path);
+    if (rc)
         fail_msg("writing %s: %s", path, err);
 }
 
@@ -617,6 +660,10 @@ static void test_random_corruptions_never_crash_and_header_or_gz_ones_are_refuse
                 size_t at =
                     !gz && t % 3 == 0 ? checked[lcg(&seed) % 12] : lo + lcg(&seed) % (len - lo);
                 c[at] ^= (char)(1u << (lcg(&seed) % 8));
+                /* The last byte of the deflate data (before the 8-byte trailer) ends in
+                 * padding bits after the end-of-block code, which no decoder sees. */
+                if (gz && at == len - 9)
+                    must_fail = false;
                 if (!gz && t % 3 == 0)
                     break;
             }
@@ -629,7 +676,7 @@ static void test_random_corruptions_never_crash_and_header_or_gz_ones_are_refuse
             tried++;
             solver_volume *w = NULL;
             char err[1024] = "";
-            int rc = cli_volume_read(q, &w, err, sizeof err);
+            int rc = read_quiet(q, &w, err, sizeof err);
             assert_true(rc == 0 || rc == -1);
             if (rc == 0 && must_fail)
                 fail_msg("trial %d: a corrupted %s was read", t, q);
