@@ -35,6 +35,10 @@
 #define GROWTH_MAX 2.5   /* a region larger than this times the previous one leaked */
 #define MIN_BODY_PX 16   /* a body region smaller than this is noise */
 #define CLIP_MM 2.0      /* a section reaches at most this (or one slice spacing) past the last */
+#define OPEN_MM 2.0      /* strands thinner than twice this are cut from a section */
+#define OPEN_FRAC 0.3    /* ... and never more than this fraction of its equivalent radius */
+#define CLOSE_MM 2.0     /* gaps and notches narrower than twice this are closed */
+#define LEAK_GROWTH 1.6  /* a section this much larger than the last is checked for a leak */
 
 typedef struct seg_ctx {
     size_t W, H, ns, wh;    /* plane size, number of slices, W * H */
@@ -53,6 +57,11 @@ typedef struct seg_ctx {
     int32_t *cc;    /* wh component labels */
     size_t *ccsize; /* wh / 2 + 2 */
     float *tmp;     /* wh */
+    /* morphology workspace */
+    uint8_t *m3, *m4;
+    float *d2;        /* wh squared distances */
+    double *lf, *lz;  /* one line: max(W, H, ns) + 1 */
+    size_t *lv;       /* one line: max(W, H, ns) */
 } seg_ctx;
 
 static void err_msg(solver_error *err, const char *fmt, ...)
@@ -280,6 +289,118 @@ static void fill_spans(uint8_t *mask, size_t W, size_t H, uint8_t *tmp)
     }
 }
 
+/* ---- morphology: exact Euclidean distances in mm ----
+ *
+ * Erosion, dilation, opening and closing by a disc (a ball in 3-D) of
+ * radius r mm are thresholds of the squared Euclidean distance transform,
+ * computed exactly and separably (one lower envelope of parabolas per line,
+ * each axis with its own pixel size, so anisotropic voxels give round
+ * structuring elements). Only a window around the mask is transformed; a
+ * feature outside the window does not exist, so a mask cut by the window
+ * (the field of view) is not eroded at the cut. */
+
+#define DT_BIG 1e20
+
+/* Squared distance transform of one line of n samples at stride st of d
+ * (in: 0 at a feature, DT_BIG elsewhere; out: squared mm to the nearest
+ * feature along the lines done so far), sample spacing h mm. f, z (n + 1)
+ * and v (n) are workspace. */
+static void edt_line(float *d, size_t n, size_t st, double h, double *f, double *z, size_t *v)
+{
+    for (size_t q = 0; q < n; q++)
+        f[q] = d[q * st];
+    size_t k = 0;
+    v[0] = 0;
+    z[0] = -INFINITY;
+    z[1] = INFINITY;
+    for (size_t q = 1; q < n; q++) {
+        double xq = (double)q * h, s;
+        for (;;) {
+            double xr = (double)v[k] * h;
+            s = ((f[q] + xq * xq) - (f[v[k]] + xr * xr)) / (2 * (xq - xr));
+            if (s > z[k] || k == 0)
+                break;
+            k--;
+        }
+        k++;
+        v[k] = q;
+        z[k] = s;
+        z[k + 1] = INFINITY;
+    }
+    k = 0;
+    for (size_t q = 0; q < n; q++) {
+        double xq = (double)q * h;
+        while (z[k + 1] < xq)
+            k++;
+        double e = xq - (double)v[k] * h;
+        d[q * st] = (float)(e * e + f[v[k]]);
+    }
+}
+
+/* A window of the plane, [x0, x1) x [y0, y1); empty when x0 >= x1. */
+typedef struct win2 {
+    size_t x0, x1, y0, y1;
+} win2;
+
+/* The bounding box of m grown by r_mm (plus two pixels), clipped to the plane. */
+static win2 mask_window(const seg_ctx *c, const uint8_t *m, double r_mm)
+{
+    win2 w = {c->W, 0, c->H, 0};
+    for (size_t y = 0; y < c->H; y++)
+        for (size_t x = 0; x < c->W; x++)
+            if (m[y * c->W + x]) {
+                w.x0 = x < w.x0 ? x : w.x0;
+                w.x1 = x + 1 > w.x1 ? x + 1 : w.x1;
+                w.y0 = y < w.y0 ? y : w.y0;
+                w.y1 = y + 1 > w.y1 ? y + 1 : w.y1;
+            }
+    if (w.x0 >= w.x1)
+        return w;
+    size_t mu = (size_t)ceil(r_mm / c->du) + 2, mv = (size_t)ceil(r_mm / c->dv) + 2;
+    w.x0 = w.x0 > mu ? w.x0 - mu : 0;
+    w.y0 = w.y0 > mv ? w.y0 - mv : 0;
+    w.x1 = w.x1 + mu < c->W ? w.x1 + mu : c->W;
+    w.y1 = w.y1 + mv < c->H ? w.y1 + mv : c->H;
+    return w;
+}
+
+/* c->d2 over window w: squared mm from each pixel to the nearest pixel of
+ * the window where (m != 0) == want. */
+static void dist2(seg_ctx *c, const uint8_t *m, int want, win2 w)
+{
+    size_t W = c->W;
+    for (size_t y = w.y0; y < w.y1; y++)
+        for (size_t x = w.x0; x < w.x1; x++)
+            c->d2[y * W + x] = ((m[y * W + x] != 0) == want) ? 0.0f : (float)DT_BIG;
+    for (size_t y = w.y0; y < w.y1; y++)
+        edt_line(c->d2 + y * W + w.x0, w.x1 - w.x0, 1, c->du, c->lf, c->lz, c->lv);
+    for (size_t x = w.x0; x < w.x1; x++)
+        edt_line(c->d2 + w.y0 * W + x, w.y1 - w.y0, W, c->dv, c->lf, c->lz, c->lv);
+}
+
+/* Erodes (dilates) m by a disc of r mm inside window w. */
+static void erode2(seg_ctx *c, uint8_t *m, double r, win2 w)
+{
+    if (w.x0 >= w.x1)
+        return;
+    dist2(c, m, 0, w);
+    float r2 = (float)(r * r * (1 + 1e-6));
+    for (size_t y = w.y0; y < w.y1; y++)
+        for (size_t x = w.x0; x < w.x1; x++)
+            m[y * c->W + x] = m[y * c->W + x] && c->d2[y * c->W + x] > r2;
+}
+
+static void dilate2(seg_ctx *c, uint8_t *m, double r, win2 w)
+{
+    if (w.x0 >= w.x1)
+        return;
+    dist2(c, m, 1, w);
+    float r2 = (float)(r * r * (1 + 1e-6));
+    for (size_t y = w.y0; y < w.y1; y++)
+        for (size_t x = w.x0; x < w.x1; x++)
+            m[y * c->W + x] = c->d2[y * c->W + x] <= r2;
+}
+
 static size_t mask_count(const uint8_t *m, size_t n)
 {
     size_t k = 0;
@@ -418,6 +539,12 @@ static void ctx_fini(seg_ctx *c)
     free(c->cc);
     free(c->ccsize);
     free(c->tmp);
+    free(c->m3);
+    free(c->m4);
+    free(c->d2);
+    free(c->lf);
+    free(c->lz);
+    free(c->lv);
 }
 
 static int ctx_init(seg_ctx *c, const solver_volume *img, int axis)
@@ -455,6 +582,18 @@ static int ctx_init(seg_ctx *c, const solver_volume *img, int axis)
     c->cc = malloc(c->wh * sizeof *c->cc);
     c->ccsize = malloc((c->wh / 2 + 2) * sizeof *c->ccsize);
     c->tmp = malloc(c->wh * sizeof *c->tmp);
+    size_t nl = c->W > c->H ? c->W : c->H;
+    nl = (nl > c->ns ? nl : c->ns) + 1;
+    c->m3 = malloc(c->wh);
+    c->m4 = malloc(c->wh);
+    c->d2 = malloc(c->wh * sizeof *c->d2);
+    c->lf = malloc(nl * sizeof *c->lf);
+    c->lz = malloc(nl * sizeof *c->lz);
+    c->lv = malloc(nl * sizeof *c->lv);
+    if (!c->m3 || !c->m4 || !c->d2 || !c->lf || !c->lz || !c->lv) {
+        ctx_fini(c);
+        return SOLVER_ENOMEM;
+    }
     if (!c->sm || !c->body || !c->lab || !c->med || !c->q13 || !c->q23 || !c->m0 || !c->m1 ||
         !c->m2 || !c->prev || !c->cur || !c->start || !c->integ || !c->queue || !c->cc ||
         !c->ccsize || !c->tmp) {
@@ -528,6 +667,33 @@ static void body_pass(seg_ctx *c, hist_range r, size_t *hist)
 
 /* ---- THRESHOLD ---- */
 
+static float raw_at(const seg_ctx *c, size_t s, size_t x, size_t y);
+
+/* Dark marrow: the thin bright lines around it (cartilage, the signal of
+ * the periosteum) are a barrier the 3x3 median blurs into gaps. A pixel of
+ * the unsmoothed slice above level, or 4-adjacent to one, is no candidate:
+ * a line up to two pixels thin and broken by gaps of up to two pixels still
+ * separates the marrow from the dark fat beyond it. */
+static void cut_barrier(seg_ctx *c, size_t s, float level, uint8_t *cand)
+{
+    size_t W = c->W, H = c->H;
+    for (size_t y = 0; y < H; y++)
+        for (size_t x = 0; x < W; x++) {
+            size_t p = y * W + x;
+            if (!cand[p])
+                continue;
+            int hit = raw_at(c, s, x, y) > level;
+            hit = hit || (x > 0 && raw_at(c, s, x - 1, y) > level);
+            hit = hit || (x + 1 < W && raw_at(c, s, x + 1, y) > level);
+            hit = hit || (y > 0 && raw_at(c, s, x, y - 1) > level);
+            hit = hit || (y + 1 < H && raw_at(c, s, x, y + 1) > level);
+            if (hit)
+                cand[p] = 2;
+        }
+    for (size_t p = 0; p < c->wh; p++)
+        cand[p] = cand[p] == 1;
+}
+
 /* The candidate region nearest seed (pixel coordinates) in slice s, holes
  * filled, into out; *dist_mm is the seed's distance to it. Returns its area
  * (0 when there is no candidate left). */
@@ -549,6 +715,8 @@ static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int d
         int in = (!has_body || b[p]) && !taken[p];
         cand[p] = in && (dark ? pl[p] <= t : pl[p] >= t);
     }
+    if (dark)
+        cut_barrier(c, s, half, cand);
     /* integral image: integ[(y + 1) * (W + 1) + x + 1] = candidates in [0..x] x [0..y] */
     int32_t *I = c->integ;
     size_t W1 = W + 1;
@@ -810,6 +978,7 @@ typedef struct bone_state {
     int dark;
     float ref; /* the bone's intensity at the seed (smoothed 3x3 mean) */
     size_t first, last, overlap;
+    size_t rollbacks; /* slices redone after a sudden growth */
 } bone_state;
 
 static size_t find_region(seg_ctx *c, size_t s, const double seed[2], const bone_state *bs,
@@ -847,6 +1016,110 @@ static size_t keep_nearest(seg_ctx *c, uint8_t *m, const double seed[2])
     size_t n = flood(m, 1, c->W, c->H, bp, c->m0, c->queue);
     memcpy(m, c->m0, c->wh);
     return n;
+}
+
+/* Keeps the 4-connected part of m that overlaps ref most (ref NULL, or no
+ * part overlapping it: the part nearest seed). Returns its size. */
+static size_t keep_best(seg_ctx *c, uint8_t *m, const uint8_t *ref, const double seed[2])
+{
+    size_t W = c->W, H = c->H, wh = c->wh, n = 0;
+    if (!ref)
+        return keep_nearest(c, m, seed);
+    memset(c->cc, 0, wh * sizeof *c->cc);
+    for (size_t p = 0; p < wh; p++) {
+        if (!m[p] || c->cc[p])
+            continue;
+        n++;
+        size_t head = 0, tail = 0, over = 0;
+        c->queue[tail++] = p;
+        c->cc[p] = (int32_t)n;
+        while (head < tail) {
+            size_t q = c->queue[head++], x = q % W, y = q / W;
+            over += ref[q] != 0;
+            size_t nb[4];
+            int k = 0;
+            if (x > 0)
+                nb[k++] = q - 1;
+            if (x + 1 < W)
+                nb[k++] = q + 1;
+            if (y > 0)
+                nb[k++] = q - W;
+            if (y + 1 < H)
+                nb[k++] = q + W;
+            for (int i = 0; i < k; i++)
+                if (m[nb[i]] && !c->cc[nb[i]]) {
+                    c->cc[nb[i]] = (int32_t)n;
+                    c->queue[tail++] = nb[i];
+                }
+        }
+        c->ccsize[n] = over;
+    }
+    size_t best = 0, bo = 0;
+    for (size_t i = 1; i <= n; i++)
+        if (c->ccsize[i] > bo) {
+            bo = c->ccsize[i];
+            best = i;
+        }
+    if (!best)
+        return keep_nearest(c, m, seed);
+    size_t kept = 0;
+    for (size_t p = 0; p < wh; p++) {
+        m[p] = c->cc[p] == (int32_t)best;
+        kept += m[p];
+    }
+    return kept;
+}
+
+/* Cleans the raw region m of bone `label` in slice s: cut to within clip_mm
+ * of prev (a round bound: a section moves little between slices, a leak
+ * would not stop growing); opened by a disc of open_mm, keeping the opened
+ * part that overlaps prev most (or nearest the seed) and what of m lies
+ * within open_mm plus a pixel of it, so strands thinner than 2 open_mm
+ * (ligaments, a gap in the cortex into fat) are cut off but the bone's own
+ * outline is kept; then closed by a disc of CLOSE_MM within the pixels no
+ * other bone holds, and its holes filled. prev NULL in the seed slice.
+ * Returns the area left. */
+static size_t refine_slice(seg_ctx *c, size_t s, uint8_t label, uint8_t *m, const uint8_t *prev,
+                           const double seed[2], double clip_mm, double open_mm)
+{
+    size_t wh = c->wh;
+    const uint8_t *l = c->lab + s * wh;
+    uint8_t *t = c->m3;
+    double px = fmax(c->du, c->dv);
+    if (prev) {
+        memcpy(t, prev, wh);
+        dilate2(c, t, clip_mm, mask_window(c, t, clip_mm));
+        for (size_t p = 0; p < wh; p++)
+            m[p] = m[p] && t[p];
+    }
+    if (mask_count(m, wh) < MIN_AREA_PX)
+        return 0;
+    if (open_mm >= px) {
+        memcpy(t, m, wh);
+        erode2(c, t, open_mm, mask_window(c, t, 0));
+        if (mask_count(t, wh) >= MIN_AREA_PX) {
+            keep_best(c, t, prev, seed);
+            dilate2(c, t, open_mm + px, mask_window(c, t, open_mm + px));
+            for (size_t p = 0; p < wh; p++)
+                m[p] = m[p] && t[p];
+        }
+    }
+    if (keep_best(c, m, prev, seed) < MIN_AREA_PX)
+        return 0;
+    memcpy(t, m, wh);
+    win2 w = mask_window(c, t, CLOSE_MM);
+    dilate2(c, t, CLOSE_MM, w);
+    erode2(c, t, CLOSE_MM, w);
+    const uint8_t *b = c->body + s * wh;
+    int has_body = mask_count(b, wh) > 0;
+    for (size_t p = 0; p < wh; p++)
+        if (t[p] && (!has_body || b[p]) && (!l[p] || l[p] == label))
+            m[p] = 1;
+    fill_holes(m, c->W, c->H, c->m4, c->queue);
+    for (size_t p = 0; p < wh; p++)
+        if (l[p] && l[p] != label)
+            m[p] = 0;
+    return keep_best(c, m, prev, seed);
 }
 
 /* Writes region m of slice s as label. Pixels an earlier bone took stay
@@ -906,6 +1179,22 @@ static void clip_to_prev(seg_ctx *c, const uint8_t *prev, uint8_t *m, double mar
     }
 }
 
+/* The section of the bone in slice s from the previous one (prev) into out:
+ * SHELL cut to a box clip_mm past prev, THRESHOLD refined (refine_slice).
+ * Returns its area. */
+static size_t section(seg_ctx *c, size_t s, uint8_t label, const bone_state *bs,
+                      const uint8_t *prev, const double seed[2], double search_mm, double clip_mm,
+                      double open_mm, uint8_t *out)
+{
+    size_t area = find_region(c, s, seed, bs, search_mm, out);
+    if (area < MIN_AREA_PX)
+        return 0;
+    if (bs->method == SOLVER_SEG_THRESHOLD)
+        return refine_slice(c, s, label, out, prev, seed, clip_mm, open_mm);
+    clip_to_prev(c, prev, out, clip_mm);
+    return keep_nearest(c, out, seed);
+}
+
 /* Follows the bone from slice s0 (region in c->prev on entry) in direction
  * dir (+1 or -1) until the region vanishes, stops overlapping the previous
  * one or balloons. */
@@ -920,10 +1209,16 @@ static void track(seg_ctx *c, size_t s0, int dir, uint8_t label, bone_state *bs,
         double seed[2];
         centroid(c, prev, seed);
         double r_eq = sqrt((double)parea * c->du * c->dv / M_PI);
-        size_t area = find_region(c, s, seed, bs, fmax(3.0, 0.5 * r_eq), cur);
-        if (area >= MIN_AREA_PX) {
-            clip_to_prev(c, prev, cur, fmax(CLIP_MM, c->ds));
-            area = keep_nearest(c, cur, seed);
+        double search = fmax(3.0, 0.5 * r_eq), clip = fmax(CLIP_MM, c->ds);
+        double open = fmin(OPEN_MM, OPEN_FRAC * r_eq);
+        size_t area = section(c, s, label, bs, prev, seed, search, clip, open, cur);
+        /* a leak shows as a sudden growth: roll the slice back and redo it
+         * with the bound one pixel past the last section and twice the
+         * opening, which keeps a bone that really widens growing slowly */
+        if (area >= MIN_AREA_PX && bs->method == SOLVER_SEG_THRESHOLD &&
+            (double)area > LEAK_GROWTH * (double)parea + 4 * MIN_AREA_PX) {
+            area = section(c, s, label, bs, prev, seed, search, fmax(c->du, c->dv), 2 * open, cur);
+            bs->rollbacks++;
         }
         if (area < MIN_AREA_PX)
             break;
@@ -971,6 +1266,7 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
     bs->first = SIZE_MAX;
     bs->last = 0;
     bs->overlap = 0;
+    bs->rollbacks = 0;
     bs->dark = ic < m;
     bs->ref = ic;
     bs->method = bone->method;
@@ -1003,7 +1299,11 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
         }
     }
     uint8_t label = (uint8_t)(b + 1);
-    if ((area = commit(c, s0, reg, seed, label, bs)) == 0) {
+    if (bs->method == SOLVER_SEG_THRESHOLD) {
+        double r_eq = sqrt((double)area * c->du * c->dv / M_PI);
+        area = refine_slice(c, s0, label, reg, NULL, seed, 0, fmin(OPEN_MM, OPEN_FRAC * r_eq));
+    }
+    if (area < MIN_AREA_PX || (area = commit(c, s0, reg, seed, label, bs)) == 0) {
         err_msg(err, "bone %s: the seed (%g, %g, %g) is on a bone segmented before it", bone->name,
                 bone->seed[0], bone->seed[1], bone->seed[2]);
         return SOLVER_EMISSING;
@@ -1011,6 +1311,167 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
     track(c, s0, +1, label, bs, reg, area);
     track(c, s0, -1, label, bs, reg, area);
     return SOLVER_OK;
+}
+
+/* ---- the 3-D pass ---- */
+
+/* A box of the plane stack (x along u, y along v, z along slices). */
+typedef struct box3 {
+    size_t lo[3], hi[3], n[3];
+} box3;
+
+/* Squared distance transform over box b of d (b.n[0] * b.n[1] * b.n[2],
+ * 0 at features, DT_BIG elsewhere), each axis with its own spacing. */
+static void dist3(seg_ctx *c, float *d, const box3 *b)
+{
+    size_t nx = b->n[0], ny = b->n[1], nz = b->n[2];
+    for (size_t z = 0; z < nz; z++)
+        for (size_t y = 0; y < ny; y++)
+            edt_line(d + (z * ny + y) * nx, nx, 1, c->du, c->lf, c->lz, c->lv);
+    for (size_t z = 0; z < nz; z++)
+        for (size_t x = 0; x < nx; x++)
+            edt_line(d + z * ny * nx + x, ny, nx, c->dv, c->lf, c->lz, c->lv);
+    if (nz > 1)
+        for (size_t y = 0; y < ny; y++)
+            for (size_t x = 0; x < nx; x++)
+                edt_line(d + y * nx + x, nz, nx * ny, c->ds, c->lf, c->lz, c->lv);
+}
+
+/* Floods the 6-connected region of m value `from` containing start to
+ * value `to`. Returns its size. */
+static size_t flood3(uint8_t *m, const box3 *b, size_t start, uint8_t from, uint8_t to,
+                     uint32_t *q)
+{
+    size_t nx = b->n[0], nxy = nx * b->n[1], nv = nxy * b->n[2], head = 0, tail = 0;
+    if (m[start] != from)
+        return 0;
+    m[start] = to;
+    q[tail++] = (uint32_t)start;
+    while (head < tail) {
+        size_t p = q[head++], x = p % nx, y = (p / nx) % b->n[1], z = p / nxy;
+        size_t nb[6];
+        int k = 0;
+        if (x > 0)
+            nb[k++] = p - 1;
+        if (x + 1 < nx)
+            nb[k++] = p + 1;
+        if (y > 0)
+            nb[k++] = p - nx;
+        if (y + 1 < b->n[1])
+            nb[k++] = p + nx;
+        if (z > 0)
+            nb[k++] = p - nxy;
+        if (z + 1 < b->n[2])
+            nb[k++] = p + nxy;
+        for (int i = 0; i < k; i++)
+            if (nb[i] < nv && m[nb[i]] == from) {
+                m[nb[i]] = to;
+                q[tail++] = (uint32_t)nb[i];
+            }
+    }
+    return tail;
+}
+
+/* The 3-D clean-up of bone `label` in c->lab: closed by a ball of CLOSE_MM
+ * (notches and tunnels between slices, which the slice-by-slice tracking
+ * leaves, closed) within the voxels no other bone holds, enclosed cavities
+ * filled, and only the largest 6-connected part kept. Returns SOLVER_OK or
+ * SOLVER_ENOMEM (labels unchanged). */
+static int clean_3d(seg_ctx *c, uint8_t label)
+{
+    size_t dim[3] = {c->W, c->H, c->ns};
+    double sp[3] = {c->du, c->dv, c->ds};
+    box3 b = {{c->W, c->H, c->ns}, {0, 0, 0}, {0, 0, 0}};
+    for (size_t s = 0; s < c->ns; s++)
+        for (size_t p = 0; p < c->wh; p++)
+            if (c->lab[s * c->wh + p] == label) {
+                size_t at[3] = {p % c->W, p / c->W, s};
+                for (int a = 0; a < 3; a++) {
+                    b.lo[a] = at[a] < b.lo[a] ? at[a] : b.lo[a];
+                    b.hi[a] = at[a] + 1 > b.hi[a] ? at[a] + 1 : b.hi[a];
+                }
+            }
+    if (b.lo[0] >= b.hi[0])
+        return SOLVER_OK;
+    for (int a = 0; a < 3; a++) {
+        size_t mg = (size_t)ceil(CLOSE_MM / sp[a]) + 2;
+        b.lo[a] = b.lo[a] > mg ? b.lo[a] - mg : 0;
+        b.hi[a] = b.hi[a] + mg < dim[a] ? b.hi[a] + mg : dim[a];
+        b.n[a] = b.hi[a] - b.lo[a];
+    }
+    size_t nv = b.n[0] * b.n[1] * b.n[2];
+    if (nv > UINT32_MAX)
+        return SOLVER_OK;
+    uint8_t *m = malloc(nv);
+    float *d = malloc(nv * sizeof *d);
+    uint32_t *q = malloc(nv * sizeof *q);
+    int rc = SOLVER_ENOMEM;
+    if (!m || !d || !q)
+        goto fail;
+#define LAB(x, y, z)                                                                               \
+    c->lab[((z) + b.lo[2]) * c->wh + ((y) + b.lo[1]) * c->W + (x) + b.lo[0]]
+    size_t v = 0;
+    for (size_t z = 0; z < b.n[2]; z++)
+        for (size_t y = 0; y < b.n[1]; y++)
+            for (size_t x = 0; x < b.n[0]; x++, v++) {
+                m[v] = LAB(x, y, z) == label;
+                d[v] = m[v] ? 0.0f : (float)DT_BIG;
+            }
+    /* closing: dilate, then erode the dilation */
+    float r2 = (float)(CLOSE_MM * CLOSE_MM * (1 + 1e-6));
+    dist3(c, d, &b);
+    for (v = 0; v < nv; v++)
+        d[v] = d[v] <= r2 ? (float)DT_BIG : 0.0f;
+    dist3(c, d, &b);
+    v = 0;
+    for (size_t z = 0; z < b.n[2]; z++)
+        for (size_t y = 0; y < b.n[1]; y++)
+            for (size_t x = 0; x < b.n[0]; x++, v++) {
+                uint8_t l = LAB(x, y, z);
+                if (d[v] > r2 && (l == 0 || l == label))
+                    m[v] = 1;
+            }
+    /* cavities: background not reached from the box's faces */
+    v = 0;
+    for (size_t z = 0; z < b.n[2]; z++)
+        for (size_t y = 0; y < b.n[1]; y++)
+            for (size_t x = 0; x < b.n[0]; x++, v++)
+                if (!m[v] && (x == 0 || y == 0 || z == 0 || x + 1 == b.n[0] ||
+                              y + 1 == b.n[1] || z + 1 == b.n[2]))
+                    flood3(m, &b, v, 0, 2, q);
+    /* the largest 6-connected part */
+    size_t best = 0, bp = 0;
+    for (v = 0; v < nv; v++) {
+        if (m[v] == 0) {
+            m[v] = 1; /* a cavity */
+        }
+    }
+    for (v = 0; v < nv; v++)
+        if (m[v] == 1) {
+            size_t n = flood3(m, &b, v, 1, 3, q);
+            if (n > best) {
+                best = n;
+                bp = v;
+            }
+        }
+    flood3(m, &b, bp, 3, 4, q);
+    v = 0;
+    for (size_t z = 0; z < b.n[2]; z++)
+        for (size_t y = 0; y < b.n[1]; y++)
+            for (size_t x = 0; x < b.n[0]; x++, v++) {
+                uint8_t *l = &LAB(x, y, z);
+                if (m[v] == 4 && (*l == 0 || *l == label))
+                    *l = label;
+                else if (*l == label)
+                    *l = 0;
+            }
+#undef LAB
+    rc = SOLVER_OK;
+fail:
+    free(m);
+    free(d);
+    free(q);
+    return rc;
 }
 
 int solver_segment(const solver_volume *img, const solver_seg_bone *bones, size_t nbones,
@@ -1084,6 +1545,12 @@ int solver_segment(const solver_volume *img, const solver_seg_bone *bones, size_
         if (o->progress_cb)
             o->progress_cb((double)(b + 2) / (double)(nbones + 1), o->arg);
     }
+    for (size_t b = 0; b < nbones; b++)
+        if (bs[b].method == SOLVER_SEG_THRESHOLD && clean_3d(&c, (uint8_t)(b + 1)) != SOLVER_OK) {
+            rc = SOLVER_ENOMEM;
+            err_msg(err, "out of memory for the 3-D pass of bone %s", bones[b].name);
+            goto fail;
+        }
     solver_seg_report rp;
     memset(&rp, 0, sizeof rp);
     uint8_t skin = o->skin ? (uint8_t)(nbones + 1) : 0;
