@@ -59,9 +59,9 @@ typedef struct seg_ctx {
     float *tmp;     /* wh */
     /* morphology workspace */
     uint8_t *m3, *m4;
-    float *d2;        /* wh squared distances */
-    double *lf, *lz;  /* one line: max(W, H, ns) + 1 */
-    size_t *lv;       /* one line: max(W, H, ns) */
+    float *d2;       /* wh squared distances */
+    double *lf, *lz; /* one line: max(W, H, ns) + 1 */
+    size_t *lv;      /* one line: max(W, H, ns) */
 } seg_ctx;
 
 static void err_msg(solver_error *err, const char *fmt, ...)
@@ -1339,8 +1339,7 @@ static void dist3(seg_ctx *c, float *d, const box3 *b)
 
 /* Floods the 6-connected region of m value `from` containing start to
  * value `to`. Returns its size. */
-static size_t flood3(uint8_t *m, const box3 *b, size_t start, uint8_t from, uint8_t to,
-                     uint32_t *q)
+static size_t flood3(uint8_t *m, const box3 *b, size_t start, uint8_t from, uint8_t to, uint32_t *q)
 {
     size_t nx = b->n[0], nxy = nx * b->n[1], nv = nxy * b->n[2], head = 0, tail = 0;
     if (m[start] != from)
@@ -1408,8 +1407,7 @@ static int clean_3d(seg_ctx *c, uint8_t label)
     int rc = SOLVER_ENOMEM;
     if (!m || !d || !q)
         goto fail;
-#define LAB(x, y, z)                                                                               \
-    c->lab[((z) + b.lo[2]) * c->wh + ((y) + b.lo[1]) * c->W + (x) + b.lo[0]]
+#define LAB(x, y, z) c->lab[((z) + b.lo[2]) * c->wh + ((y) + b.lo[1]) * c->W + (x) + b.lo[0]]
     size_t v = 0;
     for (size_t z = 0; z < b.n[2]; z++)
         for (size_t y = 0; y < b.n[1]; y++)
@@ -1436,8 +1434,8 @@ static int clean_3d(seg_ctx *c, uint8_t label)
     for (size_t z = 0; z < b.n[2]; z++)
         for (size_t y = 0; y < b.n[1]; y++)
             for (size_t x = 0; x < b.n[0]; x++, v++)
-                if (!m[v] && (x == 0 || y == 0 || z == 0 || x + 1 == b.n[0] ||
-                              y + 1 == b.n[1] || z + 1 == b.n[2]))
+                if (!m[v] && (x == 0 || y == 0 || z == 0 || x + 1 == b.n[0] || y + 1 == b.n[1] ||
+                              z + 1 == b.n[2]))
                     flood3(m, &b, v, 0, 2, q);
     /* the largest 6-connected part */
     size_t best = 0, bp = 0;

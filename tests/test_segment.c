@@ -12,6 +12,8 @@
 #include <cmocka.h>
 
 #include "clients/nifti_io.h"
+#include "solver/isosurf.h"
+#include "solver/meshops.h"
 #include "solver/phantom.h"
 #include "solver/segment.h"
 #include "tests/testdata.h"
@@ -537,7 +539,7 @@ static void test_knee_femur_and_tibia(void **state)
 {
     (void)state;
     TD_REQUIRE();
-    char knee[1024], cmd[2048];
+    char knee[1024], cmd[1536];
     td_path(knee, sizeof knee, KNEE);
     tu_remove_tree(KNEE_DIR);
     assert_int_equal(system("mkdir -p " KNEE_DIR), 0);
@@ -558,8 +560,18 @@ static void test_knee_femur_and_tibia(void **state)
     assert_int_equal(lab->nz, 80);
     double vox_ml = 0.625 * 0.625 * 1.5 / 1000;
     const double seeds[2][3] = {{118, 120, 25}, {120, 200, 25}};
-    /* distal femur and proximal tibia within a 160 mm field of view */
-    const double ml_lo[2] = {50, 30}, ml_hi[2] = {400, 300};
+    /* The field of view is 160 mm (i, anterior-posterior) x 160 mm (j,
+     * superior-inferior) x 120 mm (k, medial-lateral); the joint line is
+     * near j = 160, so about 95 mm of femur and 60 mm of tibia are imaged.
+     * Upper bounds: the femoral condyle block (at most 85 x 65 x 45 mm,
+     * about 250 ml as a box) plus a 30 mm shaft over the remaining 50 mm
+     * (35 ml); the tibial plateau block (at most 85 x 60 x 40 mm, about
+     * 200 ml as a box). Anything more has leaked into the soft tissue, as
+     * the old tracking did. Lower bounds: the medial condyle and the shaft
+     * that are segmented today (about 70 ml, and 38 ml of tibia; the
+     * lateral compartment is lost, see docs/mri.d/segment.md, Limits); a
+     * bone half of that has lost its seed slice's section or its shaft. */
+    const double ml_lo[2] = {55, 30}, ml_hi[2] = {285, 200};
     double cw[2][3];
     for (int b = 0; b < 2; b++) {
         float l = (float)(b + 1);
@@ -582,6 +594,42 @@ static void test_knee_femur_and_tibia(void **state)
         if (b == 0)
             assert_true(area > 1200 && area < 3500);
         solver_volume_to_world(lab, c, cw[b]);
+        /* one closed surface, genus 0 or nearly (the old tracking left the
+         * femur at Euler -132 and the tibia at -226: tunnels of leaks) */
+        solver_mesh *mesh = NULL;
+        assert_int_equal(solver_isosurface(lab, l, &mesh, NULL), SOLVER_OK);
+        solver_mesh_topo topo;
+        assert_int_equal(solver_mesh_topology(mesh, &topo), SOLVER_OK);
+        double mvol = solver_mesh_volume(mesh) / 1000;
+        fprintf(stderr, "knee %s surface: %zu triangles, %zu component(s), Euler %ld, %.1f ml\n",
+                b ? "tibia" : "femur", mesh->nt, topo.components, topo.euler, mvol);
+        assert_true(topo.closed);
+        assert_true(topo.manifold);
+        assert_int_equal(topo.components, 1);
+        assert_true(topo.euler >= -2 && topo.euler <= 2);
+        assert_true(fabs(mvol - ml) < 0.02 * ml);
+        solver_mesh_free(mesh);
+        /* a bone has no gaps along the slices: every slice from the first to
+         * the last holds some of it */
+        size_t k0 = 80, k1 = 0;
+        for (size_t p = 0; p < lab->nx * lab->ny * lab->nz; p++)
+            if (lab->data[p] == l) {
+                size_t k = p / (256 * 256);
+                k0 = k < k0 ? k : k0;
+                k1 = k > k1 ? k : k1;
+            }
+        for (size_t k = k0; k <= k1; k++) {
+            size_t in = 0;
+            for (size_t p = k * 256 * 256; p < (k + 1) * 256 * 256; p++)
+                in += lab->data[p] == l;
+            assert_true(in > 0);
+        }
+        /* medial-lateral extent in mm: at least the medial condyle (or
+         * plateau) and at most the knee's width */
+        double ext = (double)(k1 - k0 + 1) * 1.5;
+        fprintf(stderr, "knee %s: slices %zu..%zu, %.0f mm medial-lateral\n", b ? "tibia" : "femur",
+                k0, k1, ext);
+        assert_true(ext >= 30 && ext <= 100);
     }
     /* world z is superior (RAS): the femur's centroid is above the tibia's */
     fprintf(stderr, "knee centroids z: femur %.1f mm, tibia %.1f mm\n", cw[0][2], cw[1][2]);
@@ -604,7 +652,7 @@ static void test_cli_rejects_bad_seeds(void **state)
 {
     (void)state;
     TD_REQUIRE();
-    char knee[1024], cmd[2048];
+    char knee[1024], cmd[1536];
     td_path(knee, sizeof knee, KNEE);
     tu_remove_tree(KNEE_DIR);
     assert_int_equal(system("mkdir -p " KNEE_DIR), 0);
