@@ -55,21 +55,28 @@ typedef struct bonedef {
     double p0[3], d0[3]; /* proximal and distal joint centres, pose 0, world */
     const knot *k;
     size_t nk;
-    double cap_lo, cap_hi; /* rounded end lengths, mm */
-    double head_r;         /* head sphere radius at the origin, 0 = none */
+    double cap_lo, cap_hi;               /* rounded end lengths, mm */
+    double head_r;                       /* head sphere radius at the origin, 0 = none */
+    double proc_a[3], proc_b[3], proc_r; /* a process (the olecranon): the points within
+                                            proc_r of segment a-b, bone-local mm; 0 = none */
 } bonedef;
 
 /* clang-format off */
+/* The humerus' frame runs from the head centre to the trochlea centre (the
+ * ulna's origin), 12 mm medial of the shaft's distal end, so the sections
+ * sit lateral of the frame's y axis by 12 s mm (and 3 s mm anterior). The
+ * head is medial of the shaft: the shaft's top and the greater tubercle
+ * (the lateral bump) stand 7-9 mm lateral of the head centre. */
 static const knot humerus_k[] = {
-    {0.00, 0, 0, 16, 17, 0.0, 0, 0, 1.2},
-    {0.10, 0, 0, 14, 15, 0.0, 0, 0, 1.5},
-    {0.20, 1, 0, 11, 12, 0.1, 2.0, 60, 2.5},
-    {0.40, 2, 0, 10, 11.5, 0.2, 3.5, 70, 2.8},
-    {0.60, 2, 0, 9.5, 11, 0.3, 1.0, 70, 2.8},
-    {0.78, 1, 0, 9, 14, 0.1, 2.0, 180, 2.5},
-    {0.90, 0, 0, 10, 24, 0.0, 3.0, -90, 1.5},
-    {0.97, 0, 0, 11, 30, 0.0, 5.0, -90, 1.2},
-    {1.00, 0, 0, 10, 27, 0.0, 3.0, -90, 1.2},
+    {0.00, 0, 9, 15, 16, 0.0, 4.0, 70, 1.2},
+    {0.10, 0.3, 7, 14, 15, 0.0, 3.0, 80, 1.5},
+    {0.20, 1.6, 3.4, 11, 12, 0.1, 2.0, 60, 2.5},
+    {0.40, 3.2, 4.8, 10, 11.5, 0.2, 3.5, 70, 2.8},
+    {0.60, 3.8, 7.2, 9.5, 11, 0.3, 1.0, 70, 2.8},
+    {0.78, 3.3, 9.4, 9, 14, 0.1, 2.0, 180, 2.5},
+    {0.90, 2.7, 10.8, 10, 24, 0.0, 3.0, -90, 1.5},
+    {0.97, 2.9, 11.6, 11, 30, 0.0, 5.0, -90, 1.2},
+    {1.00, 3, 12, 10, 27, 0.0, 3.0, -90, 1.2},
 };
 static const knot ulna_k[] = {
     {0.075, -4, 0, 13, 11, 0.0, 0, 0, 1.2},
@@ -93,9 +100,10 @@ static const knot radius_k[] = {
     {1.00, 0, 0, 10, 15.5, 0.0, 4.0, 100, 1.2},
 };
 static const bonedef bone_defs[3] = {
-    {"humerus_r", 1, {0, 0, 250}, {0, 0, 0}, humerus_k, 9, 0, 8, 23},
-    {"ulna_r", 2, {-3, 12, 0}, {-4, 12, -228}, ulna_k, 7, 4, 6, 0},
-    {"radius_r", 3, {1, -12, -18}, {2, -15, -226}, radius_k, 10, 1, 4, 0},
+    {"humerus_r", 1, {0, 0, 250}, {-3, 12, 0}, humerus_k, 9, 0, 8, 23, {0}, {0}, 0},
+    /* the olecranon: behind the trochlea, its tip 19 mm above the joint centre */
+    {"ulna_r", 2, {-3, 12, 0}, {-4, 12, -228}, ulna_k, 7, 4, 6, 0, {-16, -16, 0}, {-19, 12, 0}, 7},
+    {"radius_r", 3, {1, -12, -18}, {2, -15, -226}, radius_k, 10, 1, 4, 0, {0}, {0}, 0},
 };
 
 /* body section: world z, centre, semi-axes along x and y, fat layer */
@@ -140,6 +148,17 @@ typedef struct model {
 } model;
 
 static double clamp01(double x) { return x < 0 ? 0 : x > 1 ? 1 : x; }
+
+/* The model is built in the lab frame of solver/subject.h (x anterior, y
+ * left, z up); the output world is NIfTI's RAS (x right, y anterior, z up):
+ * RAS = model_to_ras * model. */
+static const double model_to_ras[9] = {0, -1, 0, 1, 0, 0, 0, 0, 1};
+
+static void to_ras(double o[3], const double m[3])
+{
+    double t[3] = {-m[1], m[0], m[2]};
+    vm_copy(o, t);
+}
 
 /* Rotation matrix by angle about a unit axis (Rodrigues). */
 static void rot_axis(double m[9], const double a[3], double ang)
@@ -277,6 +296,19 @@ static double bone_depth(const model *m, int b, const double w[3], double *tc)
         q2 += (beyond / cap) * (beyond / cap);
     }
     double depth = (1 - sqrt(q2)) * rb;
+    if (d->proc_r > 0) {
+        double ab[3], al[3], c[3];
+        vm_sub(ab, d->proc_b, d->proc_a);
+        vm_sub(al, l, d->proc_a);
+        double t = clamp01(vm_dot(al, ab) / vm_dot(ab, ab));
+        vm_axpy(c, d->proc_a, t, ab);
+        double dp = d->proc_r - vm_dist(l, c);
+        if (dp > depth) {
+            depth = dp;
+            if (tc)
+                *tc = 1.2;
+        }
+    }
     return depth > depth_head ? depth : depth_head;
 }
 
@@ -500,6 +532,19 @@ void solver_phantom_truth_fini(solver_phantom_truth *t)
     memset(t, 0, sizeof *t);
 }
 
+/* Grows the slice boxes by the ball of radius rad at world w. */
+static void box_add(bbox *boxes, size_t nz, double z0, double dz, const double w[3], double rad)
+{
+    long k0 = (long)floor((w[2] - rad - z0) / dz), k1 = (long)ceil((w[2] + rad - z0) / dz);
+    for (long kk = k0 < 0 ? 0 : k0; kk <= k1 && kk < (long)nz; kk++) {
+        bbox *x = &boxes[kk];
+        for (int a = 0; a < 2; a++) {
+            x->lo[a] = fmin(x->lo[a], w[a] - rad);
+            x->hi[a] = fmax(x->hi[a], w[a] + rad);
+        }
+    }
+}
+
 static void bone_slice_boxes(const model *m, int b, double z0, double dz, size_t nz, bbox *boxes)
 {
     const bonedef *d = &bone_defs[b];
@@ -519,14 +564,15 @@ static void bone_slice_boxes(const model *m, int b, double z0, double dz, size_t
         double l[3] = {k.cx, -s * bp->len, k.cz}, w[3];
         vm_mat_mulv(w, bp->R, l);
         vm_add(w, w, bp->p);
-        long k0 = (long)floor((w[2] - rad - z0) / dz), k1 = (long)ceil((w[2] + rad - z0) / dz);
-        for (long kk = k0 < 0 ? 0 : k0; kk <= k1 && kk < (long)nz; kk++) {
-            bbox *x = &boxes[kk];
-            for (int a = 0; a < 2; a++) {
-                x->lo[a] = fmin(x->lo[a], w[a] - rad);
-                x->hi[a] = fmax(x->hi[a], w[a] + rad);
-            }
-        }
+        box_add(boxes, nz, z0, dz, w, rad);
+    }
+    for (double t = 0; d->proc_r > 0 && t <= 1 + 1e-9; t += 0.05) {
+        double l[3], w[3];
+        vm_sub(l, d->proc_b, d->proc_a);
+        vm_axpy(l, d->proc_a, t, l);
+        vm_mat_mulv(w, bp->R, l);
+        vm_add(w, w, bp->p);
+        box_add(boxes, nz, z0, dz, w, d->proc_r + ENV_MM + 2);
     }
 }
 
@@ -603,17 +649,18 @@ static void fill(const model *m, const solver_phantom_opts *o, double cap[NMARK]
                 near[nn++] = c;
         double bz = bias_axis(2, z);
         for (size_t j = 0; j < img->ny; j++) {
-            double y = A[7] + A[5] * (double)j;
+            double y = A[7] + A[5] * (double)j; /* RAS y: anterior = model x */
             double by = bias_axis(1, y);
             for (size_t i = 0; i < img->nx; i++) {
-                double w[3] = {A[3] + A[0] * (double)i, y, z};
+                double xr = A[3] + A[0] * (double)i; /* RAS x: right = model -y */
+                double w[3] = {y, -xr, z};
                 float label = 0, v = -1;
                 for (int c = 0; c < nn; c++)
                     if (vm_dist(w, cap[near[c]]) <= rc)
                         v = (float)I_CAPSULE;
                 if (v < 0)
                     v = tissue_at(m, &sc, w, bx, &label);
-                double s = v * (1 + o->bias * (bias_axis(0, w[0]) + by + bz));
+                double s = v * (1 + o->bias * (bias_axis(0, xr) + by + bz));
                 if (sigma > 0) {
                     double n1, n2;
                     rng_normal2(&rs, &n1, &n2);
@@ -636,16 +683,20 @@ static void truth_bones(const model *m, const model *m0, solver_phantom_truth *t
         solver_phantom_bone *o = &t->bones[b];
         snprintf(o->name, sizeof o->name, "%s", d->name);
         o->label = d->label;
-        vm_copy(o->p, bp->p);
-        vm_mat_to_quat(o->q, bp->R);
+        double QR[9];
+        to_ras(o->p, bp->p);
+        vm_mat_mul(QR, model_to_ras, bp->R);
+        vm_mat_to_quat(o->q, QR);
         double l[3] = {0, -bp->len, 0}, w[3];
         vm_mat_mulv(w, bp->R, l);
-        vm_add(o->distal, w, bp->p);
+        vm_add(w, w, bp->p);
+        to_ras(o->distal, w);
         knot k;
         knot_at(d, 0.5, &k);
         double ls[3] = {k.cx, -0.5 * bp->len, k.cz};
         vm_mat_mulv(w, bp->R, ls);
-        vm_add(o->seed, w, bp->p);
+        vm_add(w, w, bp->p);
+        to_ras(o->seed, w);
         double Rrel[9];
         vm_mat_transpose(Rrel, m0->bp[b].R);
         double M[9];
@@ -709,7 +760,7 @@ int solver_phantom_forearm(const solver_phantom_opts *o, solver_volume **img,
     t.nmarkers = NMARK;
     for (int i = 0; i < NMARK; i++) {
         snprintf(t.marker_names[i], sizeof t.marker_names[i], "%s", capsule_defs[i].name);
-        vm_copy(t.markers[i], cap[i]);
+        to_ras(t.markers[i], cap[i]);
         t.marker_bone[i] = capsule_defs[i].bone;
     }
     double le[3], lw[3];

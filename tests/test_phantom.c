@@ -199,6 +199,51 @@ static void test_phantom_twist_truth_follows_pose(void **state)
     }
 }
 
+/* The world is NIfTI's RAS (x right, y anterior, z up): at pose 0 every
+ * bone's local x (anterior) is world +y, y (proximal) about +z, z (right)
+ * about +x; the radius is lateral (right) of the ulna, the lateral
+ * epicondyle's capsule right of the medial one. The ulna has an olecranon:
+ * ulna voxels behind the humerus up to 15-20 mm above the elbow centre. */
+static void test_phantom_world_is_ras_with_an_olecranon(void **state)
+{
+    fixture *f = *state;
+    const solver_phantom_truth *t = &f->truth[0];
+    for (size_t b = 0; b < t->nbones; b++) {
+        double R[9], c[3];
+        vm_quat_to_mat(R, t->bones[b].q);
+        vm_mat_col(c, R, 0);
+        assert_true(c[1] > 0.999);
+        vm_mat_col(c, R, 1);
+        assert_true(c[2] > 0.99);
+        vm_mat_col(c, R, 2);
+        assert_true(c[0] > 0.99);
+    }
+    assert_true(t->bones[2].seed[0] > t->bones[1].seed[0] + 10); /* radius lateral */
+    assert_true(t->markers[2][0] > t->markers[3][0] + 50);       /* RELB right of RELM */
+    /* the volume's grid is axis-aligned RAS */
+    const solver_volume *lab = t->labels;
+    assert_true(lab->vox2world[0] > 0 && lab->vox2world[5] > 0 && lab->vox2world[10] > 0);
+    const double *el = t->bones[1].p; /* humero-ulnar joint centre */
+    assert_double_near(vm_dist(el, t->bones[0].distal), 0, 1e-9, "one elbow centre");
+    double top = -1e9, ymin = 1e9;
+    for (size_t k = 0; k < lab->nz; k++)
+        for (size_t j = 0; j < lab->ny; j++)
+            for (size_t i = 0; i < lab->nx; i++) {
+                if (lab->data[solver_volume_index(lab, i, j, k)] != 2)
+                    continue;
+                double v[3] = {(double)i, (double)j, (double)k}, w[3];
+                solver_volume_to_world(lab, v, w);
+                if (w[2] > top) {
+                    top = w[2];
+                    ymin = w[1];
+                }
+            }
+    print_message("olecranon tip %.1f mm above the elbow centre, %.1f mm behind it\n", top - el[2],
+                  el[1] - ymin);
+    assert_in_range((unsigned long)lround(top - el[2]), 15, 21);
+    assert_true(el[1] - ymin > 12); /* posterior */
+}
+
 static void test_phantom_is_deterministic_and_checks_options(void **state)
 {
     (void)state;
@@ -369,6 +414,7 @@ int main(void)
         cmocka_unit_test(test_phantom_bones_are_inside_the_body),
         cmocka_unit_test(test_phantom_capsules_sit_on_the_skin),
         cmocka_unit_test(test_phantom_twist_truth_follows_pose),
+        cmocka_unit_test(test_phantom_world_is_ras_with_an_olecranon),
         cmocka_unit_test(test_phantom_is_deterministic_and_checks_options),
         cmocka_unit_test(test_capsules_found_within_1mm_at_pose_0),
         cmocka_unit_test(test_capsules_found_within_1mm_at_pose_90),
