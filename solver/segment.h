@@ -16,6 +16,13 @@
  *              filled. When the seed is darker than the body's median (fat
  *              suppressed or water-excitation sequences, where marrow is
  *              dark) the candidates are the bottom third instead.
+ *              In dark mode the bright lines around marrow (unsmoothed,
+ *              grown by one pixel) are never candidates. Each THRESHOLD
+ *              section is cut to 2 mm past the previous one, opened by a
+ *              2 mm disc by reconstruction, closed by a 2 mm disc and its
+ *              holes filled; a sudden growth is redone with a one-pixel
+ *              bound; after tracking the bone is closed by a 2 mm ball in
+ *              3-D, cavities filled, its largest 6-connected part kept.
  *   AUTO       SHELL when a dark ring surrounds a bright core at the seed,
  *              else THRESHOLD.
  * Every slice is first smoothed by a 3x3 median. The skin is the body
