@@ -1,13 +1,14 @@
 /* nifti_io.h - volumes on disk: NIfTI-1/2 (.nii, .nii.gz), DICOM series folders through
  * dcm2niix, into and out of solver_volume.
  *
- * The reader decodes the header itself (at the offsets of nifticlib's nifti1.h/nifti2.h
- * structs, in either byte order) and checks sizeof_hdr and magic, dims, datatype and bitpix,
- * vox_offset, pixdim and the xform fields, and that the file really holds vox_offset + the
- * data (for .gz by inflating the whole stream and checking its trailer), so corrupt or
- * truncated input gives an error naming the file and the header field or byte offset, never
- * a crash, a hang, a huge allocation or a message on stderr (nifti_io.c says why nifticlib's
- * reader is not used). Call from one thread at a time; no globals. */
+ * nifticlib (nifti2_io, kept quiet) reads and writes the files: header parsing in either
+ * version and byte order, the qform/sform matrices, the first 3-D volume through znzlib, and
+ * the NIfTI-1 writer. Before it sees a file, a pre-check of ours checks sizeof_hdr and magic,
+ * dims, datatype and bitpix, vox_offset, pixdim and the xform fields, and that the file really
+ * holds vox_offset + the data (for .gz by inflating the whole stream and checking its
+ * trailer), so corrupt or truncated input gives an error naming the file and the header field
+ * or byte offset, never a crash, a hang, a huge allocation or a message on stderr. Call from
+ * one thread at a time (nifticlib keeps a global debug level, set to 0 on every call). */
 #ifndef BONECAP_CLIENTS_NIFTI_IO_H
 #define BONECAP_CLIENTS_NIFTI_IO_H
 
@@ -26,14 +27,18 @@
  * folder holds several series the first NIfTI by name is read). Applies scl_slope/scl_inter; first
  * 3-D volume of a 4-D file; vox2world from sform (code > 0), else qform, else pixdim scaling
  * (xform "sform"/"qform"/"pixdim"), in mm (honour xyzt_units: metres/microns converted).
- * All dtypes nifticlib reads except complex/RGB (clear error). On failure returns -1 and writes
+ * All dtypes nifticlib reads except complex/RGB (clear error). NaN and infinite FLOAT32/64
+ * voxels read as 0 (nifticlib replaces them), and so does a voxel whose scaled value is not
+ * finite as a float: *out never holds NaN or Inf. On failure returns -1 and writes
  * "reason" (naming the file and, when known, the byte offset / header field) into err.
  * On success *out is new (free with solver_volume_free) and its source is path. */
 int cli_volume_read(const char *path, solver_volume **out, char *err, size_t errlen);
 
-/* Writes .nii or .nii.gz (by extension) as NIfTI-1 with sform AND qform from vox2world
- * (qform from the rotation part; if A is not a rotation+scale, qform code 0), dtype as above
- * (UINT8/INT16 round and clamp). Atomic (temp file + rename). Returns 0 or -1 with err.
+/* Writes .nii or .nii.gz (by extension) as NIfTI-1 through nifticlib with sform AND qform from
+ * vox2world (qform from the rotation part by nifti_dmat44_to_quatern; if A is not a
+ * rotation+scale, qform code 0), dtype as above (UINT8/INT16 round and clamp). Atomic: written
+ * to PATH.tmpXXXXXX.nii[.gz], fsync'd, checked by the reader's pre-check, renamed into place.
+ * Returns 0 or -1 with err.
  * Borrows v. NaN voxels become 0 in UINT8/INT16 files. */
 int cli_volume_write(const char *path, const solver_volume *v, int dtype, char *err, size_t errlen);
 

@@ -403,6 +403,36 @@ static void test_uint8_and_int16_round_and_clamp(void **state)
     }
 }
 
+/* nifticlib sets non-finite float voxels to 0 as it reads them; the rest pass unchanged. */
+static void test_nonfinite_float_voxels_read_as_zero(void **state)
+{
+    const float in[8] = {NAN, 1.5f, INFINITY, -2.25f, -INFINITY, 1e30f, 0.25f, 7};
+    const float want[8] = {0, 1.5f, 0, -2.25f, 0, 1e30f, 0.25f, 7};
+    const char *names[2] = {"nan.nii", "nan.nii.gz"};
+    for (int gz = 0; gz < 2; gz++) {
+        solver_volume *v = solver_volume_new(2, 2, 2);
+        assert_non_null(v);
+        memcpy(v->data, in, sizeof in);
+        char p[256];
+        write_ok(tmp_path(p, sizeof p, names[gz]), v, CLI_NIFTI_FLOAT32);
+        solver_volume *w = read_ok(p);
+        assert_memory_equal(w->data, want, sizeof want);
+        solver_volume_free(w);
+        solver_volume_free(v);
+    }
+    /* A scaled value too large for a float is 0 too: 3 i x 1e300 + 1. */
+    char p[256];
+    hdr_spec s = small_spec(2, true);
+    s.slope = 1e300;
+    s.inter = 1;
+    write_spec(tmp_path(p, sizeof p, "big.nii"), &s, 24);
+    solver_volume *w = read_ok(p);
+    assert_close(w->data[0], 1, 0, "voxel 0");
+    for (size_t i = 1; i < 24; i++)
+        assert_close(w->data[i], 0, 0, "overflowed voxel");
+    solver_volume_free(w);
+}
+
 static void test_write_refuses_bad_names_and_leaves_no_temp_file(void **state)
 {
     solver_volume *v = make_vol(2, 2, 2, false);
@@ -1150,6 +1180,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_qform_written_from_the_rotation_reproduces_the_affine),
         cmocka_unit_test(test_sheared_affine_gets_sform_only),
         cmocka_unit_test(test_uint8_and_int16_round_and_clamp),
+        cmocka_unit_test(test_nonfinite_float_voxels_read_as_zero),
         cmocka_unit_test(test_write_refuses_bad_names_and_leaves_no_temp_file),
         cmocka_unit_test(test_nifti2_and_big_endian_headers_read_the_same),
         cmocka_unit_test(test_scaling_units_and_first_volume_of_4d),
