@@ -448,69 +448,331 @@ void solver_twist_opts_init(solver_twist_opts *o)
     o->cell_mm = 3;
 }
 
-/* One ICP run over the subsampled source sub[ns][3] against grid g. */
-static int icp_run(const double *sub, size_t ns, const nn_grid *g, const solver_twist_opts *o,
-                   double *pa, double *pb, double *pw, double *work, double R[9], double t[3],
-                   double *rms_out, size_t *pairs_out)
+/* One ICP point set: the points, their unit normals (sign arbitrary; zero
+ * where too few neighbours give none), an evenly spaced subset used as
+ * queries, and a closest-point grid over all of them. */
+typedef struct icp_set {
+    const double *pts;
+    size_t n;
+    double *nrm;
+    size_t *sub, nsub;
+    nn_grid g;
+} icp_set;
+
+/* A registration of src onto dst: both sets, and src's centroid. */
+typedef struct icp_ctx {
+    icp_set s, d;
+    double cs[3];
+} icp_ctx;
+
+/* Normals closer than this cosine are not paired (60 degrees). */
+#define TWIST_NORMAL_COS 0.5
+/* Neighbours a normal is estimated from, at least. */
+#define TWIST_NORMAL_MIN 8
+/* Closest-point distance beyond which a point counts as unmatched in the
+ * score that ranks starts (mm). */
+#define TWIST_SCORE_CAP 5.0
+
+/* Mean m and scatter C of the grid points within r of q; their count. */
+static size_t grid_moments(const nn_grid *g, const double q[3], double r, double m[3], double C[9])
 {
-    double Rc[9], tc[3], rms = INFINITY;
+    long c[3] = {cell_of(g, q, 0), cell_of(g, q, 1), cell_of(g, q, 2)};
+    long w = (long)ceil(r / g->h);
+    size_t cnt = 0;
+    double r2 = r * r;
+    vm_set(m, 0, 0, 0);
+    memset(C, 0, 9 * sizeof *C);
+    for (long k = c[2] - w; k <= c[2] + w; k++)
+        for (long j = c[1] - w; j <= c[1] + w; j++)
+            for (long i = c[0] - w; i <= c[0] + w; i++) {
+                if (i < 0 || j < 0 || k < 0 || i >= g->n[0] || j >= g->n[1] || k >= g->n[2])
+                    continue;
+                size_t ci = cell_index(g, i, j, k);
+                for (size_t e = g->start[ci]; e < g->start[ci + 1]; e++) {
+                    const double *p = g->pts + 3 * g->idx[e];
+                    double d[3];
+                    vm_sub(d, p, q);
+                    if (vm_dot(d, d) > r2)
+                        continue;
+                    /* Moments about q (shifted below): well conditioned. */
+                    vm_add(m, m, d);
+                    for (int a = 0; a < 3; a++)
+                        for (int b = 0; b < 3; b++)
+                            C[a * 3 + b] += d[a] * d[b];
+                    cnt++;
+                }
+            }
+    if (cnt) {
+        vm_scale(m, m, 1.0 / (double)cnt);
+        for (int a = 0; a < 3; a++)
+            for (int b = 0; b < 3; b++)
+                C[a * 3 + b] -= (double)cnt * m[a] * m[b];
+    }
+    return cnt;
+}
+
+/* The normal at point i of the set: the least principal direction of its
+ * neighbours within r (widened until there are enough), or zero. */
+static void point_normal(const icp_set *s, size_t i, double r, double n[3])
+{
+    double m[3], C[9], w[3];
+    vm_set(n, 0, 0, 0);
+    size_t cnt = 0;
+    for (int tries = 0; tries < 4; tries++, r *= 1.6)
+        if ((cnt = grid_moments(&s->g, s->pts + 3 * i, r, m, C)) >= TWIST_NORMAL_MIN)
+            break;
+    if (cnt < 3)
+        return;
+    if (LAPACKE_dsyev(LAPACK_ROW_MAJOR, 'V', 'U', 3, C, 3, w) != 0 || !(w[1] > 0))
+        return;
+    vm_set(n, C[0], C[3], C[6]); /* eigenvalues ascend: column 0 is the least */
+    if (!(vm_normalize(n) > 0.5))
+        vm_set(n, 0, 0, 0);
+}
+
+static void icp_set_fini(icp_set *s)
+{
+    grid_fini(&s->g);
+    free(s->nrm);
+    free(s->sub);
+    s->nrm = NULL;
+    s->sub = NULL;
+}
+
+static int icp_set_init(icp_set *s, const double *pts, size_t n, size_t max_sub, double cell)
+{
+    memset(s, 0, sizeof *s);
+    s->pts = pts;
+    s->n = n;
+    size_t stride = max_sub && n > max_sub ? (n + max_sub - 1) / max_sub : 1;
+    s->nsub = (n + stride - 1) / stride;
+    s->nrm = malloc(3 * n * sizeof *s->nrm);
+    s->sub = malloc(s->nsub * sizeof *s->sub);
+    int rc = SOLVER_ENOMEM;
+    if (!s->nrm || !s->sub || (rc = grid_build(&s->g, pts, n, cell)) != SOLVER_OK) {
+        icp_set_fini(s);
+        return rc;
+    }
+    for (size_t i = 0, k = 0; i < n; i += stride, k++)
+        s->sub[k] = i;
+    for (size_t i = 0; i < n; i++)
+        point_normal(s, i, cell, s->nrm + 3 * i);
+    return SOLVER_OK;
+}
+
+static void icp_ctx_fini(icp_ctx *x)
+{
+    icp_set_fini(&x->s);
+    icp_set_fini(&x->d);
+}
+
+static int icp_ctx_init(icp_ctx *x, const double *src, size_t ns, const double *dst, size_t nd,
+                        const solver_twist_opts *o)
+{
+    memset(x, 0, sizeof *x);
+    int rc = icp_set_init(&x->s, src, ns, o->max_src, o->cell_mm);
+    if (rc == SOLVER_OK)
+        rc = icp_set_init(&x->d, dst, nd, o->max_src, o->cell_mm);
+    if (rc != SOLVER_OK) {
+        icp_ctx_fini(x);
+        return rc;
+    }
+    vm_set(x->cs, 0, 0, 0);
+    for (size_t i = 0; i < ns; i++)
+        vm_add(x->cs, x->cs, src + 3 * i);
+    vm_scale(x->cs, x->cs, 1.0 / (double)ns);
+    return SOLVER_OK;
+}
+
+/* Normal equations of the point-to-plane residuals, linearised in a small
+ * rotation w about c and a translation dt: r' = r + w . ((y - c) x n) + dt . n. */
+typedef struct icp_acc {
+    double H[36], g[6], d2, d2f;
+    size_t n, nf; /* pairs, of them src -> dst (first) */
+} icp_acc;
+
+static void acc_pair(icp_acc *a, const double y[3], const double q[3], const double n[3],
+                     const double c[3])
+{
+    double v[3], yc[3], J[6];
+    vm_sub(v, y, q);
+    double r = vm_dot(v, n);
+    vm_sub(yc, y, c);
+    vm_cross(J, yc, n);
+    vm_copy(J + 3, n);
+    for (int i = 0; i < 6; i++) {
+        for (int k = 0; k < 6; k++)
+            a->H[i * 6 + k] += J[i] * J[k];
+        a->g[i] += J[i] * r;
+    }
+    a->d2 += vm_dot(v, v);
+    a->n++;
+}
+
+/* Pairs both ways under (R, t): each query of src (moved) with its closest
+ * dst point, each query of dst with its closest moved src point, within
+ * thr and with normals within 60 degrees; every stride-th query. With acc
+ * NULL only the score: the RMS of the closest distances capped at
+ * TWIST_SCORE_CAP, unmatched queries counting as the cap. */
+static double icp_pairs(const icp_ctx *x, const double R[9], const double t[3], double thr,
+                        size_t stride, const double c[3], icp_acc *acc)
+{
+    double cap2 = TWIST_SCORE_CAP * TWIST_SCORE_CAP, sum = 0;
+    size_t cnt = 0;
+    for (int dir = 0; dir < 2; dir++) {
+        const icp_set *qs = dir ? &x->d : &x->s, *ts = dir ? &x->s : &x->d;
+        for (size_t k = 0; k < qs->nsub; k += stride) {
+            size_t i = qs->sub[k], j = 0;
+            double y[3], q[3], v[3];
+            if (dir) {
+                vm_sub(v, qs->pts + 3 * i, t);
+                vm_mat_tmulv(q, R, v); /* the dst point in src's frame */
+            } else {
+                vm_mat_mulv(y, R, qs->pts + 3 * i);
+                vm_add(q, y, t);
+            }
+            double d2 = grid_nearest(&ts->g, q, acc ? thr : TWIST_SCORE_CAP, &j);
+            cnt++;
+            if (!acc) {
+                sum += d2 < cap2 ? d2 : cap2;
+                continue;
+            }
+            if (!isfinite(d2))
+                continue;
+            size_t is = dir ? j : i, id = dir ? i : j;
+            double ns[3], ys[3];
+            vm_mat_mulv(ns, R, x->s.nrm + 3 * is);
+            const double *nd = x->d.nrm + 3 * id;
+            if (fabs(vm_dot(ns, nd)) < TWIST_NORMAL_COS)
+                continue;
+            vm_mat_mulv(ys, R, x->s.pts + 3 * is);
+            vm_add(ys, ys, t);
+            /* Forward the plane is dst's, backward the moved src's. */
+            acc_pair(acc, ys, x->d.pts + 3 * id, dir ? ns : nd, c);
+            if (!dir) {
+                acc->nf = acc->n;
+                acc->d2f = acc->d2;
+            }
+        }
+    }
+    return cnt ? sqrt(sum / (double)cnt) : INFINITY;
+}
+
+/* Solves the 6x6 symmetric positive system H x = b (destroyed) by
+ * Cholesky. Returns false when not positive definite. */
+static bool chol6(double H[36], double b[6], double x[6])
+{
+    for (int j = 0; j < 6; j++) {
+        double s = H[j * 6 + j];
+        for (int k = 0; k < j; k++)
+            s -= H[j * 6 + k] * H[j * 6 + k];
+        if (!(s > 0))
+            return false;
+        H[j * 6 + j] = sqrt(s);
+        for (int i = j + 1; i < 6; i++) {
+            double v = H[i * 6 + j];
+            for (int k = 0; k < j; k++)
+                v -= H[i * 6 + k] * H[j * 6 + k];
+            H[i * 6 + j] = v / H[j * 6 + j];
+        }
+    }
+    for (int i = 0; i < 6; i++) {
+        double s = b[i];
+        for (int k = 0; k < i; k++)
+            s -= H[i * 6 + k] * x[k];
+        x[i] = s / H[i * 6 + i];
+    }
+    for (int i = 5; i >= 0; i--) {
+        double s = x[i];
+        for (int k = i + 1; k < 6; k++)
+            s -= H[k * 6 + i] * x[k];
+        x[i] = s / H[i * 6 + i];
+    }
+    return true;
+}
+
+/* One Gauss-Newton step of symmetric point-to-plane ICP from (R, t).
+ * *rms gets the RMS point distance of its pairs, *np their count, *move the
+ * step's size (rotation rad + translation mm). */
+static int icp_step(const icp_ctx *x, double R[9], double t[3], double thr, size_t stride,
+                    double *rms, size_t *np, double *move)
+{
+    icp_acc a;
+    memset(&a, 0, sizeof a);
+    double c[3];
+    vm_mat_mulv(c, R, x->cs);
+    vm_add(c, c, t);
+    icp_pairs(x, R, t, thr, stride, c, &a);
+    if (a.n < 6)
+        return SOLVER_ESINGULAR;
+    /* A little damping: a shaft leaves its own roll and slide weakly fixed,
+     * and these steps then stay small instead of undefined. */
+    double tr = 0;
+    for (int i = 0; i < 6; i++)
+        tr += a.H[i * 7];
+    for (int i = 0; i < 6; i++)
+        a.H[i * 7] += 1e-6 * tr / 6 + 1e-12;
+    double b[6], d[6];
+    for (int i = 0; i < 6; i++)
+        b[i] = -a.g[i];
+    if (!chol6(a.H, b, d))
+        return SOLVER_ESINGULAR;
+    double w[3] = {d[0], d[1], d[2]}, ang = vm_norm(w), W[9], q[4], v[3], Rn[9];
+    if (ang > 0.3) { /* a Gauss-Newton step is trusted to ~17 degrees */
+        vm_scale(w, w, 0.3 / ang);
+        ang = 0.3;
+    }
+    vm_mat_identity(W);
+    if (ang > 0) {
+        vm_scale(v, w, 1 / ang);
+        vm_quat_axis_angle(q, v, ang);
+        vm_quat_to_mat(W, q);
+    }
+    vm_mat_mul(Rn, W, R);
+    memcpy(R, Rn, sizeof Rn);
+    vm_sub(v, t, c);
+    vm_mat_mulv(t, W, v);
+    vm_add(t, t, c);
+    vm_add(t, t, d + 3);
+    *rms = sqrt(a.d2f / (double)(a.nf ? a.nf : 1));
+    *np = a.nf;
+    *move = ang + vm_norm(d + 3);
+    return SOLVER_OK;
+}
+
+/* ICP from (R, t), refined in place: iters steps, the pairing distance
+ * shrinking to 3 x the residual + a cell once settled, then (final) up to
+ * 10 steps with every pair within max_pair_mm. */
+static int icp_run(const icp_ctx *x, const solver_twist_opts *o, int iters, size_t stride,
+                   bool final, double R[9], double t[3], double *rms_out, size_t *pairs_out)
+{
+    double Rc[9], tc[3], rms = INFINITY, mv = 0;
     size_t np = 0;
     memcpy(Rc, R, sizeof Rc);
     vm_copy(tc, t);
-    for (int it = 0; it < o->icp_iter; it++) {
-        /* Pairs farther than three times the last residual are outliers
-         * (the other bone, a segmentation bleed), once the fit has settled. */
+    int total = iters + (final ? 10 : 0);
+    for (int it = 0; it < total; it++) {
+        bool fin = it >= iters;
         double thr = o->max_pair_mm;
-        if (it >= 3 && isfinite(rms) && 3 * rms + o->cell_mm < thr)
+        if (!fin && it >= 3 && isfinite(rms) && 3 * rms + o->cell_mm < thr)
             thr = 3 * rms + o->cell_mm;
-        double sum = 0;
-        np = 0;
-        for (size_t i = 0; i < ns; i++) {
-            double y[3];
-            vm_mat_mulv(y, Rc, sub + 3 * i);
-            vm_add(y, y, tc);
-            size_t bi = 0;
-            double d2 = grid_nearest(g, y, thr, &bi);
-            if (!isfinite(d2))
-                continue;
-            vm_copy(pa + 3 * np, sub + 3 * i);
-            vm_copy(pb + 3 * np, g->pts + 3 * bi);
-            pw[np] = 1;
-            sum += d2;
-            np++;
-        }
-        if (np < 3)
-            return SOLVER_ESINGULAR;
-        rms = sqrt(sum / (double)np);
-        double Rn[9], tn[3];
-        int rc = solver_rigid_fit(pa, pb, pw, np, Rn, tn, work);
+        double prev = rms;
+        int rc = icp_step(x, Rc, tc, thr, stride, &rms, &np, &mv);
         if (rc != SOLVER_OK)
             return rc;
-        double dang = rot_angle(Rn, Rc), dt = vm_dist(tn, tc);
-        memcpy(Rc, Rn, sizeof Rc);
-        vm_copy(tc, tn);
-        if (dang < 1e-4 && dt < 1e-4)
-            break;
+        /* Settled: no step, or steps of a few microns cycling among the
+         * same pairs (the residual no longer changes). */
+        if (mv < 1e-5 || (fabs(rms - prev) < 1e-4 && mv < 5e-3)) {
+            if (!final || fin)
+                break;
+            it = iters - 1; /* settled: on to the final steps */
+        }
     }
     memcpy(R, Rc, sizeof Rc);
     vm_copy(t, tc);
     *rms_out = rms;
     *pairs_out = np;
     return SOLVER_OK;
-}
-
-/* Evenly spaced subset of at most max points of pts[n][3] (a new array). */
-static double *subsample(const double *pts, size_t n, size_t max, size_t *out_n)
-{
-    size_t stride = max && n > max ? (n + max - 1) / max : 1;
-    size_t m = (n + stride - 1) / stride;
-    double *s = malloc((m ? m : 1) * 3 * sizeof *s);
-    if (!s)
-        return NULL;
-    for (size_t i = 0, k = 0; i < n; i += stride, k++)
-        vm_copy(s + 3 * k, pts + 3 * i);
-    *out_n = m;
-    return s;
 }
 
 int solver_twist_icp(const double *src, size_t ns, const double *dst, size_t nd,
@@ -525,37 +787,24 @@ int solver_twist_icp(const double *src, size_t ns, const double *dst, size_t nd,
     if (!src || !dst || !R || !t || ns < 3 || nd < 3 || o->icp_iter < 1 || !(o->cell_mm > 0) ||
         !(o->max_pair_mm > 0))
         return SOLVER_EINVAL;
-    int rc = SOLVER_ENOMEM;
-    nn_grid g = {0};
-    size_t nsub = 0;
-    double *sub = subsample(src, ns, o->max_src, &nsub);
-    double *pa = malloc(3 * nsub * sizeof *pa), *pb = malloc(3 * nsub * sizeof *pb);
-    double *pw = malloc(nsub * sizeof *pw);
-    double *work = malloc(solver_rigid_work_size() * sizeof *work);
-    if (!sub || !pa || !pb || !pw || !work)
-        goto fail;
-    if ((rc = grid_build(&g, dst, nd, o->cell_mm)) != SOLVER_OK)
-        goto fail;
+    icp_ctx x;
+    int rc = icp_ctx_init(&x, src, ns, dst, nd, o);
+    if (rc != SOLVER_OK)
+        return rc;
     double Rr[9], tr[3], e = 0;
     size_t np = 0;
     memcpy(Rr, R, sizeof Rr);
     vm_copy(tr, t);
-    rc = icp_run(sub, nsub, &g, o, pa, pb, pw, work, Rr, tr, &e, &np);
-    if (rc != SOLVER_OK)
-        goto fail;
-    memcpy(R, Rr, sizeof Rr);
-    vm_copy(t, tr);
-    if (rms)
-        *rms = e;
-    if (pairs)
-        *pairs = np;
-fail:
-    grid_fini(&g);
-    free(work);
-    free(pw);
-    free(pb);
-    free(pa);
-    free(sub);
+    rc = icp_run(&x, o, o->icp_iter, 1, true, Rr, tr, &e, &np);
+    if (rc == SOLVER_OK) {
+        memcpy(R, Rr, sizeof Rr);
+        vm_copy(t, tr);
+        if (rms)
+            *rms = e;
+        if (pairs)
+            *pairs = np;
+    }
+    icp_ctx_fini(&x);
     return rc;
 }
 
@@ -668,52 +917,102 @@ static double line_offset(const double la[3], const double lb[3], const double c
     return vm_dot(v, n);
 }
 
-/* Registers scan k's bone: the best of three starts about the forearm
- * axis, in order of growing turn, a later start winning only with a
- * residual under 80 % of the best so far. *turn gets the start's rotation
- * (degrees). */
+/* Starts about the forearm axis: every TWIST_START_STEP degrees over the
+ * twist difference widened by TWIST_START_WIDEN and TWIST_START_PAD both ways
+ * (a radius turns further than its wrist marker line, an ulna hardly). */
+#define TWIST_START_STEP 15.0
+#define TWIST_START_WIDEN 1.4
+#define TWIST_START_PAD 30.0
+#define TWIST_MAX_STARTS 64
+/* Starts refined fully: the best by the coarse score, and up to two more
+ * whose coarse score is within 15 % of it. */
+#define TWIST_REFINE 3
+#define TWIST_REFINE_NEAR 1.15
+
+/* The start turned by ang (degrees) about the forearm axis z through o,
+ * applied after the frame change (Tf, tf). */
+static void start_pose(const double Tf[9], const double tf[3], const double z[3], const double o[3],
+                       double ang, double R[9], double t[3])
+{
+    double q[4], Q[9], w[3];
+    vm_quat_axis_angle(q, z, ang * DEG);
+    vm_quat_to_mat(Q, q);
+    vm_mat_mul(R, Q, Tf);
+    vm_sub(w, tf, o);
+    vm_mat_mulv(t, Q, w);
+    vm_add(t, t, o);
+}
+
+/* Registers scan k's bone onto scan 0's: coarse symmetric point-to-plane
+ * ICP from starts about the forearm axis (the frame change between the
+ * scans, turned every 15 degrees over the twist range), the best few by
+ * the capped closest-point score refined fully, the best of those kept.
+ * *turn gets the winning start's turn (degrees). */
 static int register_scan(const solver_twist_scan *s0, const solver_twist_scan *sk, double dtheta,
                          const solver_twist_opts *o, solver_twist_fit *f, double *turn)
 {
-    double F0[9], o0[3], Fk[9], ok[3], Tf[9], tf[3], v[3];
+    double F0[9], o0[3], Fk[9], ok[3], Tf[9], tf[3], v[3], F0t[9], zk[3];
     if (solver_twist_frame(s0->mk, F0, o0) != SOLVER_OK ||
         solver_twist_frame(sk->mk, Fk, ok) != SOLVER_OK)
         return SOLVER_ESINGULAR;
-    double F0t[9];
     vm_mat_transpose(F0t, F0);
     vm_mat_mul(Tf, Fk, F0t);
     vm_mat_mulv(v, Tf, o0);
     vm_sub(tf, ok, v);
-    double zk[3];
     vm_mat_col(zk, Fk, 2);
-    double best = INFINITY;
-    int last = SOLVER_ESINGULAR;
-    static const double frac[3] = {0, 0.5, 1};
-    for (int s = 0; s < 3; s++) {
-        double q[4], Q[9], R[9], t[3], w[3], rms = 0;
+    icp_ctx x;
+    int rc = icp_ctx_init(&x, s0->pts, s0->npts, sk->pts, sk->npts, o);
+    if (rc != SOLVER_OK)
+        return rc;
+    double lo = fmin(0, TWIST_START_WIDEN * dtheta) - TWIST_START_PAD;
+    double hi = fmax(0, TWIST_START_WIDEN * dtheta) + TWIST_START_PAD;
+    size_t ns = (size_t)floor((hi - lo) / TWIST_START_STEP) + 1;
+    ns = ns > TWIST_MAX_STARTS ? TWIST_MAX_STARTS : ns;
+    double sc[TWIST_MAX_STARTS], Rs[TWIST_MAX_STARTS][9], ts[TWIST_MAX_STARTS][3];
+    double ang[TWIST_MAX_STARTS];
+    size_t coarse = x.s.nsub > 1000 ? x.s.nsub / 1000 : 1;
+    for (size_t s = 0; s < ns; s++) {
+        double rms = 0;
         size_t np = 0;
-        vm_quat_axis_angle(q, zk, frac[s] * dtheta * DEG);
-        vm_quat_to_mat(Q, q);
-        vm_mat_mul(R, Q, Tf);
-        vm_sub(w, tf, ok);
-        vm_mat_mulv(t, Q, w);
-        vm_add(t, t, ok);
-        int rc = solver_twist_icp(s0->pts, s0->npts, sk->pts, sk->npts, o, R, t, &rms, &np);
-        if (rc == SOLVER_ENOMEM || rc == SOLVER_EINVAL)
-            return rc;
-        last = rc;
-        /* A nearly round bone (an ulna) fits about as well at any roll:
-         * a larger turn must beat the smaller ones clearly. */
-        if (rc == SOLVER_OK && rms < 0.8 * best) {
-            best = rms;
+        /* Start at 0 exactly, then both ways from it. */
+        ang[s] = lo + TWIST_START_STEP * (double)s;
+        ang[s] -= TWIST_START_STEP * (lo / TWIST_START_STEP - floor(lo / TWIST_START_STEP));
+        start_pose(Tf, tf, zk, ok, ang[s], Rs[s], ts[s]);
+        sc[s] = INFINITY;
+        if (icp_run(&x, o, 12, coarse, false, Rs[s], ts[s], &rms, &np) == SOLVER_OK)
+            sc[s] = icp_pairs(&x, Rs[s], ts[s], 0, coarse, x.cs, NULL);
+    }
+    double best = INFINITY, first = INFINITY;
+    rc = SOLVER_ESINGULAR;
+    for (int r = 0; r < TWIST_REFINE; r++) {
+        size_t bi = ns;
+        for (size_t s = 0; s < ns; s++)
+            if (isfinite(sc[s]) && (bi == ns || sc[s] < sc[bi]))
+                bi = s;
+        if (bi == ns || sc[bi] > TWIST_REFINE_NEAR * first)
+            break;
+        if (r == 0)
+            first = sc[bi];
+        sc[bi] = INFINITY;
+        double R[9], t[3], rms = 0;
+        size_t np = 0;
+        memcpy(R, Rs[bi], sizeof R);
+        vm_copy(t, ts[bi]);
+        if (icp_run(&x, o, o->icp_iter, 1, true, R, t, &rms, &np) != SOLVER_OK)
+            continue;
+        double score = icp_pairs(&x, R, t, 0, 1, x.cs, NULL);
+        if (score < best) {
+            best = score;
             memcpy(f->R, R, sizeof f->R);
             vm_copy(f->t, t);
             f->icp_rms_mm = rms;
             f->icp_pairs = np;
-            *turn = frac[s] * dtheta;
+            *turn = ang[bi];
+            rc = SOLVER_OK;
         }
     }
-    return isfinite(best) ? SOLVER_OK : last;
+    icp_ctx_fini(&x);
+    return rc;
 }
 
 /* The bone's axis in scan 0 (centroid g, direction d pointing proximally

@@ -535,6 +535,24 @@ static solver_twist_scan as_scan(const ph_scan *p, int b)
     return s;
 }
 
+/* The registration f (scan 0 -> scan k) against the truth: the angle of
+ * the rotation between them (*deg), and f's twist about the phantom's
+ * pronation axis (pose-0 ulnar head -> radial head), degrees. */
+static void reg_vs_truth(const ph_scan *s0, const ph_scan *sk, int b, const solver_twist_fit *f,
+                         double *deg, double *twist)
+{
+    double R0[9], R0t[9], Rk[9], M[9], n[3], q[4];
+    vm_quat_to_mat(R0, s0->truth[b].q);
+    vm_mat_transpose(R0t, R0);
+    vm_quat_to_mat(Rk, sk->truth[b].q);
+    vm_mat_mul(M, Rk, R0t);
+    *deg = rot_deg(f->R, M);
+    vm_sub(n, s0->truth[1].p, s0->truth[0].distal);
+    vm_normalize(n);
+    vm_mat_to_quat(q, f->R);
+    *twist = 2 * atan2(q[0] * n[0] + q[1] * n[1] + q[2] * n[2], q[3]) / DEG;
+}
+
 static void test_phantom_laws_predict_unseen_twists(void **st)
 {
     (void)st;
@@ -560,6 +578,9 @@ static void test_phantom_laws_predict_unseen_twists(void **st)
                           poses[k], ps[k].dice[b], fits[k].theta_deg, fits[k].phi_deg,
                           ps[k].phi_true[b], fits[k].icp_rms_mm, fits[k].model_deg,
                           fits[k].model_mm);
+            double rd, rt;
+            reg_vs_truth(&ps[0], &ps[k], b, &fits[k], &rd, &rt);
+            print_message("    registration vs truth %.2f deg, twist %.2f\n", rd, rt);
             assert_below(fits[k].icp_rms_mm, 3.0);
             /* The ulna's own roll (a few degrees) is weakly observable in
              * its nearly round shaft: registration is off by up to 4. */
@@ -585,6 +606,9 @@ static void test_phantom_laws_predict_unseen_twists(void **st)
                           "true %7.2f; live pose %.2f deg, origin %.2f mm, distal %.2f mm\n",
                           poses[k], ps[k].dice[b], f.theta_deg, law, f.phi_deg, ps[k].phi_true[b],
                           dR, dp, dtip);
+            double rd, rt;
+            reg_vs_truth(&ps[0], &ps[k], b, &f, &rd, &rt);
+            print_message("    registration vs truth %.2f deg, twist %.2f\n", rd, rt);
             /* Radius: the law follows its registration within a degree;
              * against the truth it is up to 4 degrees off at 135, as the
              * registration itself is there (the phantom's phi is the
