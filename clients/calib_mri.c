@@ -14,8 +14,9 @@
  * OUTDIR/meshes/<bone>.stl -> the bone's pose in MRI world from the warp W:
  * origin = W(generic origin), distal joint = W(generic distal joint), y
  * axis along the joint line (distal -> proximal, bonecap's convention), x
- * from the rotation of the polar decomposition of W's Jacobian at the origin
- * (the local frame W carries there) made orthogonal to y, z = x cross y -> markers (MRI world, optionally snapped to the skin)
+ * from the rotation of the similarity closest to W over the whole generic
+ * bone (W's Jacobian at the origin, which can sit off the bone in a joint
+ * notch, only when that fails) made orthogonal to y, z = x cross y -> markers (MRI world, optionally snapped to the skin)
  * assigned to bones by the model's marker table, else to the nearest fitted
  * bone surface -> a solver_subject written with cli_save_subject. OUTDIR is
  * the folder of the subject file; mesh fields are relative to it.
@@ -53,6 +54,10 @@
 #define GENERIC_REL "bones/opensim_hamner/FullBodyModel_Hamner2010_v2_0.osim"
 #define PROG "bonecap calibrate mri"
 #define DEFAULT_ORIENTATION "+y,+z,+x"
+/* A fit up to this fraction worse than the best start, but closest to the
+ * anatomical prior, wins: the phantom's ulna fits rolled 105 degrees 10 %
+ * better than near the prior (docs/mri.d/calibrate.md). */
+#define PRIOR_TOL 0.5
 
 typedef struct mri_opts {
     const char *labels;
@@ -619,12 +624,14 @@ static int bone_pose(mri_run *r, mri_bone *b, const solver_rbf *w, const solver_
     }
     /* bonecap's y runs along the bone, distal -> proximal joint
      * (solver/subject.h); OpenSim's body y is only roughly that (the radius
-     * and ulna shafts lean several degrees). Keep W's x as far as it is
-     * orthogonal to the joint line. */
+     * and ulna shafts lean several degrees). Keep the whole bone's x as far
+     * as it is orthogonal to the joint line: W's local rotation at the
+     * origin (in the ulna's trochlear notch, off the bone) turned the
+     * phantom ulna's x by 60-150 degrees, the global similarity by 4. */
     double y[3], x[3], z[3];
     vm_sub(y, b->origin, wd);
     if (vm_normalize(y) > 0) {
-        vm_mat_col(x, b->R, 0);
+        vm_mat_col(x, b->g_s > 0 ? b->g_R : b->R, 0);
         vm_axpy(x, x, -vm_dot(x, y), y);
         if (vm_normalize(x) > 0) {
             vm_cross(z, x, y);
@@ -657,6 +664,7 @@ static int fit_bone(mri_run *r, mri_bone *b)
         ro.sigma = r->o->sigma;
     ro.use_prior = r->o->use_prior;
     memcpy(ro.prior_R, r->o->prior_R, sizeof ro.prior_R);
+    ro.prior_tol = PRIOR_TOL;
     solver_error e;
     memset(&e, 0, sizeof e);
     int src = solver_rbft(g, b->mri, NULL, NULL, 0, &ro, &w, &b->fitted, &b->rep, &e);

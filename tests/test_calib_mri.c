@@ -446,7 +446,7 @@ static void test_e2e_phantom_markers_ride_their_true_bones(void **state)
 
 /* Pose errors of a calibrated subject against the phantom's truth. */
 static void pose_errors(const e2e *t, const solver_subject *s, const char *what, double origin[3],
-                        double distal[3], double axes[3])
+                        double distal[3], double axes[3], double all[3])
 {
     for (size_t b = 0; b < t->truth.nbones; b++) {
         const solver_phantom_bone *tb = &t->truth.bones[b];
@@ -467,40 +467,47 @@ static void pose_errors(const e2e *t, const solver_subject *s, const char *what,
         vm_mat_col(yt, Rt, 1);
         double c = vm_dot(yf, yt);
         axes[b] = acos(c > 1 ? 1 : c) * 180 / M_PI;
+        all[b] = vm_quat_angle_between(sb->rest_q, tb->q) * 180 / M_PI;
         fprintf(stderr,
                 "  %-14s %-9s origin %5.1f mm, distal %5.1f mm, long axis %5.1f deg, "
                 "all axes %5.1f deg\n",
-                what, tb->name, origin[b], distal[b], axes[b],
-                vm_quat_angle_between(sb->rest_q, tb->q) * 180 / M_PI);
+                what, tb->name, origin[b], distal[b], axes[b], all[b]);
     }
 }
 
-/* Where the fitted generic bones put the joint centres, against the truth.
- * The bounds are what the pipeline reaches today (docs/mri.d/calibrate.md):
- * the segmented surfaces miss the bone ends (the humerus head and
- * epicondyles, the proximal radius and ulna), which shifts the fitted generic
- * bones along their shafts; with the truth labels the error left is the
- * generic-to-phantom shape difference (the phantom's ulna has no olecranon
- * above the elbow centre, the OpenSim ulna reaches 14 mm above it). */
+/* Where the fitted generic bones put the joint centres and axes, against the
+ * truth. The bounds are what the pipeline reaches today plus a margin
+ * (docs/mri.d/calibrate.md has the figures and why they are not smaller):
+ * the phantom's bones are not OpenSim's shapes (its humeral head and
+ * epicondyles, the ulna's trochlear notch, the radial head differ by several
+ * mm), the ulna's distal joint is the radiocarpal centre in OpenSim but the
+ * ulnar head in the phantom, and the OpenSim radius is posed about 38 degrees
+ * from the phantom's supinated radius about its long axis, so its full axes
+ * are bounded loosely and its long axis tightly. The anatomical orientation
+ * prior is what keeps the humerus and ulna rolls right (they were 55-172
+ * degrees off from the principal-axis flips). */
 static void test_e2e_phantom_bone_origins_near_the_truth(void **state)
 {
     TD_REQUIRE();
     e2e *t = e2e_get();
     /* humerus, ulna, radius */
-    static const double seg_origin[3] = {40, 55, 20}, seg_distal[3] = {45, 30, 30};
-    static const double lab_origin[3] = {16, 35, 9}, lab_distal[3] = {12, 10, 18};
-    double o[3], d[3], a[3];
-    pose_errors(t, t->s, "segmented", o, d, a);
+    static const double seg_origin[3] = {17, 16, 8}, seg_distal[3] = {15, 17, 20};
+    static const double lab_origin[3] = {16, 18, 8}, lab_distal[3] = {14, 18, 20};
+    static const double seg_all[3] = {9, 9, 45}, lab_all[3] = {9, 16, 45};
+    double o[3], d[3], a[3], all[3];
+    pose_errors(t, t->s, "segmented", o, d, a, all);
     for (int b = 0; b < 3; b++) {
         assert_true(o[b] < seg_origin[b]);
         assert_true(d[b] < seg_distal[b]);
-        assert_true(a[b] < 10);
+        assert_true(a[b] < 7);
+        assert_true(all[b] < seg_all[b]);
     }
-    pose_errors(t, t->s2, "truth labels", o, d, a);
+    pose_errors(t, t->s2, "truth labels", o, d, a, all);
     for (int b = 0; b < 3; b++) {
         assert_true(o[b] < lab_origin[b]);
         assert_true(d[b] < lab_distal[b]);
-        assert_true(a[b] < 10);
+        assert_true(a[b] < 7);
+        assert_true(all[b] < lab_all[b]);
     }
 }
 
