@@ -2,9 +2,11 @@
  * extended) with its ground truth: labels, bone poses, capsule markers and
  * the forearm twist. Documented in docs/mri.d/phantom.md.
  *
- * World is the lab frame of solver/subject.h in mm: x anterior, y to the
- * subject's left (medial for this right arm), z up; the elbow joint centre is
- * the origin, the shoulder is at the top, slices run along z (volume k axis
+ * World is NIfTI's RAS+ in mm (what scanners write): x to the subject's
+ * right (lateral for this right arm), y anterior, z up, on an axis-aligned
+ * grid; bones' local axes are x anterior, y proximal, z right, so at pose 0
+ * local x = world +y, y ~ +z, z ~ +x. The elbow joint centre (trochlea) is at
+ * (-12, -3, 0), the shoulder at the top, slices run along z (volume k axis
  * = world z). Tissues are T1-like: background ~0, skin + subcutaneous fat
  * 0.8, muscle 0.45, cortical bone 0.05 (a 1-3 mm shell), marrow 0.9, oil
  * capsules 1.0, then a smooth multiplicative bias and Rician noise.
