@@ -68,7 +68,7 @@ typedef struct solver_phantom_truth {
  * in [0.25, 10] mm, capsule in [2, 30] mm, noise in [0, 2], bias in [0, 0.9],
  * |pose| <= 360) or SOLVER_ENOMEM, with err (optional) naming the option.
  *
- * Ground truth, in the lab frame (mm, degrees):
+ * Ground truth, in the RAS world (mm, degrees):
  *   markers: RUPA, RUPB (upper arm), RELB, RELM (lateral and medial
  *     epicondyles; humerus), RFRM (forearm; radius), RWRA (radial styloid;
  *     radius), RWRB (ulnar styloid; ulna). Each capsule sits on the skin: its
