@@ -1544,7 +1544,7 @@ int solver_segment(const solver_volume *img, const solver_seg_bone *bones, size_
             o->progress_cb((double)(b + 2) / (double)(nbones + 1), o->arg);
     }
     for (size_t b = 0; b < nbones; b++)
-        if (bs[b].method == SOLVER_SEG_THRESHOLD && clean_3d(&c, (uint8_t)(b + 1)) != SOLVER_OK) {
+        if (clean_3d(&c, (uint8_t)(b + 1)) != SOLVER_OK) {
             rc = SOLVER_ENOMEM;
             err_msg(err, "out of memory for the 3-D pass of bone %s", bones[b].name);
             goto fail;
