@@ -524,109 +524,166 @@ fail:
 
 /* ---- decimation ---- */
 
+/* A candidate collapse. key orders the queue: the bits of the cost as a float, which for costs
+ * >= 0 sort as the costs do. */
 typedef struct dq_item {
-    double cost;
+    uint32_t key;
     uint32_t u, v;   /* u is kept, v removed */
     uint32_t su, sv; /* their stamps when queued */
 } dq_item;
 
+typedef struct dq_bucket {
+    dq_item *a;
+    size_t n, cap;
+} dq_bucket;
+
+/* The queue is a monotone radix heap: bucket 0 holds keys equal to the last key popped (last),
+ * bucket i > 0 the keys whose highest bit differing from last is bit i - 1. A pop that finds
+ * bucket 0 empty takes the lowest non-empty bucket, makes its least key the new last and deals
+ * the bucket out again into lower ones; an item moves down at most 32 times in its life, always
+ * through flat arrays, so stale items cost a few copies instead of a sift through a heap of
+ * millions. Keys below last (a collapse can make a neighbouring edge cheaper than the one just
+ * done) are queued at last, i.e. next. */
+#define DQ_BUCKETS 33
+
+#if defined(__GNUC__) || defined(__clang__)
+#define PREFETCH(p) __builtin_prefetch(p)
+#else
+#define PREFETCH(p) ((void)(p))
+#endif
+
+/* Everything the collapse loop reads about a vertex, in two cache lines: the first holds what
+ * the manifold and shape checks read of every neighbour, the second most of the quadric. */
+typedef struct dvert {
+    double p[3];     /* working position */
+    uint32_t stamp;  /* bumped whenever the vertex moves, merges or dies */
+    uint32_t val;    /* live triangles at the vertex */
+    uint32_t ls;     /* start of its triangle list in the pool */
+    uint32_t ll, lc; /* length and capacity of that list */
+    uint32_t mark;   /* scratch */
+    double q[10];    /* quadric: a11 a12 a13 a22 a23 a33 b1 b2 b3 c */
+} dvert;
+_Static_assert(sizeof(dvert) == 128, "a vertex record is two cache lines");
+
+#define DEAD_TRI UINT32_MAX /* first corner of a collapsed triangle */
+
 typedef struct deci {
     size_t nv, nt, alive;
-    double *v;   /* 3 * nv working positions */
+    void *vraw;  /* allocation holding vx */
+    dvert *vx;   /* nv records, 64-byte aligned */
     uint32_t *t; /* 3 * nt working triangles */
-    double *q;   /* 10 * nv quadrics: a11 a12 a13 a22 a23 a33 b1 b2 b3 c */
-    uint32_t *stamp, *mark, *mark2;
     uint32_t gen;
-    uint8_t *fixed, *vdead, *tdead;
-    size_t *ls;        /* list start in pool */
-    uint32_t *ll, *lc; /* list length, capacity */
-    uint32_t *pool;    /* incident triangles of every vertex */
+    uint8_t *fixed;
+    uint32_t *pool; /* incident triangles of every vertex (fewer than 2^32 entries) */
     size_t pool_n, pool_cap;
-    dq_item *heap;
-    size_t hn, hcap;
-    double tie; /* weight of the squared edge length in the cost */
+    dq_bucket dq[DQ_BUCKETS];
+    uint32_t dq_last;
+    dq_bucket refused; /* popped while current but not allowed then */
+    double tie;        /* weight of the squared edge length in the cost */
 } deci;
 
 static void deci_fini(deci *d)
 {
-    free(d->v);
+    free(d->vraw);
     free(d->t);
-    free(d->q);
-    free(d->stamp);
-    free(d->mark);
-    free(d->mark2);
     free(d->fixed);
-    free(d->vdead);
-    free(d->tdead);
-    free(d->ls);
-    free(d->ll);
-    free(d->lc);
     free(d->pool);
-    free(d->heap);
+    for (int i = 0; i < DQ_BUCKETS; i++)
+        free(d->dq[i].a);
+    free(d->refused.a);
 }
 
-/* Room for one more queued collapse. */
-static int heap_reserve(deci *d)
+static int bucket_add(dq_bucket *b, dq_item it)
 {
-    if (d->hn < d->hcap)
-        return 0;
-    size_t cap = d->hcap ? 2 * d->hcap : 1024;
-    dq_item *h = realloc(d->heap, cap * sizeof *h);
-    if (!h)
-        return -1;
-    d->heap = h;
-    d->hcap = cap;
+    if (b->n == b->cap) {
+        size_t cap = b->cap ? 2 * b->cap : 256;
+        dq_item *a = realloc(b->a, cap * sizeof *a);
+        if (!a)
+            return -1;
+        b->a = a;
+        b->cap = cap;
+    }
+    b->a[b->n++] = it;
     return 0;
 }
 
-static int heap_push(deci *d, double cost, uint32_t u, uint32_t v)
+/* 1 + the index of the highest bit set in x, 0 for 0. */
+static int bit_length(uint32_t x)
 {
-    if (heap_reserve(d) != 0)
-        return -1;
-    dq_item it = {cost, u, v, d->stamp[u], d->stamp[v]};
-    size_t i = d->hn++;
-    while (i > 0) {
-        size_t p = (i - 1) / 4;
-        if (d->heap[p].cost <= cost)
-            break;
-        d->heap[i] = d->heap[p];
-        i = p;
+#if defined(__GNUC__) || defined(__clang__)
+    return x ? 32 - __builtin_clz(x) : 0;
+#else
+    int n = 0;
+    while (x) {
+        x >>= 1;
+        n++;
     }
-    d->heap[i] = it;
-    return 0;
+    return n;
+#endif
 }
 
-/* Puts it at slot i and moves it down to where it belongs among the first n. The heap is 4-ary:
- * half the depth of a binary one, and the four children share cache lines. */
-static void sift_down(dq_item *h, size_t n, size_t i, dq_item it)
+static uint32_t cost_key(double cost)
 {
-    for (;;) {
-        size_t c = 4 * i + 1, end = c + 4 < n ? c + 4 : n;
-        if (c >= n)
-            break;
-        for (size_t k = c + 1; k < end; k++)
-            if (h[k].cost < h[c].cost)
-                c = k;
-        if (h[c].cost >= it.cost)
-            break;
-        h[i] = h[c];
-        i = c;
-    }
-    h[i] = it;
+    float f = (float)cost;
+    uint32_t k;
+    memcpy(&k, &f, sizeof k);
+    return k;
 }
 
-static dq_item heap_pop(deci *d)
+/* Whether neither end has changed (moved, merged or died) since it was queued. */
+static int dq_current(const deci *d, const dq_item *it)
 {
-    dq_item top = d->heap[0], last = d->heap[--d->hn];
-    if (d->hn)
-        sift_down(d->heap, d->hn, 0, last);
-    return top;
+    return d->vx[it->u].stamp == it->su && d->vx[it->v].stamp == it->sv;
+}
+
+static int dq_push(deci *d, dq_item it)
+{
+    if (it.key < d->dq_last)
+        it.key = d->dq_last;
+    return bucket_add(&d->dq[bit_length(it.key ^ d->dq_last)], it);
+}
+
+/* The least item into *out: 1, or 0 when the queue is empty, or -1 when out of memory. */
+static int dq_pop(deci *d, dq_item *out)
+{
+    if (!d->dq[0].n) {
+        int i = 1;
+        while (i < DQ_BUCKETS && !d->dq[i].n)
+            i++;
+        if (i == DQ_BUCKETS)
+            return 0;
+        dq_bucket *b = &d->dq[i];
+        uint32_t least = UINT32_MAX;
+        for (size_t k = 0; k < b->n; k++)
+            if (b->a[k].key < least)
+                least = b->a[k].key;
+        d->dq_last = least;
+        /* Every item lands in a bucket below i: it shares bits i - 1 and up with least. Stale
+         * items are dropped here, in a loop whose stamp look-ups do not wait on each other. */
+        for (size_t k = 0; k < b->n; k++) {
+            if (k + 8 < b->n) {
+                PREFETCH(&d->vx[b->a[k + 8].u].stamp);
+                PREFETCH(&d->vx[b->a[k + 8].v].stamp);
+            }
+            if (dq_current(d, b->a + k) &&
+                bucket_add(&d->dq[bit_length(b->a[k].key ^ least)], b->a[k]) != 0)
+                return -1;
+        }
+        b->n = 0;
+        if (!d->dq[0].n)
+            return dq_pop(d, out);
+    }
+    *out = d->dq[0].a[--d->dq[0].n];
+    return 1;
 }
 
 static int list_push(deci *d, uint32_t x, uint32_t t)
 {
-    if (d->ll[x] == d->lc[x]) {
-        size_t cap = 2 * (size_t)d->lc[x] + 4;
+    dvert *r = d->vx + x;
+    if (r->ll == r->lc) {
+        size_t cap = 2 * (size_t)r->lc + 4;
+        if (d->pool_n + cap > UINT32_MAX)
+            return -1;
         if (d->pool_n + cap > d->pool_cap) {
             size_t pc = 2 * d->pool_cap + cap;
             uint32_t *p = realloc(d->pool, pc * sizeof *p);
@@ -635,12 +692,12 @@ static int list_push(deci *d, uint32_t x, uint32_t t)
             d->pool = p;
             d->pool_cap = pc;
         }
-        memcpy(d->pool + d->pool_n, d->pool + d->ls[x], d->ll[x] * sizeof *d->pool);
-        d->ls[x] = d->pool_n;
-        d->lc[x] = (uint32_t)cap;
+        memcpy(d->pool + d->pool_n, d->pool + r->ls, r->ll * sizeof *d->pool);
+        r->ls = (uint32_t)d->pool_n;
+        r->lc = (uint32_t)cap;
         d->pool_n += cap;
     }
-    d->pool[d->ls[x] + d->ll[x]++] = t;
+    d->pool[r->ls + r->ll++] = t;
     return 0;
 }
 
@@ -663,10 +720,11 @@ static void quad_mul(const double *q, const double *x, double *y)
  * summed quadric when it is well defined and near the edge, else the best point on the edge. */
 static double edge_target(const deci *d, uint32_t u, uint32_t v, double p[3])
 {
+    const dvert *ru = d->vx + u, *rv = d->vx + v;
     double q[10];
     for (int k = 0; k < 10; k++)
-        q[k] = d->q[10 * u + k] + d->q[10 * v + k];
-    const double *a = d->v + 3 * u, *b = d->v + 3 * v;
+        q[k] = ru->q[k] + rv->q[k];
+    const double *a = ru->p, *b = rv->p;
     double e[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
     double len2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
     /* Best point on the segment a + s e. */
@@ -712,28 +770,25 @@ static double edge_target(const deci *d, uint32_t u, uint32_t v, double p[3])
 static int queue_edge(deci *d, uint32_t u, uint32_t v)
 {
     double p[3];
-    return heap_push(d, edge_target(d, u, v, p), u, v);
+    dq_item it = {cost_key(edge_target(d, u, v, p)), u, v, d->vx[u].stamp, d->vx[v].stamp};
+    return dq_push(d, it);
 }
 
 static int tri_has(const uint32_t *t, uint32_t x) { return t[0] == x || t[1] == x || t[2] == x; }
 
-static size_t live_count(const deci *d, uint32_t x)
-{
-    size_t n = 0;
-    for (size_t i = 0; i < d->ll[x]; i++)
-        n += !d->tdead[d->pool[d->ls[x] + i]];
-    return n;
-}
+/* The triangles listed at x, dead ones included (tv[0] == DEAD_TRI). */
+static const uint32_t *list_of(const deci *d, uint32_t x) { return d->pool + d->vx[x].ls; }
 
-/* Marks (mark[] = gen) the neighbours of x through its live triangles. */
-static void mark_ring(deci *d, uint32_t x, uint32_t *mark, uint32_t gen)
+/* Marks (mark = gen) the neighbours of x through its live triangles. */
+static void mark_ring(deci *d, uint32_t x, uint32_t gen)
 {
-    for (size_t i = 0; i < d->ll[x]; i++) {
-        uint32_t t = d->pool[d->ls[x] + i];
-        if (d->tdead[t])
+    const uint32_t *l = list_of(d, x);
+    for (size_t i = 0; i < d->vx[x].ll; i++) {
+        const uint32_t *tv = d->t + 3 * (size_t)l[i];
+        if (tv[0] == DEAD_TRI)
             continue;
         for (int k = 0; k < 3; k++)
-            mark[d->t[3 * t + k]] = gen;
+            d->vx[tv[k]].mark = gen;
     }
 }
 
@@ -741,14 +796,14 @@ static void mark_ring(deci *d, uint32_t x, uint32_t *mark, uint32_t gen)
  * facing the same way. */
 static int fan_survives(const deci *d, uint32_t x, uint32_t other, const double p[3])
 {
-    for (size_t i = 0; i < d->ll[x]; i++) {
-        uint32_t t = d->pool[d->ls[x] + i];
-        const uint32_t *tv = d->t + 3 * t;
-        if (d->tdead[t] || tri_has(tv, other))
+    const uint32_t *l = list_of(d, x);
+    for (size_t i = 0; i < d->vx[x].ll; i++) {
+        const uint32_t *tv = d->t + 3 * (size_t)l[i];
+        if (tv[0] == DEAD_TRI || tri_has(tv, other))
             continue;
         const double *pt[3], *nw[3];
         for (int k = 0; k < 3; k++) {
-            pt[k] = d->v + 3 * tv[k];
+            pt[k] = d->vx[tv[k]].p;
             nw[k] = tv[k] == x ? p : pt[k];
         }
         double n0[3], n1[3], l2 = 0;
@@ -783,10 +838,11 @@ static int can_collapse(deci *d, uint32_t u, uint32_t v, const double p[3])
         return 0;
     uint32_t opp[2];
     size_t nshared = 0;
-    for (size_t i = 0; i < d->ll[v]; i++) {
-        uint32_t t = d->pool[d->ls[v] + i];
-        const uint32_t *tv = d->t + 3 * t;
-        if (d->tdead[t] || !tri_has(tv, u))
+    const uint32_t *lv = list_of(d, v);
+    size_t nlv = d->vx[v].ll;
+    for (size_t i = 0; i < nlv; i++) {
+        const uint32_t *tv = d->t + 3 * (size_t)lv[i];
+        if (tv[0] == DEAD_TRI || !tri_has(tv, u))
             continue;
         if (nshared == 2)
             return 0;
@@ -797,39 +853,43 @@ static int can_collapse(deci *d, uint32_t u, uint32_t v, const double p[3])
     }
     if (nshared != 2 || opp[0] == opp[1])
         return 0;
+    /* An opposite vertex of valence 3 would be left with two coinciding triangles. */
+    if (d->vx[opp[0]].val <= 3 || d->vx[opp[1]].val <= 3)
+        return 0;
     /* Link condition: u and v have exactly the two opposite vertices as common neighbours. */
-    uint32_t g = ++d->gen;
-    mark_ring(d, u, d->mark, g);
+    /* u's ring gets mark g, and a common neighbour g + 1 once counted. */
+    uint32_t g = d->gen += 2;
+    mark_ring(d, u, g);
     size_t common = 0;
-    for (size_t i = 0; i < d->ll[v]; i++) {
-        uint32_t t = d->pool[d->ls[v] + i];
-        if (d->tdead[t])
+    for (size_t i = 0; i < nlv; i++) {
+        const uint32_t *tv = d->t + 3 * (size_t)lv[i];
+        if (tv[0] == DEAD_TRI)
             continue;
         for (int k = 0; k < 3; k++) {
-            uint32_t w = d->t[3 * t + k];
-            if (w == u || w == v || d->mark2[w] == g)
-                continue;
-            d->mark2[w] = g;
-            common += d->mark[w] == g;
+            dvert *w = d->vx + tv[k];
+            if (tv[k] != u && tv[k] != v && w->mark == g) {
+                w->mark = g + 1;
+                common++;
+            }
         }
     }
     if (common != 2)
-        return 0;
-    /* An opposite vertex of valence 3 would be left with two coinciding triangles. */
-    if (live_count(d, opp[0]) <= 3 || live_count(d, opp[1]) <= 3)
         return 0;
     return fan_survives(d, u, v, p) && fan_survives(d, v, u, p);
 }
 
 static int collapse(deci *d, uint32_t u, uint32_t v, const double p[3])
 {
-    for (size_t i = 0; i < d->ll[v]; i++) {
-        uint32_t t = d->pool[d->ls[v] + i];
-        uint32_t *tv = d->t + 3 * t;
-        if (d->tdead[t])
+    dvert *ru = d->vx + u, *rv = d->vx + v;
+    for (size_t i = 0; i < rv->ll; i++) {
+        uint32_t t = d->pool[rv->ls + i];
+        uint32_t *tv = d->t + 3 * (size_t)t;
+        if (tv[0] == DEAD_TRI)
             continue;
         if (tri_has(tv, u)) {
-            d->tdead[t] = 1;
+            for (int k = 0; k < 3; k++)
+                d->vx[tv[k]].val--;
+            tv[0] = DEAD_TRI;
             d->alive--;
             continue;
         }
@@ -840,29 +900,84 @@ static int collapse(deci *d, uint32_t u, uint32_t v, const double p[3])
             return -1;
     }
     /* Drop u's dead triangles from its list. */
-    size_t n = 0, s = d->ls[u];
-    for (size_t i = 0; i < d->ll[u]; i++)
-        if (!d->tdead[d->pool[s + i]])
+    size_t n = 0, s = ru->ls;
+    for (size_t i = 0; i < ru->ll; i++)
+        if (d->t[3 * (size_t)d->pool[s + i]] != DEAD_TRI)
             d->pool[s + n++] = d->pool[s + i];
-    d->ll[u] = (uint32_t)n;
-    d->ll[v] = 0;
-    memcpy(d->v + 3 * u, p, 3 * sizeof *p);
+    ru->ll = ru->val = (uint32_t)n;
+    rv->ll = 0;
+    memcpy(ru->p, p, sizeof ru->p);
     for (int k = 0; k < 10; k++)
-        d->q[10 * u + k] += d->q[10 * v + k];
-    d->vdead[v] = 1;
-    d->stamp[u]++;
+        ru->q[k] += rv->q[k];
+    ru->stamp++;
+    rv->stamp++; /* every queued collapse of v is stale now */
     uint32_t g = ++d->gen;
-    d->mark[u] = g;
-    for (size_t i = 0; i < d->ll[u]; i++) {
-        const uint32_t *tv = d->t + 3 * d->pool[s + i];
-        for (int k = 0; k < 3; k++)
-            if (d->mark[tv[k]] != g) {
-                d->mark[tv[k]] = g;
-                if (queue_edge(d, u, tv[k]) != 0)
+    ru->mark = g;
+    for (size_t i = 0; i < n; i++) {
+        const uint32_t *tv = d->t + 3 * (size_t)d->pool[s + i];
+        for (int k = 0; k < 3; k++) {
+            dvert *w = d->vx + tv[k];
+            if (w->mark != g) {
+                w->mark = g;
+                if (!d->fixed[tv[k]] && queue_edge(d, u, tv[k]) != 0)
                     return -1;
             }
+        }
     }
     return 0;
+}
+
+/* Vertices on an edge not used by exactly two live triangles never move (triangles with a
+ * repeated vertex were fixed already). Counts each neighbour of x over x's list. Returns 0 or
+ * -1 (out of memory). */
+static int deci_fix_edges(deci *d)
+{
+    uint32_t *cnt = malloc((d->nv + 1) * sizeof *cnt);
+    if (!cnt)
+        return -1;
+    for (size_t x = 0; x < d->nv; x++) {
+        const uint32_t *l = list_of(d, (uint32_t)x);
+        uint32_t g = ++d->gen, nl = d->vx[x].ll;
+        for (uint32_t i = 0; i < nl; i++)
+            for (int k = 0; k < 3; k++) {
+                uint32_t y = d->t[3 * (size_t)l[i] + k];
+                if (d->vx[y].mark != g) {
+                    d->vx[y].mark = g;
+                    cnt[y] = 0;
+                }
+                cnt[y]++;
+            }
+        for (uint32_t i = 0; i < nl; i++)
+            for (int k = 0; k < 3; k++) {
+                uint32_t y = d->t[3 * (size_t)l[i] + k];
+                if (y != x && cnt[y] != 2)
+                    d->fixed[x] = d->fixed[y] = 1;
+            }
+    }
+    free(cnt);
+    return 0;
+}
+
+/* The plane quadric of triangle t weighted by its area, added to its corners; returns the
+ * length of its first edge. */
+static double add_quadric(deci *d, const solver_mesh *m, size_t t)
+{
+    const uint32_t *tv = m->t + 3 * t;
+    double n[3];
+    tri_cross(m, t, n);
+    double len = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+    const double *a = m->v + 3 * tv[0], *b = m->v + 3 * tv[1];
+    if (len > 0) {
+        double area = len / 2, un[3] = {n[0] / len, n[1] / len, n[2] / len};
+        double dd = -(un[0] * a[0] + un[1] * a[1] + un[2] * a[2]);
+        double qt[10] = {un[0] * un[0], un[0] * un[1], un[0] * un[2], un[1] * un[1], un[1] * un[2],
+                         un[2] * un[2], un[0] * dd,    un[1] * dd,    un[2] * dd,    dd * dd};
+        for (int c = 0; c < 3; c++)
+            for (int k = 0; k < 10; k++)
+                d->vx[tv[c]].q[k] += area * qt[k];
+    }
+    return sqrt((b[0] - a[0]) * (b[0] - a[0]) + (b[1] - a[1]) * (b[1] - a[1]) +
+                (b[2] - a[2]) * (b[2] - a[2]));
 }
 
 static int deci_init(deci *d, const solver_mesh *m)
@@ -872,59 +987,43 @@ static int deci_init(deci *d, const solver_mesh *m)
     d->nv = nv;
     d->nt = nt;
     d->alive = nt;
-    d->v = malloc((3 * nv + 1) * sizeof *d->v);
+    /* One spare record so the 64-byte aligned start still leaves nv + 1 of them. */
+    d->vraw = calloc(nv + 2, sizeof *d->vx);
     d->t = malloc((3 * nt + 1) * sizeof *d->t);
-    d->q = calloc(10 * nv + 1, sizeof *d->q);
-    d->stamp = calloc(nv + 1, sizeof *d->stamp);
-    d->mark = calloc(nv + 1, sizeof *d->mark);
-    d->mark2 = calloc(nv + 1, sizeof *d->mark2);
-    d->vdead = calloc(nv + 1, 1);
-    d->tdead = calloc(nt + 1, 1);
-    d->ls = malloc((nv + 1) * sizeof *d->ls);
-    d->ll = calloc(nv + 1, sizeof *d->ll);
-    d->lc = calloc(nv + 1, sizeof *d->lc);
     d->pool_cap = 2 * 3 * nt + 16;
     d->pool = malloc(d->pool_cap * sizeof *d->pool);
-    d->fixed = fixed_vertices(m);
-    if (!d->v || !d->t || !d->q || !d->stamp || !d->mark || !d->mark2 || !d->vdead || !d->tdead ||
-        !d->ls || !d->ll || !d->lc || !d->pool || !d->fixed)
+    d->fixed = calloc(nv + 1, 1);
+    if (!d->vraw || !d->t || !d->pool || !d->fixed || d->pool_cap > UINT32_MAX)
         return -1;
-    memcpy(d->v, m->v, 3 * nv * sizeof *d->v);
+    d->vx = (dvert *)((char *)d->vraw + (64 - (uintptr_t)d->vraw % 64) % 64);
+    for (size_t x = 0; x < nv; x++)
+        memcpy(d->vx[x].p, m->v + 3 * x, sizeof d->vx[x].p);
     memcpy(d->t, m->t, 3 * nt * sizeof *d->t);
     /* Lists sized to the initial valence with room to double. */
     for (size_t i = 0; i < 3 * nt; i++)
-        d->lc[m->t[i]] += 2;
+        d->vx[m->t[i]].lc += 2;
     for (size_t x = 0; x < nv; x++) {
-        d->ls[x] = d->pool_n;
-        d->pool_n += d->lc[x];
+        d->vx[x].ls = (uint32_t)d->pool_n;
+        d->pool_n += d->vx[x].lc;
     }
     double elen = 0;
     for (size_t t = 0; t < nt; t++) {
-        const uint32_t *tv = m->t + 3 * t;
+        uint32_t *tv = d->t + 3 * t;
         if (tv[0] == tv[1] || tv[1] == tv[2] || tv[2] == tv[0]) {
-            d->tdead[t] = 1;
+            d->fixed[tv[0]] = d->fixed[tv[1]] = d->fixed[tv[2]] = 1;
+            tv[0] = DEAD_TRI;
             d->alive--;
             continue;
         }
-        double n[3];
-        tri_cross(m, t, n);
-        double len = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
-        const double *a = m->v + 3 * tv[0], *b = m->v + 3 * tv[1];
-        elen += sqrt((b[0] - a[0]) * (b[0] - a[0]) + (b[1] - a[1]) * (b[1] - a[1]) +
-                     (b[2] - a[2]) * (b[2] - a[2]));
-        if (len > 0) {
-            double area = len / 2, un[3] = {n[0] / len, n[1] / len, n[2] / len};
-            double dd = -(un[0] * a[0] + un[1] * a[1] + un[2] * a[2]);
-            double qt[10] = {un[0] * un[0], un[0] * un[1], un[0] * un[2], un[1] * un[1],
-                             un[1] * un[2], un[2] * un[2], un[0] * dd,    un[1] * dd,
-                             un[2] * dd,    dd * dd};
-            for (int c = 0; c < 3; c++)
-                for (int k = 0; k < 10; k++)
-                    d->q[10 * tv[c] + k] += area * qt[k];
+        elen += add_quadric(d, m, t);
+        for (int c = 0; c < 3; c++) {
+            dvert *r = d->vx + tv[c];
+            d->pool[r->ls + r->ll++] = (uint32_t)t;
+            r->val++;
         }
-        for (int c = 0; c < 3; c++)
-            d->pool[d->ls[tv[c]] + d->ll[tv[c]]++] = (uint32_t)t;
     }
+    if (deci_fix_edges(d) != 0)
+        return -1;
     /* Ties (flat regions, zero error) go to the shortest edge; the weight scales with the
      * mean edge length so the rule does not depend on units. */
     double l0 = nt ? elen / (double)nt : 1;
@@ -932,48 +1031,64 @@ static int deci_init(deci *d, const solver_mesh *m)
     return 0;
 }
 
-/* Queues every collapsible edge once, then orders the heap in one linear pass. */
+/* Queues every collapsible edge once (the queue is empty). */
 static int queue_all(deci *d)
 {
-    d->hn = 0;
+    d->dq_last = 0;
     for (size_t t = 0; t < d->nt; t++) {
-        if (d->tdead[t])
-            continue;
         const uint32_t *tv = d->t + 3 * t;
+        if (tv[0] == DEAD_TRI)
+            continue;
         for (int e = 0; e < 3; e++) {
             uint32_t a = tv[e], b = tv[(e + 1) % 3];
             if (a > b || d->fixed[a] || d->fixed[b])
                 continue;
-            if (heap_reserve(d) != 0)
+            if (queue_edge(d, a, b) != 0)
                 return -1;
-            double p[3];
-            dq_item it = {edge_target(d, a, b, p), a, b, d->stamp[a], d->stamp[b]};
-            d->heap[d->hn++] = it;
         }
     }
-    for (size_t i = d->hn / 4 + 1; i-- > 0;)
-        sift_down(d->heap, d->hn, i, d->heap[i]);
+    return 0;
+}
+
+/* Queues again the refused collapses still current (the queue is empty): their cost has not
+ * changed, but their neighbourhood may have. */
+static int queue_refused(deci *d)
+{
+    d->dq_last = 0;
+    for (size_t i = 0; i < d->refused.n; i++) {
+        dq_item it = d->refused.a[i];
+        if (dq_current(d, &it) && dq_push(d, it) != 0)
+            return -1;
+    }
+    d->refused.n = 0;
     return 0;
 }
 
 static int deci_run(deci *d, size_t target)
 {
-    /* A collapse refused now may become allowed once its neighbourhood changed; a few passes
-     * over all edges pick those up. */
-    for (int pass = 0; pass < 4 && d->alive > target; pass++) {
+    if (queue_all(d) != 0)
+        return -1;
+    /* A collapse refused now may become allowed once its neighbourhood changed; a few more
+     * rounds over the refused ones pick those up. */
+    for (int round = 0; round < 8 && d->alive > target; round++) {
         size_t before = d->alive;
-        if (queue_all(d) != 0)
+        if (round > 0 && queue_refused(d) != 0)
             return -1;
-        while (d->hn && d->alive > target) {
-            dq_item it = heap_pop(d);
-            if (d->vdead[it.u] || d->vdead[it.v] || d->stamp[it.u] != it.su ||
-                d->stamp[it.v] != it.sv)
+        dq_item it;
+        int got;
+        while (d->alive > target && (got = dq_pop(d, &it)) != 0) {
+            if (got < 0)
+                return -1;
+            if (!dq_current(d, &it))
                 continue;
             uint32_t u = it.u, v = it.v;
             double p[3];
             edge_target(d, u, v, p);
-            if (!can_collapse(d, u, v, p))
+            if (!can_collapse(d, u, v, p)) {
+                if (bucket_add(&d->refused, it) != 0)
+                    return -1;
                 continue;
+            }
             if (collapse(d, u, v, p) != 0)
                 return -1;
         }
@@ -994,25 +1109,24 @@ int solver_mesh_decimate(solver_mesh *m, size_t target_triangles, solver_error *
         set_err(err, "out of memory decimating %zu triangles", m->nt);
         return SOLVER_ENOMEM;
     }
-    /* Commit: live triangles and the vertices they use, renumbered in order (the mark array is
-     * free now and becomes the renumbering). */
-    uint32_t *map = d.mark;
+    /* Commit: live triangles and the vertices they use, renumbered in order (the mark fields
+     * are free now and become the renumbering). */
     for (size_t x = 0; x < d.nv; x++)
-        map[x] = UINT32_MAX;
+        d.vx[x].mark = UINT32_MAX;
     size_t nt = 0, nv = 0;
     for (size_t t = 0; t < d.nt; t++)
-        if (!d.tdead[t])
+        if (d.t[3 * t] != DEAD_TRI)
             for (int k = 0; k < 3; k++)
-                map[d.t[3 * t + k]] = 0;
+                d.vx[d.t[3 * t + k]].mark = 0;
     for (size_t x = 0; x < d.nv; x++)
-        if (map[x] == 0) {
-            map[x] = (uint32_t)nv;
-            memcpy(m->v + 3 * nv++, d.v + 3 * x, 3 * sizeof *m->v);
+        if (d.vx[x].mark == 0) {
+            d.vx[x].mark = (uint32_t)nv;
+            memcpy(m->v + 3 * nv++, d.vx[x].p, 3 * sizeof *m->v);
         }
     for (size_t t = 0; t < d.nt; t++)
-        if (!d.tdead[t]) {
+        if (d.t[3 * t] != DEAD_TRI) {
             for (int k = 0; k < 3; k++)
-                m->t[3 * nt + (size_t)k] = map[d.t[3 * t + k]];
+                m->t[3 * nt + (size_t)k] = d.vx[d.t[3 * t + k]].mark;
             nt++;
         }
     m->nv = nv;
