@@ -714,8 +714,10 @@ static int read_nifti(const char *path, solver_volume **out, cli_volume_info *in
     }
     /* nifticlib reads non-finite floats as 0; a scaled value that is not finite as a float
      * (scl_inter = 1e300, ...) does the same, so no volume read holds NaN or Inf. */
+    bool identity = slope == 1 && inter == 0; /* keeps -0 as -0 */
     for (size_t i = 0; i < (size_t)h.nvox3; i++) {
-        float x = (float)(voxel_value(data, i, nim->datatype) * slope + inter);
+        double d = voxel_value(data, i, nim->datatype);
+        float x = (float)(identity ? d : d * slope + inter);
         v->data[i] = isfinite(x) ? x : 0;
     }
     const char *uname;

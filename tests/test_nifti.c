@@ -406,8 +406,8 @@ static void test_uint8_and_int16_round_and_clamp(void **state)
 /* nifticlib sets non-finite float voxels to 0 as it reads them; the rest pass unchanged. */
 static void test_nonfinite_float_voxels_read_as_zero(void **state)
 {
-    const float in[8] = {NAN, 1.5f, INFINITY, -2.25f, -INFINITY, 1e30f, 0.25f, 7};
-    const float want[8] = {0, 1.5f, 0, -2.25f, 0, 1e30f, 0.25f, 7};
+    const float in[8] = {NAN, 1.5f, INFINITY, -2.25f, -INFINITY, 1e30f, -0.0f, 7};
+    const float want[8] = {0, 1.5f, 0, -2.25f, 0, 1e30f, -0.0f, 7}; /* -0 stays */
     const char *names[2] = {"nan.nii", "nan.nii.gz"};
     for (int gz = 0; gz < 2; gz++) {
         solver_volume *v = solver_volume_new(2, 2, 2);
