@@ -239,14 +239,6 @@ static const char *base_name(const char *path)
     return s ? s + 1 : path;
 }
 
-static int make_dir(const char *path)
-{
-    if (mkdir(path, 0777) == 0 || errno == EEXIST)
-        return 0;
-    fprintf(stderr, "bonecap: %s: %s\n", path, strerror(errno));
-    return -1;
-}
-
 static void progress_cb(double done, void *arg)
 {
     mri_run *r = arg;
@@ -1022,7 +1014,8 @@ static int run(const mri_opts *o)
     snprintf(meshdir, sizeof meshdir, "%s/meshes", r.outdir);
     if (cli_seeds_read(o->seeds, &r.seeds, &r.nseeds) != 0 ||
         cli_markers_read(o->markers, &r.markers, &r.nmarkers) != 0 || load_model(&r) != 0 ||
-        load_generic(&r) != 0 || cli_load_volume(o->volume, &r.img) != 0 || make_dir(meshdir) != 0)
+        load_generic(&r) != 0 || cli_load_volume(o->volume, &r.img) != 0 ||
+        cli_make_dirs("bonecap calibrate mri", meshdir) != 0)
         goto done;
     r.bones = calloc(r.nseeds ? r.nseeds : 1, sizeof *r.bones);
     if (!r.bones) {

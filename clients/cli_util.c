@@ -162,3 +162,46 @@ double cli_now_s(void)
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
+
+int cli_make_dirs(const char *prog, const char *dir)
+{
+    char buf[4096];
+    if (snprintf(buf, sizeof buf, "%s", dir) >= (int)sizeof buf) {
+        fprintf(stderr, "%s: %s: path too long\n", prog, dir);
+        return -1;
+    }
+    for (char *p = buf + 1;; p++) {
+        if (*p != '/' && *p)
+            continue;
+        char c = *p;
+        *p = 0;
+        struct stat st;
+        if (mkdir(buf, 0777) != 0 && errno != EEXIST) {
+            fprintf(stderr, "%s: %s: cannot create: %s\n", prog, buf, strerror(errno));
+            return -1;
+        }
+        if (stat(buf, &st) != 0 || !S_ISDIR(st.st_mode)) {
+            fprintf(stderr, "%s: %s: not a folder\n", prog, buf);
+            return -1;
+        }
+        if (!c)
+            return 0;
+        *p = c;
+    }
+}
+
+int cli_make_parent_dirs(const char *prog, const char *path)
+{
+    const char *slash = strrchr(path, '/');
+    if (!slash || slash == path)
+        return 0;
+    char buf[4096];
+    size_t n = (size_t)(slash - path);
+    if (n >= sizeof buf) {
+        fprintf(stderr, "%s: %s: path too long\n", prog, path);
+        return -1;
+    }
+    memcpy(buf, path, n);
+    buf[n] = 0;
+    return cli_make_dirs(prog, buf);
+}

@@ -42,6 +42,14 @@ int cli_parse_range(const char *s, long *a, long *b);
  * trial, clamped; prints an error and returns -1 when the range is empty. */
 int cli_frame_indices(const proto_trial *t, long a, long b, size_t *i0, size_t *i1);
 
+/* mkdir -p DIR (0777 before umask). Prints "PROG: PATH: reason" and returns
+ * -1 when a component cannot be created or is not a folder. */
+int cli_make_dirs(const char *prog, const char *dir);
+
+/* cli_make_dirs() for the folder holding the file PATH (nothing when PATH
+ * has no folder part). */
+int cli_make_parent_dirs(const char *prog, const char *path);
+
 /* Seconds on CLOCK_MONOTONIC, for durations and progress reports. */
 double cli_now_s(void);
 

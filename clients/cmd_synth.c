@@ -108,38 +108,6 @@ static int parse_args(int argc, char **argv, synth_opts *o)
     return 0;
 }
 
-/* mkdir -p. Prints the failing path. */
-static int make_dirs(const char *dir)
-{
-    size_t n = strlen(dir);
-    char *p = malloc(n + 1);
-    if (!p) {
-        fprintf(stderr, "bonecap synth: out of memory\n");
-        return -1;
-    }
-    memcpy(p, dir, n + 1);
-    for (size_t i = 1; i <= n; i++) {
-        if (p[i] != '/' && p[i] != 0)
-            continue;
-        char c = p[i];
-        p[i] = 0;
-        if (mkdir(p, 0777) != 0 && errno != EEXIST) {
-            fprintf(stderr, "bonecap synth: %s: %s\n", p, strerror(errno));
-            free(p);
-            return -1;
-        }
-        p[i] = c;
-    }
-    struct stat st;
-    int rc = 0;
-    if (stat(dir, &st) != 0 || !S_ISDIR(st.st_mode)) {
-        fprintf(stderr, "bonecap synth: %s: not a directory\n", dir);
-        rc = -1;
-    }
-    free(p);
-    return rc;
-}
-
 static char *path_join(const char *dir, const char *name, const char *suffix)
 {
     size_t n = strlen(dir) + strlen(name) + strlen(suffix) + 2;
@@ -214,7 +182,7 @@ int cmd_synth(int argc, char **argv)
         fprintf(stderr, "bonecap synth: out of memory (%zu frames x %zu markers)\n", nframes, nm);
         goto fail;
     }
-    if (make_dirs(o.dir) != 0)
+    if (cli_make_dirs("bonecap synth", o.dir) != 0)
         goto fail;
     if (!(tf = fopen(truth_path, "w"))) {
         fprintf(stderr, "bonecap synth: %s: %s\n", truth_path, strerror(errno));

@@ -235,33 +235,6 @@ static bool selected(const mesh_opts *o, const mesh_label *l, bool *used)
 
 /* ---- output ---- */
 
-static int make_dir(const char *dir)
-{
-    char buf[1024];
-    if (snprintf(buf, sizeof buf, "%s", dir) >= (int)sizeof buf) {
-        fprintf(stderr, "%s: %s: path too long\n", prog, dir);
-        return -1;
-    }
-    for (char *p = buf + 1;; p++) {
-        if (*p != '/' && *p)
-            continue;
-        char c = *p;
-        *p = 0;
-        struct stat st;
-        if (mkdir(buf, 0755) != 0 && errno != EEXIST) {
-            fprintf(stderr, "%s: %s: cannot create: %s\n", prog, buf, strerror(errno));
-            return -1;
-        }
-        if (stat(buf, &st) != 0 || !S_ISDIR(st.st_mode)) {
-            fprintf(stderr, "%s: %s: not a folder\n", prog, buf);
-            return -1;
-        }
-        if (!c)
-            return 0;
-        *p = c;
-    }
-}
-
 typedef struct mesh_result {
     size_t nt, nv;
     solver_mesh_topo topo;
@@ -390,7 +363,7 @@ int mri_mesh_main(int argc, char **argv)
             fprintf(stderr, "%s: %s: every voxel is 0: nothing to mesh\n", prog, o.labels);
         goto fail;
     }
-    if (make_dir(o.outdir) != 0)
+    if (cli_make_dirs(prog, o.outdir) != 0)
         goto fail;
     if (!o.quiet)
         fprintf(stderr, "%s: %s: %zux%zux%zu voxels of %.3gx%.3gx%.3g mm, %ld labels\n", prog,

@@ -438,10 +438,8 @@ static int write_overlay(const char *dir, const solver_volume *img, const solver
 static long write_overlays(const seg_cfg *c, const solver_volume *img, const solver_volume *lab,
                            const solver_seg_bone *bones, size_t nb)
 {
-    if (mkdir(c->png, 0755) != 0 && errno != EEXIST) {
-        fprintf(stderr, PROG ": %s: %s\n", c->png, strerror(errno));
+    if (cli_make_dirs(PROG, c->png) != 0)
         return -1;
-    }
     cli_volume_stats st;
     if (cli_volume_stats_compute(img, &st) != 0) {
         fprintf(stderr, PROG ": out of memory for the picture window\n");
@@ -533,6 +531,8 @@ int mri_segment_main(int argc, char **argv)
     double dt = cli_now_s() - t0;
 
     char msg[512];
+    if (cli_make_parent_dirs(PROG, c.out) != 0)
+        goto fail;
     if (cli_volume_write(c.out, lab, CLI_NIFTI_UINT8, msg, sizeof msg) != 0) {
         fprintf(stderr, PROG ": %s\n", msg);
         goto fail;

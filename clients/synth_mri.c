@@ -14,6 +14,7 @@
 #include <sys/stat.h>
 
 #include "clients/cli_args.h"
+#include "clients/cmd.h"
 #include "clients/markers_json.h"
 #include "clients/mri_cmds.h"
 #include "clients/nifti_io.h"
@@ -222,10 +223,8 @@ int synth_mri_main(int argc, char **argv)
     int pa = parse_args(argc, argv, &o);
     if (pa != 0)
         return pa == CLI_HELP ? 0 : 2;
-    if (mkdir(o.dir, 0755) != 0 && errno != EEXIST) {
-        fprintf(stderr, "bonecap synth mri: %s: %s\n", o.dir, strerror(errno));
+    if (cli_make_dirs("bonecap synth mri", o.dir) != 0)
         return 1;
-    }
     solver_volume *img = NULL;
     solver_phantom_truth t;
     solver_error err;
