@@ -438,10 +438,11 @@ static int run(const tw_opts *o)
         print_law("slide", m.slide, "mm");
         for (size_t k = 0; k < o->npose; k++)
             printf("  pose %6.1f: theta %7.2f phi %7.2f r_wrist %6.3f r_elbow %6.3f "
-                   "registration %.2f mm (%zu points), laws %.2f deg %.2f mm\n",
+                   "registration %.2f mm (%zu points), rotation %.2f deg (%.2f about the "
+                   "bone axis), laws %.2f deg %.2f mm\n",
                    fits[k].nominal_deg, fits[k].theta_deg, fits[k].phi_deg, fits[k].r_wrist,
-                   fits[k].r_elbow, fits[k].icp_rms_mm, fits[k].icp_pairs, fits[k].model_deg,
-                   fits[k].model_mm);
+                   fits[k].r_elbow, fits[k].icp_rms_mm, fits[k].icp_pairs, fits[k].rot_deg,
+                   fits[k].twist_deg, fits[k].model_deg, fits[k].model_mm);
         if (solver_twist_store(bone, &m, fits, o->npose) != SOLVER_OK) {
             fprintf(stderr,
                     "bonecap: %s: %s: cannot store the model (models is not an object, "

@@ -12,10 +12,14 @@
  * registered bone is split into a twist about the axis (phi) and a swing
  * (the model's error, reported), so the laws reproduce the registered scans.
  *
- * Registration is point-to-point ICP over the bone's surface voxels with a
- * uniform grid for the closest points, started from a few rotations about
- * the forearm axis (a radius turns with the wrist markers, an ulna hardly
- * at all); the start with the smallest residual wins.
+ * Registration is symmetric point-to-plane ICP over the bone's whole
+ * surface (both ends: the radial head, the styloid and the ridges carry the
+ * roll of a nearly round shaft), normals by PCA of each surface's own
+ * neighbours, closest points from uniform grids, started every 15 degrees
+ * about the forearm axis; the start with the best capped closest-point
+ * score wins, after a final untrimmed refinement. Point-to-point ICP with
+ * trimming drifted in roll by up to 5 degrees (radius) and 11 (ulna) on the
+ * MRI phantom; this stays within 0.6.
  */
 #include "twist.h"
 #include "solve.h"
@@ -970,7 +974,7 @@ static int register_scan(const solver_twist_scan *s0, const solver_twist_scan *s
     ns = ns > TWIST_MAX_STARTS ? TWIST_MAX_STARTS : ns;
     double sc[TWIST_MAX_STARTS], Rs[TWIST_MAX_STARTS][9], ts[TWIST_MAX_STARTS][3];
     double ang[TWIST_MAX_STARTS];
-    size_t coarse = x.s.nsub > 1000 ? x.s.nsub / 1000 : 1;
+    size_t coarse = x.s.nsub > 600 ? x.s.nsub / 600 : 1;
     for (size_t s = 0; s < ns; s++) {
         double rms = 0;
         size_t np = 0;
@@ -979,7 +983,7 @@ static int register_scan(const solver_twist_scan *s0, const solver_twist_scan *s
         ang[s] -= TWIST_START_STEP * (lo / TWIST_START_STEP - floor(lo / TWIST_START_STEP));
         start_pose(Tf, tf, zk, ok, ang[s], Rs[s], ts[s]);
         sc[s] = INFINITY;
-        if (icp_run(&x, o, 12, coarse, false, Rs[s], ts[s], &rms, &np) == SOLVER_OK)
+        if (icp_run(&x, o, 8, coarse, false, Rs[s], ts[s], &rms, &np) == SOLVER_OK)
             sc[s] = icp_pairs(&x, Rs[s], ts[s], 0, coarse, x.cs, NULL);
     }
     double best = INFINITY, first = INFINITY;
@@ -1057,6 +1061,12 @@ static int measure(const solver_twist_model *m, const double g0[3], const double
         vm_mat_identity(f->R);
     } else if ((rc = register_scan(s0, sk, f->theta_deg - m->rest_theta, o, f, &turn)) != SOLVER_OK)
         return scan_err(err, sk, rc, "registration failed (too few points pair up)");
+    {
+        double id[9];
+        vm_mat_identity(id);
+        f->rot_deg = rot_angle(f->R, id);
+        f->twist_deg = solver_twist_unwrap(twist_about(f->R, d0, NULL), turn);
+    }
     double gk[3], dk[3], cw[3], ce[3];
     vm_mat_mulv(gk, f->R, g0);
     vm_add(gk, gk, f->t);
@@ -1510,6 +1520,8 @@ static json_t *twist_json(const solver_twist_model *m, const solver_twist_fit *f
             jset(p, "d_elbow", json_real(f->d_elbow), &ok);
             jset(p, "slide", json_real(f->slide), &ok);
             jset(p, "icp_rms_mm", json_real(f->icp_rms_mm), &ok);
+            jset(p, "rot_deg", json_real(f->rot_deg), &ok);
+            jset(p, "twist_deg", json_real(f->twist_deg), &ok);
             jset(p, "swing_deg", json_real(f->swing_deg), &ok);
             jset(p, "model_deg", json_real(f->model_deg), &ok);
             jset(p, "model_mm", json_real(f->model_mm), &ok);

@@ -147,6 +147,8 @@ typedef struct solver_twist_fit {
     double nominal_deg, theta_deg, phi_deg, r_wrist, r_elbow, d_wrist, d_elbow, slide;
     double R[9], t[3]; /* registration: scan-0 world -> this scan's world */
     double icp_rms_mm; /* RMS closest-point distance after registration */
+    double rot_deg;    /* the angle of R (the bone's whole rotation from scan 0) */
+    double twist_deg;  /* R's twist about the bone's scan-0 long axis (signed, proximal) */
     size_t icp_pairs;  /* points paired in the last iteration */
     double swing_deg;  /* rotation the axis shift + twist leaves out */
     double model_deg;  /* the laws' pose against the registered one */
@@ -156,10 +158,12 @@ typedef struct solver_twist_fit {
 /* Fits the model of one bone from 3 <= n <= SOLVER_TWIST_MAX_SCANS scans; scans[0] is the reference
  * (phi 0) and rest_p/rest_q the bone's pose in it (e.g. the subject's rest
  * pose when the subject was made from that scan). names[4] (borrowed) are
- * the marker names stored in the model. Registration of scan k starts from
- * the frame change between the scans' forearm frames, rotated about the
- * forearm axis by 0, 1/2 and 1 times the twist difference; the start with
- * the smallest residual wins. fits[n] receives the per-scan figures.
+ * the marker names stored in the model. Registration of scan k (as
+ * solver_twist_icp) starts from the frame change between the scans' forearm
+ * frames, turned about the forearm axis every 15 degrees from -30 to 1.4 x
+ * the twist difference + 30; after a coarse run from each, the best by a
+ * capped closest-point score (and any within 15 % of it, three at most) are
+ * refined fully and the best kept. fits[n] receives the per-scan figures.
  * Returns 0, SOLVER_EINVAL (bad arguments, too few points), SOLVER_ENOMEM,
  * or SOLVER_ESINGULAR (degenerate markers or bone, thetas too close), with
  * err naming the scan. */
@@ -177,9 +181,13 @@ int solver_twist_measure(const solver_twist_model *m, const solver_twist_scan *s
                          solver_twist_fit *fit, solver_error *err);
 
 /* Rigid registration (ICP) of points src[ns][3] onto dst[nd][3]: starts at
- * (R, t) and refines them in place (src -> dst). rms gets the RMS
- * closest-point distance of the pairs of the last iteration, pairs their
- * count (both optional). Returns 0, SOLVER_EINVAL, SOLVER_ENOMEM, or
+ * (R, t) and refines them in place (src -> dst). Symmetric point-to-plane:
+ * normals from each surface's neighbours (PCA within cell_mm, widened where
+ * sparse), pairs both ways (src -> closest dst, dst -> closest src) with
+ * normals within 60 degrees, trimmed to 3 x the residual + cell_mm once
+ * settled, then up to 10 steps untrimmed (max_pair_mm). rms gets the RMS
+ * closest-point distance of the src -> dst pairs of the last step, pairs
+ * their count (both optional). Returns 0, SOLVER_EINVAL, SOLVER_ENOMEM, or
  * SOLVER_ESINGULAR when fewer than 3 points pair up. */
 int solver_twist_icp(const double *src, size_t ns, const double *dst, size_t nd,
                      const solver_twist_opts *o, double R[9], double t[3], double *rms,

@@ -310,7 +310,7 @@ static void test_icp_recovers_rotation_about_an_offset_axis(void **st)
     size_t pairs = 0;
     assert_int_equal(solver_twist_icp(a0.pts, a0.npts, a1.pts, a1.npts, NULL, Rs, t, &rms, &pairs),
                      SOLVER_OK);
-    assert_below(rot_deg(Rs, T), 0.3);
+    assert_below(rot_deg(Rs, T), 0.1);
     double pt[3], pe[3] = {0, -28, -250};
     vm_copy(pt, pe);
     move_point(pt, T, P1, (double[3]){0, 0, 0});
@@ -319,8 +319,8 @@ static void test_icp_recovers_rotation_about_an_offset_axis(void **st)
     vm_add(pm, pm, t);
     print_message("icp: %.3f deg, tip %.3f mm, rms %.3f mm, %zu pairs\n", rot_deg(Rs, T),
                   vm_dist(pm, pt), rms, pairs);
-    assert_below(vm_dist(pm, pt), 1.5);
-    assert_below(rms, 1.0);
+    assert_below(vm_dist(pm, pt), 0.6);
+    assert_below(rms, 0.7);
     assert_true(pairs > a0.npts / 2);
     /* Too few points. */
     assert_int_equal(solver_twist_icp(a0.pts, 2, a1.pts, a1.npts, NULL, Rs, t, NULL, NULL),
@@ -403,8 +403,8 @@ static void test_calibration_recovers_laws_and_predicts_unseen_twists(void **st)
         print_message("turn %.0f: theta %.2f phi(theta) %.2f: %.3f deg, origin %.3f mm, tip %.3f "
                       "mm\n",
                       unseen[u], th, solver_twist_quad(m.phi, th), dR, dp, vm_dist(tm, tt));
-        assert_near(solver_twist_quad(m.phi, th), unseen[u], 2.0);
-        assert_below(dR, 1.0);
+        assert_near(solver_twist_quad(m.phi, th), unseen[u], 1.2);
+        assert_below(dR, 0.8);
         assert_below(dp, 3.0);
         assert_below(vm_dist(tm, tt), 3.0);
     }
@@ -580,11 +580,17 @@ static void test_phantom_laws_predict_unseen_twists(void **st)
                           fits[k].model_mm);
             double rd, rt;
             reg_vs_truth(&ps[0], &ps[k], b, &fits[k], &rd, &rt);
-            print_message("    registration vs truth %.2f deg, twist %.2f\n", rd, rt);
-            assert_below(fits[k].icp_rms_mm, 3.0);
-            /* The ulna's own roll (a few degrees) is weakly observable in
-             * its nearly round shaft: registration is off by up to 4. */
-            assert_below(fabs(fits[k].phi_deg - ps[k].phi_true[b]), b ? 2.0 : 5.0);
+            print_message("    registration vs truth %.2f deg, its twist about the pronation "
+                          "axis %.2f (true %.2f); rotation %.2f deg, %.2f about the bone axis\n",
+                          rd, rt, ps[k].phi_true[b], fits[k].rot_deg, fits[k].twist_deg);
+            assert_below(fits[k].icp_rms_mm, 1.5);
+            /* The registration itself (measured <= 0.61 deg, twist <= 0.61). */
+            assert_below(rd, 1.0);
+            assert_below(fabs(rt - ps[k].phi_true[b]), 1.0);
+            /* phi is about the bone's own (control-point) axis, the truth
+             * about the pronation axis: for the swaying ulna they differ by
+             * up to 1.5 degrees (radius 0.55). */
+            assert_below(fabs(fits[k].phi_deg - ps[k].phi_true[b]), b ? 1.0 : 2.5);
         }
         for (int k = 3; k < 5; k++) {
             solver_twist_scan sk = as_scan(&ps[k], b);
@@ -608,21 +614,22 @@ static void test_phantom_laws_predict_unseen_twists(void **st)
                           dR, dp, dtip);
             double rd, rt;
             reg_vs_truth(&ps[0], &ps[k], b, &f, &rd, &rt);
-            print_message("    registration vs truth %.2f deg, twist %.2f\n", rd, rt);
-            /* Radius: the law follows its registration within a degree;
-             * against the truth it is up to 4 degrees off at 135, as the
-             * registration itself is there (the phantom's phi is the
-             * twist about its pose-0 forearm axis, ours about the bone's
-             * own axis, and ICP drifts in roll a little). */
-            /* The ulna's registration at a scan it was not fitted on can
-             * slip in roll by 10-15 degrees (its roll is weakly observable,
-             * see above), so only the radius is held to it. */
-            if (b)
-                assert_below(fabs(law - f.phi_deg), 3.0);
-            assert_below(fabs(law - ps[k].phi_true[b]), b ? 4.5 : 5.0);
-            assert_below(dR, 5.0);
-            assert_below(dp, 5.0);
-            assert_below(dtip, 5.0);
+            print_message("    registration vs truth %.2f deg, its twist about the pronation "
+                          "axis %.2f; rotation %.2f deg, %.2f about the bone axis\n",
+                          rd, rt, f.rot_deg, f.twist_deg);
+            assert_below(rd, 1.0);
+            assert_below(fabs(rt - ps[k].phi_true[b]), 1.0);
+            /* The law against the truth. Ulna: within 1.5 degrees (measured
+             * 1.1 / 1.4). Radius: 1.4 / 2.1 - not the registration (within
+             * 0.25 of the truth here) but the law's form: theta is S-shaped
+             * in the pronation (the ulnar-styloid capsule is off the
+             * pronation axis), and a quadratic through 0 / 90 / 180 misses
+             * 135 by 2.5 degrees even through exact phi (1.3 at 45). */
+            assert_below(fabs(law - f.phi_deg), b ? 3.0 : 1.0);
+            assert_below(fabs(law - ps[k].phi_true[b]), b ? 3.0 : 2.0);
+            assert_below(dR, b ? 3.5 : 1.5);
+            assert_below(dp, 2.0);
+            assert_below(dtip, 3.0);
         }
     }
     for (int k = 0; k < 5; k++)
