@@ -335,6 +335,9 @@ static struct wf *wf_get(char *argv0)
         return w;
     run_step(S_SOLVE, "solve",
              "solve %s/trial.c3d --subject %s/subj/subject_twist.json -o %s/bones.ndjson", d, d, d);
+    /* The subject before the twist model, for comparison: the rigid rules. */
+    run_step(S_SOLVE, "solve_rigid",
+             "solve %s/trial.c3d --subject %s/subj/subject.json -o %s/bones_rigid.ndjson", d, d, d);
     return w;
 }
 
@@ -344,9 +347,12 @@ static int wf_teardown(void **state)
     struct wf *w = &g_wf;
     if (w->ran) {
         fprintf(stderr, "mri workflow step times (s):");
+        const char *sep = " ";
         for (int s = 0; s < NSTEPS; s++)
-            if (w->rc[s] != NOT_RUN && s != S_TRIAL)
-                fprintf(stderr, " %s %.1f%s", k_step[s], w->secs[s], s + 1 < NSTEPS ? "," : "");
+            if (w->rc[s] != NOT_RUN && s != S_TRIAL) {
+                fprintf(stderr, "%s%s %.1f", sep, k_step[s], w->secs[s]);
+                sep = ", ";
+            }
         fprintf(stderr, "\n");
     }
     int rc = 0;
@@ -607,17 +613,17 @@ typedef struct wf_pose {
     bool tracked;
 } wf_pose;
 
-/* Reads bones.ndjson: frame f (0-based), bone b of k_bones. */
-static void solve_read(const struct wf *w, wf_pose out[2 * NPOSES][NBONES])
+/* Reads DIR/NAME (a solve's ndjson): frame f (0-based), bone b of k_bones. */
+static void solve_read(const struct wf *w, const char *name, wf_pose out[2 * NPOSES][NBONES])
 {
     size_t len;
-    char *txt = tu_slurp(w->dir, "bones.ndjson", &len);
+    char *txt = tu_slurp(w->dir, name, &len);
     int nf = 0;
     for (char *line = strtok(txt, "\n"); line; line = strtok(NULL, "\n")) {
         json_error_t je;
         json_t *fr = json_loads(line, 0, &je);
         if (!fr)
-            fail_msg("bones.ndjson line %d: %s", nf + 1, je.text);
+            fail_msg("%s line %d: %s", name, nf + 1, je.text);
         assert_true(nf < 2 * NPOSES);
         assert_int_equal(json_integer_value(json_object_get(fr, "frame")), nf + 1);
         const json_t *bones =
@@ -683,9 +689,11 @@ static void test_solve_follows_the_twist_and_a_known_rigid_motion(void **state)
     snprintf(path, sizeof path, "%.200s/subj/subject_twist.json", w->dir);
     solver_subject *s = NULL;
     assert_int_equal(cli_load_subject(path, &s), 0);
-    wf_pose got[2 * NPOSES][NBONES];
+    wf_pose got[2 * NPOSES][NBONES], rigid[2 * NPOSES][NBONES];
     memset(got, 0, sizeof got);
-    solve_read(w, got);
+    memset(rigid, 0, sizeof rigid);
+    solve_read(w, "bones.ndjson", got);
+    solve_read(w, "bones_rigid.ndjson", rigid);
     const solver_bone *rest[NBONES];
     for (int b = 0; b < NBONES; b++) {
         int i = solver_subject_bone_find(s, k_bones[b]);
@@ -700,6 +708,7 @@ static void test_solve_follows_the_twist_and_a_known_rigid_motion(void **state)
     double mot_mm[NPOSES][NBONES], mot_deg[NPOSES][NBONES];
     double rig_mm[NPOSES][NBONES], rig_deg[NPOSES][NBONES];
     double abs_mm[NPOSES][NBONES], abs_deg[NPOSES][NBONES];
+    double rules_mm[NPOSES][NBONES], rules_deg[NPOSES][NBONES];
     for (int i = 0; i < NPOSES; i++)
         for (int b = 0; b < NBONES; b++) {
             if (!got[i][b].tracked || !got[i + NPOSES][b].tracked)
@@ -708,6 +717,8 @@ static void test_solve_follows_the_twist_and_a_known_rigid_motion(void **state)
             truth_carry(&w->truth[0], &w->truth[i], b, rest[b], p, q);
             mot_mm[i][b] = vm_dist(got[i][b].p, p);
             mot_deg[i][b] = vm_quat_angle_between(got[i][b].q, q) * 180 / M_PI;
+            rules_mm[i][b] = vm_dist(rigid[i][b].p, p);
+            rules_deg[i][b] = vm_quat_angle_between(rigid[i][b].q, q) * 180 / M_PI;
             abs_mm[i][b] = vm_dist(got[i][b].p, w->truth[i].p[b]);
             abs_deg[i][b] = vm_quat_angle_between(got[i][b].q, w->truth[i].q[b]) * 180 / M_PI;
             /* The moved frame against the known motion of the unmoved one. */
@@ -725,6 +736,13 @@ static void test_solve_follows_the_twist_and_a_known_rigid_motion(void **state)
         print_message("  %3d%s %6.1f", k_pose[i], k_calib[i] ? " " : "*", w->truth[i].theta);
         for (int b = 0; b < NBONES; b++)
             print_message("   %5.2f / %5.2f", mot_mm[i][b], mot_deg[i][b]);
+        print_message("\n");
+    }
+    print_message("  the subject without the twist model (the rigid rules), the same way\n");
+    for (int i = 0; i < NPOSES; i++) {
+        print_message("  %3d%s       ", k_pose[i], k_calib[i] ? " " : "*");
+        for (int b = 0; b < NBONES; b++)
+            print_message("   %5.2f / %5.2f", rules_mm[i][b], rules_deg[i][b]);
         print_message("\n");
     }
     print_message("  the same frames moved rigidly (%.0f deg, %.0f mm): against the known motion\n",
@@ -753,6 +771,11 @@ static void test_solve_follows_the_twist_and_a_known_rigid_motion(void **state)
             assert_below(rig_mm[i][b], b == 0 ? 1.0 : 0.5);
             assert_below(rig_deg[i][b], b == 0 ? 1.0 : 0.5);
         }
+    /* The twist model earns its keep: at the held-out poses the radius is
+     * closer to the truth than the rigid rules put it. */
+    for (int i = 0; i < NPOSES; i++)
+        if (!k_calib[i])
+            assert_below(mot_deg[i][2], rules_deg[i][2]);
     solver_subject_free(s);
 }
 
