@@ -544,7 +544,8 @@ typedef struct dq_bucket {
  * through flat arrays, so stale items cost a few copies instead of a sift through a heap of
  * millions. Keys below last (a collapse can make a neighbouring edge cheaper than the one just
  * done) are queued at last, i.e. next. */
-#define DQ_BUCKETS 33
+#define DQ_DROP_BITS 16
+#define DQ_BUCKETS (33 - DQ_DROP_BITS)
 
 #if defined(__GNUC__) || defined(__clang__)
 #define PREFETCH(p) __builtin_prefetch(p)
@@ -622,12 +623,15 @@ static int bit_length(uint32_t x)
 #endif
 }
 
+/* The cost rounded down to 7 significant bits (steps under 0.8 %): collapses whose costs agree
+ * that closely are taken as equal, so they leave the queue in batches whose records can be
+ * fetched ahead. */
 static uint32_t cost_key(double cost)
 {
     float f = (float)cost;
     uint32_t k;
     memcpy(&k, &f, sizeof k);
-    return k;
+    return k >> DQ_DROP_BITS;
 }
 
 /* Whether neither end has changed (moved, merged or died) since it was queued. */
@@ -1064,6 +1068,31 @@ static int queue_refused(deci *d)
     return 0;
 }
 
+/* Fetches what the checks will read for the collapses about to leave bucket 0, in steps that
+ * each need the previous one: records eight ahead, their lists four ahead, the triangles of
+ * the removed vertex two ahead. */
+static void prefetch_ahead(const deci *d)
+{
+    const dq_bucket *b = d->dq;
+    if (b->n > 8) {
+        const dq_item *it = b->a + b->n - 8;
+        PREFETCH(d->vx + it->u);
+        PREFETCH(d->vx + it->v);
+    }
+    if (b->n > 4) {
+        const dq_item *it = b->a + b->n - 4;
+        PREFETCH(d->pool + d->vx[it->u].ls);
+        PREFETCH(d->pool + d->vx[it->v].ls);
+    }
+    if (b->n > 2) {
+        const dq_item *it = b->a + b->n - 2;
+        const dvert *r = d->vx + it->v;
+        if (r->stamp == it->sv)
+            for (uint32_t i = 0; i < r->ll; i++)
+                PREFETCH(d->t + 3 * (size_t)d->pool[r->ls + i]);
+    }
+}
+
 static int deci_run(deci *d, size_t target)
 {
     if (queue_all(d) != 0)
@@ -1079,6 +1108,7 @@ static int deci_run(deci *d, size_t target)
         while (d->alive > target && (got = dq_pop(d, &it)) != 0) {
             if (got < 0)
                 return -1;
+            prefetch_ahead(d);
             if (!dq_current(d, &it))
                 continue;
             uint32_t u = it.u, v = it.v;

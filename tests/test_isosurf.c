@@ -622,6 +622,53 @@ static void test_a_femur_sized_label_in_256x256x200_meshes_fast(void **state)
     solver_volume_free(v);
 }
 
+/* A dense torus (R 70, r 25 voxels: over 500k triangles) decimated to a quarter stays one
+ * closed oriented manifold of genus 1 with no loose vertex, keeps its volume, stays on the
+ * torus and has no degenerate triangle. */
+static void test_dense_torus_decimates_to_a_quarter_keeping_every_guarantee(void **state)
+{
+    solver_volume *v = solver_volume_new(196, 196, 56);
+    assert_non_null(v);
+    double prm[5] = {97.5, 97.5, 27.5, 70, 25};
+    fill(v, torus, prm, 1);
+    solver_mesh *m = mesh_label(v, 1);
+    assert_true(m->nt >= 500000);
+    assert_int_equal(solver_mesh_smooth(m, 5, NULL), SOLVER_OK);
+    double vol0 = solver_mesh_volume(m);
+    size_t nt0 = m->nt, target = nt0 / 4;
+    solver_error e;
+    int64_t t0 = tu_mono_ns();
+    assert_int_equal(solver_mesh_decimate(m, target, &e), SOLVER_OK);
+    double s = (double)(tu_mono_ns() - t0) / 1e9;
+    fprintf(stderr, "dense torus: %zu -> %zu triangles in %.3f s\n", nt0, m->nt, s);
+    assert_true(m->nt <= target);
+    assert_true(m->nt >= target - 2);
+    assert_int_equal(m->nv, m->nt / 2); /* genus 1: V = F / 2 */
+    assert_closed_surface(m, 1, 0);
+    assert_rel(solver_mesh_volume(m), vol0, 0.01);
+    /* Every vertex within a voxel of the torus surface, every triangle of positive area. */
+    double worst = 0;
+    for (size_t i = 0; i < m->nv; i++) {
+        const double *p = m->v + 3 * i;
+        double q = hypot(p[0] - prm[0], p[1] - prm[1]) - prm[3];
+        double d = fabs(hypot(q, p[2] - prm[2]) - prm[4]);
+        worst = d > worst ? d : worst;
+    }
+    assert_true(worst < 1.0);
+    for (size_t t = 0; t < m->nt; t++) {
+        const double *a = m->v + 3 * m->t[3 * t], *b = m->v + 3 * m->t[3 * t + 1],
+                     *c = m->v + 3 * m->t[3 * t + 2];
+        double u[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+        double w[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+        double n[3] = {u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2],
+                       u[0] * w[1] - u[1] * w[0]};
+        assert_true(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] > 1e-12);
+    }
+    assert_true(s < 10.0);
+    solver_mesh_free(m);
+    solver_volume_free(v);
+}
+
 /* ---- allocation failures ---- */
 
 /* The binary replaces malloc, calloc, realloc and free with counting versions over glibc's own
@@ -957,6 +1004,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_decimation_keeps_the_torus_hole_and_the_box_faces),
         cmocka_unit_test(test_open_mesh_boundary_stays_put_under_smoothing_and_decimation),
         cmocka_unit_test(test_a_femur_sized_label_in_256x256x200_meshes_fast),
+        cmocka_unit_test(test_dense_torus_decimates_to_a_quarter_keeping_every_guarantee),
         cmocka_unit_test(test_every_allocation_failure_is_a_clean_enomem),
         cmocka_unit_test(test_mri_mesh_writes_closed_surfaces_per_label_and_the_body_outline),
         cmocka_unit_test(test_mri_mesh_without_sidecar_names_values_and_rejects_misuse),
