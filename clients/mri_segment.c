@@ -18,6 +18,7 @@
 
 #define PROG "bonecap mri segment"
 #define PNG_MAX_SIDE 2048
+#define PNG_MIN_SIDE 384 /* pixels: smaller pictures are enlarged */
 
 /* A seed as given: world mm or voxel coordinates. */
 typedef struct seed_arg {
@@ -363,6 +364,13 @@ static int write_overlay(const char *dir, const solver_volume *img, const solver
         ow = 1;
     if (oh < 1)
         oh = 1;
+    /* small slices (a 160-voxel phantom, a coarse scan) are enlarged by a
+     * whole factor so the contours can be seen */
+    size_t side = ow > oh ? ow : oh, grow = side < PNG_MIN_SIDE ? PNG_MIN_SIDE / side : 1;
+    if (grow > 1) {
+        ow *= grow;
+        oh *= grow;
+    }
     uint8_t *px = malloc(ow * oh * 3);
     if (!px) {
         fprintf(stderr, PROG ": out of memory for a picture\n");
