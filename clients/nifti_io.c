@@ -579,11 +579,19 @@ static int nifti_load(const char *path, const nii_hdr *h, nifti_image **out, voi
         nifti_image_free(nim);
         return -1;
     }
-    /* -1: the whole axis; 0: the first index of the others (the first 3-D volume). */
-    const int64_t dims[8] = {0, -1, -1, -1, 0, 0, 0, 0};
+    /* nifti_image_load reads every volume (the pre-check proved they are all in the file);
+     * the first is kept. Its brick and collapsed readers are not used: on a 4-D .nii.gz
+     * with odd dims past the first volume they fail and print whatever the debug level. */
     void *d = NULL;
-    int64_t want = h->nvox3 * h->bytes;
-    int64_t got = nifti_read_collapsed_image(nim, dims, &d);
+    int64_t want = h->nvox3 * h->bytes, got = -1;
+    if (nifti_image_load(nim) == 0 && nim->data) {
+        d = nim->data;
+        nim->data = NULL;
+        got = want;
+        void *shrunk = h->nvox_all > h->nvox3 ? realloc(d, (size_t)want) : NULL;
+        if (shrunk)
+            d = shrunk;
+    }
     if (got != want) {
         set_err(err, errlen,
                 "%s: truncated: nifticlib read %lld of the %lld bytes of the first volume "
