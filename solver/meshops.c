@@ -5,9 +5,10 @@
  * of undirected edges (key = lower index << 32 | higher index) holding how many triangles use
  * the edge and how many run it upwards, and the vertex -> triangle incidence in compressed rows
  * (start[v] .. start[v + 1] into one array). Decimation keeps its own incidence lists, which
- * grow inside one pool, and a binary heap of candidate collapses validated lazily by per-vertex
- * stamps: a collapse bumps the stamp of the vertex it keeps, so every queued candidate that used
- * the old vertex is recognised as stale when it comes up. */
+ * grow inside one pool, 128-byte vertex records, and a monotone radix heap of candidate
+ * collapses validated lazily by per-vertex stamps: a collapse bumps the stamps of both ends, so
+ * every queued candidate that used either is recognised as stale (and dropped while the heap
+ * deals a bucket out, or when it comes up). */
 #include "solver/meshops.h"
 
 #include <math.h>

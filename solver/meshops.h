@@ -42,7 +42,8 @@ double solver_mesh_area(const solver_mesh *m);
 int solver_mesh_smooth(solver_mesh *m, int iterations, solver_error *err);
 
 /* Edge-collapse decimation down to at most target_triangles, least
- * quadric error (then shortest) edges first, each collapsed vertex placed
+ * quadric error (then shortest) edges first (costs within 0.8 % of each
+ * other count as equal), each collapsed vertex placed
  * where the summed plane quadrics of both ends are least. Collapses that
  * would break manifoldness (link condition, a valence-3 neighbour), flip or
  * fold a triangle's normal or create a degenerate or sliver triangle are
@@ -50,7 +51,8 @@ int solver_mesh_smooth(solver_mesh *m, int iterations, solver_error *err);
  * a closed oriented manifold stays one with the same genus. It stops early
  * when no allowed collapse is left (m->nt then says where). Unused vertices
  * are removed and the rest renumbered. Returns SOLVER_OK, SOLVER_EINVAL (bad
- * index; err says which) or SOLVER_ENOMEM (mesh unchanged). */
+ * index; err says which) or SOLVER_ENOMEM (mesh unchanged; also for meshes of
+ * 700 million triangles or more). */
 int solver_mesh_decimate(solver_mesh *m, size_t target_triangles, solver_error *err);
 
 /* Keeps only the largest connected component (by triangle count; pieces
