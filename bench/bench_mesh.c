@@ -13,7 +13,8 @@
  * Every decimated surface is checked: closed, manifold, oriented, the Euler characteristic of
  * the input, volume within 3 %; a failed check exits 1. One run each, one core. Prints a table,
  * then "BENCH mesh_iso_ms", "BENCH mesh_decimate_ms" (femur, to a tenth) and the same for the
- * dense shape (to a quarter), with their triangle counts. */
+ * dense shape (to a quarter), with their triangle counts. Times are CPU time of the process (one
+ * thread), which a loaded machine inflates less than wall time. */
 #include <math.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -28,7 +29,7 @@
 static double now_ms(void)
 {
     struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &ts);
     return 1e3 * (double)ts.tv_sec + 1e-6 * (double)ts.tv_nsec;
 }
 
@@ -173,7 +174,7 @@ int main(void)
             goto fail;
         solver_volume_free(v);
     }
-    printf("times in ms, one core; each decimation starts from the smoothed surface; dvol = "
+    printf("CPU times in ms (one thread); each decimation starts from the smoothed surface; dvol = "
            "volume change in %%\n");
     printf("%-6s %9s %7s %7s  %8s %7s %5s  %8s %7s %5s  %8s %7s %5s\n", "shape", "triangles", "iso",
            "smooth", "1/4", "ms", "dvol", "1/10", "ms", "dvol", "20k", "ms", "dvol");
