@@ -39,7 +39,7 @@ LIB_CLIENTS := $(B)/libbonecap_clients.a
 LIB_SERVER  := $(B)/libbonecap_server.a
 LIBS        := $(LIB_SERVER) $(LIB_CLIENTS) $(LIB_SOLVER) $(LIB_PROTO)
 
-.PHONY: all test bench run fuzz clean deps check-data asan tsan soak format format-check
+.PHONY: all test bench bench-peer run fuzz clean deps check-data asan tsan soak format format-check
 all: $(B)/bonecap $(LIB_PROTO) $(LIB_SOLVER) $(if $(wildcard server/main.c),$(B)/bonecapd)
 
 deps:
@@ -92,6 +92,28 @@ format:
 
 bench: all $(BENCH_BIN)
 	@for b in $(BENCH_BIN); do echo "== $$b"; $$b || exit 1; done
+
+# The peer: Simbody's Assembler on the same skeleton and frames (docs/peer.md).
+# Calibrates the real session's static trial and synthesises a walk into
+# PEER_OUT, then runs bench/peer_simbody.cpp (built without -DNDEBUG: Debian's
+# Simbody crashes otherwise). The bonecap side is global mode once
+# solver/global.h exists, local mode before.
+PEER_OUT ?= /tmp/bonecap-peer
+PEER_BIN := $(B)/bench/peer_simbody
+$(PEER_BIN): bench/peer_simbody.cpp $(LIB_SOLVER) $(LIB_PROTO) $(wildcard solver/*.h protocol/*.h)
+	@mkdir -p $(dir $@)
+	$(CXX) $(OPT) $(patsubst -I%,-isystem %,$(shell pkg-config --cflags-only-I simbody)) -std=c++17 -Wall -Wextra -Wshadow \
+	    $(CPPFLAGS) $(if $(shell grep -l "^int solver_global_solve" solver/*.c 2>/dev/null),-DPEER_HAVE_GLOBAL) $< -o $@ \
+	    $(LIB_SOLVER) $(LIB_PROTO) $(shell pkg-config --libs simbody) $(LDLIBS_SOLVER) -ldl
+bench-peer: deps all $(PEER_BIN)
+	@set -e; d=$${BONECAP_DATA:-../shared/data}; mkdir -p $(PEER_OUT); runs=""; \
+	if [ -f $$d/c3d/pyCGM/Static_trial.c3d ] && [ -f $$d/c3d/pyCGM/Movement_trial.c3d ]; then \
+	    $(B)/bonecap calibrate static $$d/c3d/pyCGM/Static_trial.c3d --quiet -o $(PEER_OUT)/subject.json; \
+	    runs="real $(PEER_OUT)/subject.json $$d/c3d/pyCGM/Movement_trial.c3d"; \
+	else echo "bench-peer: $$d/c3d/pyCGM absent: synthetic walk only"; fi; \
+	$(B)/bonecap synth --model configs/models/pig_fullbody.json --motion walk --seconds 10 \
+	    --rate 100 --noise-mm 0.5 --seed 5 --quiet -o $(PEER_OUT)/synth; \
+	$(PEER_BIN) $$runs synth_walk configs/models/pig_fullbody.json $(PEER_OUT)/synth/walk.c3d
 
 run: deps
 	@$(MAKE) --no-print-directory all

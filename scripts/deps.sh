@@ -6,7 +6,7 @@ set -eu
 
 PKGS="build-essential pkg-config libjansson-dev liblapacke-dev libopenblas-dev \
 libcmocka-dev libexpat1-dev libuv1-dev libwslay-dev libhttp-parser-dev libssl-dev clang-format \
-libnifti2-dev libpng-dev zlib1g-dev dcm2niix"
+libnifti2-dev libpng-dev zlib1g-dev dcm2niix libsimbody-dev"
 
 missing=""
 for p in $PKGS; do
