@@ -56,7 +56,7 @@
 #define DEFAULT_ORIENTATION "+y,+z,+x"
 /* A fit up to this fraction worse than the best start, but closest to the
  * anatomical prior, wins: the phantom's ulna fits rolled 105 degrees 10 %
- * better than near the prior (docs/mri.d/calibrate.md). */
+ * better than near the prior (docs/mri.md). */
 #define PRIOR_TOL 0.5
 
 typedef struct mri_opts {

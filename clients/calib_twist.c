@@ -1,5 +1,5 @@
 /* calib_twist.c - bonecap calibrate twist: the forearm twist model from MRI
- * scans at several twists (docs/mri.d/twist.md).
+ * scans at several twists (docs/mri.md).
  *
  * For each --pose DEG:VOLUME: the capsule markers are detected and named
  * (the reference pose, the first given: nearest to the subject's markers at

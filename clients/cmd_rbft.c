@@ -1,6 +1,6 @@
 /* cmd_rbft.c - `bonecap rbft`: fit a generic bone mesh to a subject's bone
  * surface by a 3-D radial basis function transform (solver/rbft.h), write
- * the warped generic bone and report the fit (docs/mri.d/rbft.md). */
+ * the warped generic bone and report the fit (docs/mri.md). */
 #include <jansson.h>
 #include <math.h>
 #include <stdio.h>

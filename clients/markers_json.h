@@ -1,6 +1,6 @@
 /* markers_json.h - the markers.json and seeds.json files of the MRI workflow.
  *
- * The one reader and writer of both formats (docs/mri.d/calibrate.md):
+ * The one reader and writer of both formats (docs/mri.md):
  *
  *   markers.json  {"units": "mm", "markers": [{"name": "RELB", "p": [x, y, z],
  *                  "diameter_mm": 8, "fit_rms_mm": 0.3}, ...]}

@@ -5,7 +5,7 @@
  * and cli_load_mesh wrappers touch files. Every function is reentrant and may
  * be called from any thread. Coordinates are returned as stored: no unit
  * change (the OpenSim .vtp bones are in metres, MRI meshes in millimetres).
- * docs/mri.d/meshes.md lists the supported subset of each format.
+ * docs/mri.md lists the supported subset of each format.
  *
  * Return codes are the PROTO_* codes of protocol/trial.h: PROTO_OK (0),
  * PROTO_ETRUNC (input ends early), PROTO_EFORMAT (impossible value: index out

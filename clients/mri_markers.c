@@ -1,5 +1,5 @@
 /* mri_markers.c - `bonecap mri markers`: oil-capsule markers found in a
- * volume (solver/capsule.h; docs/mri.d/markers.md).
+ * volume (solver/capsule.h; docs/mri.md).
  *
  * Detected capsules are named M1..Mn in z-then-x order, or, with --names (a
  * markers.json of approximate named positions), after the given markers:

@@ -1,6 +1,6 @@
 /* mri_segment.c - `bonecap mri segment`: bone and skin labels from an MRI
  * volume (solver/segment.h), a labels.json sidecar and, with --png, overlay
- * pictures of sampled slices. Documented in docs/mri.d/segment.md. */
+ * pictures of sampled slices. Documented in docs/mri.md. */
 #include <errno.h>
 #include <jansson.h>
 #include <math.h>
@@ -74,7 +74,7 @@ static int parse_args(int argc, char **argv, seg_cfg *c)
         .header = "usage: bonecap mri segment VOL --bone NAME=X,Y,Z ... -o labels.nii.gz\n"
                   "                           [--skin] [--png DIR] [options]\n"
                   "\n"
-                  "Segments each bone slice by slice from its seed (docs/mri.d/segment.md).\n",
+                  "Segments each bone slice by slice from its seed (docs/mri.md).\n",
         CLI_OPTS(opts),
         .pos = {&c->vol},
     };

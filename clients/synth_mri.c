@@ -1,5 +1,5 @@
 /* synth_mri.c - `bonecap synth mri`: the synthetic arm MRI with its ground
- * truth (solver/phantom.h; docs/mri.d/phantom.md).
+ * truth (solver/phantom.h; docs/mri.md).
  *
  * Writes DIR/volume.nii.gz (float32), DIR/labels.nii.gz (uint8) with its
  * sidecar DIR/labels.json, DIR/markers.json (capsule centres), DIR/seeds.json

@@ -1,5 +1,5 @@
 #!/bin/sh
-# mri-demo.sh - the whole MRI workflow of docs/mri.d/workflow.md on the synthetic arm phantom:
+# mri-demo.sh - the whole MRI workflow of docs/mri.md on the synthetic arm phantom:
 # volumes -> labels -> meshes -> markers -> subject (fitted generic bones) -> twist model ->
 # a marker trial -> solved bones. Everything is written under OUT; every step's output goes
 # to OUT/log/STEP.out and .err, and its time is printed.

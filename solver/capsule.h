@@ -1,6 +1,6 @@
 /* capsule.h - MRI-visible marker capsules (small oil-filled spheres taped to
  * the skin): detection in a volume, and snapping named marker positions to
- * the body surface. Documented in docs/mri.d/markers.md.
+ * the body surface. Documented in docs/mri.md.
  *
  * DESIGN. A capsule is a bright blob sitting on the body outline. Intensity
  * alone cannot separate it from subcutaneous fat or marrow once a bias field

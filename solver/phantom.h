@@ -1,6 +1,6 @@
 /* phantom.h - a synthetic MRI of a right arm (upper arm + forearm, elbow
  * extended) with its ground truth: labels, bone poses, capsule markers and
- * the forearm twist. Documented in docs/mri.d/phantom.md.
+ * the forearm twist. Documented in docs/mri.md.
  *
  * World is NIfTI's RAS+ in mm (what scanners write): x to the subject's
  * right (lateral for this right arm), y anterior, z up, on an axis-aligned

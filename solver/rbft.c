@@ -1,5 +1,5 @@
 /* rbft.c - radial basis function transform and the generic-bone fit (see
- * rbft.h and docs/mri.d/rbft.md).
+ * rbft.h and docs/mri.md).
  *
  * DESIGN: the fit solves the symmetric indefinite system
  *   [G + lambda I  P] [a]   [p']

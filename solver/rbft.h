@@ -8,7 +8,7 @@
  * sum_i a_i p_i^T = 0, which make the affine part M, b exactly the best
  * affine map and the system [G + lambda I, P; P^T, 0] [a; c] = [p'; 0]
  * (G_ij = g(|p_i - p_j|), P = [p_i^T 1]) solvable whenever the p_i are
- * distinct and not coplanar. docs/mri.d/rbft.md has the maths and options.
+ * distinct and not coplanar. docs/mri.md has the maths and options.
  *
  * Units: any length unit, the same for every input (bonecap uses mm); sigma
  * is in that unit. Pure: no I/O, no globals, no threads; the same input gives

@@ -1,6 +1,6 @@
 /* segment.h - bone and skin segmentation of an MRI volume, slice by slice
  * (the study's section 5; the algorithm and its constants are described for
- * users in docs/mri.d/segment.md).
+ * users in docs/mri.md).
  *
  * Each bone has one seed voxel. In the seed's slice the bone is found by one
  * of two methods, then the seed follows it from slice to slice in both

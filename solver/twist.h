@@ -18,7 +18,7 @@
  * axis points themselves; and as the axis tilts the bone point nearest the
  * elbow line changes, which a last law (slide, mm along the axis) keeps. Live, the four markers give theta, the laws give
  * phi and the two control points, and the bone is posed from them
- * (solver_twist_pose); docs/mri.d/twist.md has the whole derivation.
+ * (solver_twist_pose); docs/mri.md has the whole derivation.
  *
  * Frames. The forearm frame F of four markers (wrist A, wrist B, elbow A,
  * elbow B; e.g. RWRA, RWRB, RELB, RELM) has its origin at the elbow

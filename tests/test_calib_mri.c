@@ -477,7 +477,7 @@ static void pose_errors(const e2e *t, const solver_subject *s, const char *what,
 
 /* Where the fitted generic bones put the joint centres and axes, against the
  * truth. The bounds are what the pipeline reaches today plus a margin
- * (docs/mri.d/calibrate.md has the figures and why they are not smaller):
+ * (docs/mri.md has the figures and why they are not smaller):
  * the phantom's bones are not OpenSim's shapes (its humeral head and
  * epicondyles, the ulna's trochlear notch, the radial head differ by several
  * mm), the ulna's distal joint is the radiocarpal centre in OpenSim but the

@@ -1,5 +1,5 @@
 /* test_mri_workflow.c - the whole MRI workflow from the documented commands
- * (docs/mri.d/workflow.md), through the real bonecap binary: phantom volumes
+ * (docs/mri.md), through the real bonecap binary: phantom volumes
  * -> mri info -> mri segment -> mri mesh -> mri markers -> calibrate mri ->
  * calibrate twist -> a C3D trial of the phantom's capsules -> solve.
  *
@@ -373,7 +373,7 @@ static char *g_argv0;
 
 /* ---- the steps ---- */
 
-/* synth mri: the files of docs/mri.d/phantom.md for every pose, the truth
+/* synth mri: the files of docs/mri.md for every pose, the truth
  * at the calibration poses with theta growing with the twist. */
 static void test_synth_mri_writes_the_phantom_files(void **state)
 {
@@ -672,7 +672,7 @@ static void truth_carry(const wf_truth *t0, const wf_truth *ti, int b, const sol
 static const double k_bound_mm[NBONES] = {0.5, 1.5, 2.0};
 static const double k_bound_deg[NBONES] = {0.5, 3.0, 4.0};
 /* The subject's own origins against the truth's (the generic bones fitted
- * to the segmented surfaces, docs/mri.d/calibrate.md): a sanity bound that
+ * to the segmented surfaces, docs/mri.md): a sanity bound that
  * the subject lives in the MRI world of pose 0. */
 #define ORIGIN_BOUND_MM 40
 

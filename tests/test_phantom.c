@@ -190,7 +190,7 @@ static void test_phantom_twist_truth_follows_pose(void **state)
         assert_double_near(t->phi_deg[2], poses[p], 1e-6, "radius phi");
         assert_true(fabs(t->phi_deg[1]) <= 8);
         /* RWRB rides the ulna ~16 mm off the pronation axis and RWRA ~55 mm:
-         * theta lags the pose by up to a quarter (see docs/mri.d/phantom.md) */
+         * theta lags the pose by up to a quarter (see docs/mri.md) */
         assert_true(fabs(t->theta_deg - poses[p]) <= 0.25 * poses[p] + 0.5);
         assert_true(t->theta_deg > prev + 30);
         prev = t->theta_deg;

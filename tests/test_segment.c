@@ -569,7 +569,7 @@ static void test_knee_femur_and_tibia(void **state)
      * 200 ml as a box). Anything more has leaked into the soft tissue, as
      * the old tracking did. Lower bounds: the medial condyle and the shaft
      * that are segmented today (about 70 ml, and 38 ml of tibia; the
-     * lateral compartment is lost, see docs/mri.d/segment.md, Limits); a
+     * lateral compartment is lost, see docs/mri.md, Limits); a
      * bone half of that has lost its seed slice's section or its shaft. */
     const double ml_lo[2] = {55, 30}, ml_hi[2] = {285, 200};
     double cw[2][3];
