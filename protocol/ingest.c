@@ -973,10 +973,20 @@ int proto_ingest_subscribe_decode(const uint8_t *buf, size_t len, proto_ingest_s
                        "query is not UTF-8 text without control characters");
     const uint8_t *q = buf + c.off;
     c.off += qn;
+    /* the optional flags: exactly 4 more bytes; any other tail is garbage */
+    uint32_t flags = 0;
+    if (c.len - c.off == 4) {
+        size_t fat = c.off;
+        flags = rd32(&c);
+        if (flags & ~PROTO_INGEST_SUB_F_KNOWN)
+            return set_err(err, PROTO_EUNSUP, (long)fat, "unknown subscribe flags 0x%08x",
+                           (unsigned)(flags & ~PROTO_INGEST_SUB_F_KNOWN));
+    }
     int rc = check_end(&c);
     if (rc)
         return rc;
     s->lease_ms = lease;
+    s->flags = flags;
     s->query_len = qn;
     if (qn)
         memcpy(s->query, q, qn);
@@ -987,12 +997,15 @@ int proto_ingest_subscribe_decode(const uint8_t *buf, size_t len, proto_ingest_s
 int proto_ingest_subscribe_encode(const proto_ingest_subscribe *s, uint8_t *buf, size_t size)
 {
     if (!s || s->query_len > PROTO_INGEST_QUERY_MAX ||
-        !proto_ingest_text_valid((const uint8_t *)s->query, s->query_len))
+        !proto_ingest_text_valid((const uint8_t *)s->query, s->query_len) ||
+        (s->flags & ~PROTO_INGEST_SUB_F_KNOWN))
         return PROTO_EINVAL;
     wcur w = {buf, size, 0};
     wr32(&w, s->lease_ms);
     wr16(&w, (uint16_t)s->query_len);
     wr(&w, s->query, s->query_len);
+    if (s->flags) /* 0: the message of subscribers before the flags */
+        wr32(&w, s->flags);
     return wfinish(&w, buf, size);
 }
 

@@ -102,6 +102,10 @@
  *                          characters, e.g. "subjects=A,B&bones=femur_l&
  *                          decimate=2&units=mm&axes=yup-left&format=json&
  *                          filter=none" (the WebSocket query options)
+ *   u32 flags              optional (absent = 0, as older subscribers send):
+ *                          bit 0 PROTO_INGEST_SUB_F_FILTERED, the filtered
+ *                          stream (as filter=oneeuro in the query); other
+ *                          bits 0 (a set one is PROTO_EUNSUP)
  * Message type 4, heartbeat: empty payload; renews the lease of the
  *   subscription named by (source address, session).
  * Message type 5, unsubscribe: empty payload; ends that subscription.
@@ -350,16 +354,24 @@ int proto_ingest_tc_fps(int standard);
 
 /* ---- subscribe (type 3); heartbeat (4) and unsubscribe (5) are empty ---- */
 
+#define PROTO_INGEST_SUB_F_FILTERED 0x1u /* the One Euro filtered stream */
+#define PROTO_INGEST_SUB_F_KNOWN 0x1u
+
 typedef struct proto_ingest_subscribe {
     uint32_t lease_ms; /* 0 = server default */
     size_t query_len;
     char query[PROTO_INGEST_QUERY_MAX + 1]; /* NUL terminated */
+    uint32_t flags; /* PROTO_INGEST_SUB_F_*; 0 is encoded as no flags field */
 } proto_ingest_subscribe;
 
-/* Returns 0, PROTO_ETRUNC or PROTO_EFORMAT; s untouched on failure. */
+/* Returns 0, PROTO_ETRUNC, PROTO_EFORMAT (bad query, trailing bytes other
+ * than the 4 of the flags) or PROTO_EUNSUP (unknown flag bits); s untouched
+ * on failure. */
 int proto_ingest_subscribe_decode(const uint8_t *buf, size_t len, proto_ingest_subscribe *s,
                                   proto_error *err);
-/* Returns the length, PROTO_ETRUNC or PROTO_EINVAL. buf NULL/size 0 asks. */
+/* Returns the length, PROTO_ETRUNC or PROTO_EINVAL (bad query, unknown
+ * flags). The flags field is written only when flags != 0. buf NULL/size 0
+ * asks. */
 int proto_ingest_subscribe_encode(const proto_ingest_subscribe *s, uint8_t *buf, size_t size);
 
 /* Iterates key=value pairs of a query string ('&' separated; a pair

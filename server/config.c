@@ -56,6 +56,12 @@ void srv_config_init(srv_config *cfg)
     snprintf(cfg->demo_motion, sizeof cfg->demo_motion, "walk");
     cfg->demo_noise_mm = 0.5;
     cfg->demo_occlude = 0.02;
+    cfg->filter_min_cutoff_hz = 1.0;
+    cfg->filter_beta = 0.007;
+    cfg->filter_d_cutoff_hz = 1.0;
+    cfg->filter_rot_min_cutoff_hz = 1.0;
+    cfg->filter_rot_beta = 0.02;
+    cfg->filter_max_dt_s = 0.25;
     cfg->log_level = SRV_LOG_INFO;
     cfg->nsubjects = 1;
     snprintf(cfg->subjects[0], sizeof cfg->subjects[0], "configs/models/pig_fullbody.json");
@@ -221,12 +227,44 @@ static int parse_log_level(const char *s, srv_log_level *out)
     return -1;
 }
 
+/* "filter": {"oneeuro": {"min_cutoff_hz": 1.0, "beta": 0.007, ...}} */
+static int parse_filter(json_t *root, srv_config *c, srv_config_error *err)
+{
+    static const char *const k_filter[] = {"oneeuro", NULL};
+    static const char *const k_oe[] = {
+        "min_cutoff_hz", "beta", "d_cutoff_hz", "rot_min_cutoff_hz", "rot_beta", "max_dt_s", NULL};
+    json_t *sec, *oe;
+    int rc;
+    if ((rc = section(root, "filter", &sec, err)) || !sec)
+        return rc;
+    if ((rc = known_keys(sec, "$.filter", k_filter, err)))
+        return rc;
+    oe = json_object_get(sec, "oneeuro");
+    if (!oe)
+        return 0;
+    if (!json_is_object(oe))
+        return cerr(err, "$.filter.oneeuro", "must be an object");
+    const char *p = "$.filter.oneeuro";
+    if ((rc = known_keys(oe, p, k_oe, err)) ||
+        (rc = get_num(oe, p, "min_cutoff_hz", 0, true, 1000, false, &c->filter_min_cutoff_hz,
+                      err)) ||
+        (rc = get_num(oe, p, "beta", 0, false, 1000, false, &c->filter_beta, err)) ||
+        (rc = get_num(oe, p, "d_cutoff_hz", 0, true, 1000, false, &c->filter_d_cutoff_hz, err)) ||
+        (rc = get_num(oe, p, "rot_min_cutoff_hz", 0, true, 1000, false,
+                      &c->filter_rot_min_cutoff_hz, err)) ||
+        (rc = get_num(oe, p, "rot_beta", 0, false, 1000, false, &c->filter_rot_beta, err)) ||
+        (rc = get_num(oe, p, "max_dt_s", 0, true, 10, false, &c->filter_max_dt_s, err)))
+        return rc;
+    return 0;
+}
+
 static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
 {
     int rc;
     json_t *sec;
-    static const char *const top[] = {"ingest",   "http", "udp_out", "subscribers", "subjects",
-                                      "pipeline", "demo", "log",     "comment",     NULL};
+    static const char *const top[] = {"ingest",   "http",     "udp_out", "subscribers",
+                                      "subjects", "pipeline", "demo",    "log",
+                                      "comment",  "filter",   NULL};
     if (!json_is_object(root))
         return cerr(err, "$", "the configuration must be a JSON object");
     if ((rc = known_keys(root, "$", top, err)))
@@ -346,6 +384,9 @@ static int parse_root(json_t *root, srv_config *c, srv_config_error *err)
                        err)) ||
          (rc = get_num(sec, "$.demo", "noise_mm", 0, false, 100, false, &c->demo_noise_mm, err)) ||
          (rc = get_num(sec, "$.demo", "occlude", 0, false, 1, true, &c->demo_occlude, err))))
+        return rc;
+
+    if ((rc = parse_filter(root, c, err)))
         return rc;
 
     static const char *const k_log[] = {"level", NULL};

@@ -78,6 +78,14 @@ typedef struct srv_config {
     char demo_motion[16]; /* "walk", "run", "twist", "rom" */
     double demo_noise_mm;
     double demo_occlude;
+    /* "filter": {"oneeuro": {...}}, the filtered stream's One Euro filter
+     * (solver/oneeuro.h; docs/config.md); applied again on SIGHUP */
+    double filter_min_cutoff_hz;     /* position cut-off at rest, Hz */
+    double filter_beta;              /* Hz per mm/s */
+    double filter_d_cutoff_hz;       /* speed estimates' cut-off, Hz */
+    double filter_rot_min_cutoff_hz; /* rotation cut-off at rest, Hz */
+    double filter_rot_beta;          /* Hz per deg/s */
+    double filter_max_dt_s;          /* a longer step between frames resets */
     /* "log" */
     srv_log_level log_level;
 } srv_config;

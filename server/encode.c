@@ -7,6 +7,7 @@
 
 #include "server/config.h"
 #include "server/encode.h"
+#include "solver/solve.h"
 
 #define ENC_MAGIC 0x42434e45u /* "ENCB" */
 #define SKEL_CACHE_MAX 16
@@ -18,6 +19,21 @@ typedef struct cache_entry {
     char key[SRV_KEY_MAX];
     srv_buf *buf; /* one reference */
 } cache_entry;
+
+typedef struct full_frame {
+    bool built;
+    proto_frame f;
+    proto_subject_frame *subjects;
+    proto_bone_frame *bones;
+    const char **gap_names;
+    double *gaps;
+} full_frame;
+
+/* Which subject the filter state of a position belongs to. */
+typedef struct filt_subject {
+    const solver_subject *model;
+    uint32_t generation;
+} filt_subject;
 
 typedef struct skel_entry {
     uint32_t gen;
@@ -56,19 +72,29 @@ struct srv_enc {
     size_t ncache;
     cache_entry cache[SRV_ENC_CACHE_MAX];
 
-    /* the whole frame as proto_ structures, built once per frame */
-    bool full_built;
-    proto_frame full;
+    /* the whole frame as proto_ structures, built once per frame: [0] the
+     * solver's poses, [1] the filtered ones */
+    full_frame full[2];
     proto_live live;
 
     /* scratch, grown when a larger skeleton appears (not per frame) */
     size_t cap_subjects, cap_bones;
-    proto_subject_frame *full_subjects;
-    proto_bone_frame *full_bones;
-    const char **full_gap_names;
-    double *full_gaps;
     bool *subj_tmp;
     proto_frame_store store;
+
+    /* the One Euro filter of the filtered stream (encode.h, "Filter") */
+    solver_oneeuro_params fparams;
+    bool fwant;           /* a filtered subscriber asked recently */
+    uint32_t fwant_until; /* ... and expects frames up to this seq */
+    bool fdone;           /* the filter ran for (fseq, fns) */
+    uint32_t fseq;
+    uint64_t fns;
+    uint64_t fsession;
+    size_t fcap_subjects, fcap_bones;
+    filt_subject *fsubj;        /* [fcap_subjects] */
+    solver_oneeuro_bone *fbone; /* [fcap_bones] */
+    solver_pose *fpose;         /* [fcap_bones]: the filtered poses */
+    srv_pub_subject *fpub;      /* [fcap_subjects]: pub's subjects over fpose */
 
     size_t nskel;
     skel_entry skel[SKEL_CACHE_MAX];
@@ -128,10 +154,16 @@ static void enc_free(srv_enc *e)
         slab_free(e->retired);
         e->retired = n;
     }
-    free(e->full_subjects);
-    free(e->full_bones);
-    free(e->full_gap_names);
-    free(e->full_gaps);
+    for (int k = 0; k < 2; k++) {
+        free(e->full[k].subjects);
+        free(e->full[k].bones);
+        free(e->full[k].gap_names);
+        free(e->full[k].gaps);
+    }
+    free(e->fsubj);
+    free(e->fbone);
+    free(e->fpose);
+    free(e->fpub);
     free(e->subj_tmp);
     free(e->store.subjects);
     free(e->store.subject_index);
@@ -162,6 +194,7 @@ int srv_enc_new(const srv_enc_config *cfg, srv_enc **out)
     e->refs = 1;
     e->nbufs = cfg->nbufs;
     e->max_size = cfg->max_size > cfg->buf_size ? cfg->max_size : cfg->buf_size;
+    solver_oneeuro_params_default(&e->fparams);
     enc_slab *sl = slab_new(e, cfg->nbufs, cfg->buf_size);
     if (!sl) {
         enc_free(e);
@@ -216,7 +249,7 @@ size_t srv_enc_frame_size(const srv_skeleton *sk)
 {
     /* {"type":"frame","frame":..,"rate":..,"timecode":..,"units":..,
      * the live fields, "subjects":[ ... ]}\n: under 512 bytes */
-    size_t n = 512;
+    size_t n = 512 + 32; /* + ,"filter":"oneeuro" of the filtered stream */
     size_t nb_all = 0;
     for (size_t i = 0; sk && i < sk->nsubjects; i++) {
         const solver_subject *m = sk->subjects[i].model;
@@ -335,7 +368,7 @@ static uint64_t fnv1a(const char *s, size_t n)
 
 /* The longest canonical key: the fixed keys with their longest values,
  * then every name byte (NULs become commas). */
-static_assert(sizeof "format=binary&units=mm&axes=yup-left&subjects=&bones=" +
+static_assert(sizeof "format=binary&units=mm&axes=yup-left&subjects=&bones=&filter=oneeuro" +
                       SRV_SUBOPTS_TEXT_MAX <=
                   SRV_KEY_MAX,
               "SRV_KEY_MAX holds every canonical option string");
@@ -394,7 +427,7 @@ void srv_enc_cache_clear(void *arg)
         srv_buf_release(e->cache[i].buf);
     e->ncache = 0;
     e->frame_valid = false;
-    e->full_built = false;
+    e->full[0].built = e->full[1].built = false;
 }
 
 srv_enc *srv_enc_for_pub(srv_enc *own, const srv_pub *pub)
@@ -434,13 +467,15 @@ static int ensure_scratch(srv_enc *e, size_t ns, size_t nb)
         nb = e->cap_bones;
     ns = ns ? ns : 1;
     nb = nb ? nb : 1;
-    if (grow((void **)&e->full_subjects, ns, sizeof *e->full_subjects) ||
-        grow((void **)&e->subj_tmp, ns, sizeof *e->subj_tmp) ||
+    for (int k = 0; k < 2; k++)
+        if (grow((void **)&e->full[k].subjects, ns, sizeof *e->full[k].subjects) ||
+            grow((void **)&e->full[k].bones, nb, sizeof *e->full[k].bones) ||
+            grow((void **)&e->full[k].gap_names, nb, sizeof *e->full[k].gap_names) ||
+            grow((void **)&e->full[k].gaps, nb, sizeof *e->full[k].gaps))
+            return -1;
+    if (grow((void **)&e->subj_tmp, ns, sizeof *e->subj_tmp) ||
         grow((void **)&e->store.subjects, ns, sizeof *e->store.subjects) ||
         grow((void **)&e->store.subject_index, ns, sizeof *e->store.subject_index) ||
-        grow((void **)&e->full_bones, nb, sizeof *e->full_bones) ||
-        grow((void **)&e->full_gap_names, nb, sizeof *e->full_gap_names) ||
-        grow((void **)&e->full_gaps, nb, sizeof *e->full_gaps) ||
         grow((void **)&e->store.bones, nb, sizeof *e->store.bones) ||
         grow((void **)&e->store.bone_index, nb, sizeof *e->store.bone_index) ||
         grow((void **)&e->store.gap_names, nb, sizeof *e->store.gap_names) ||
@@ -452,25 +487,27 @@ static int ensure_scratch(srv_enc *e, size_t ns, size_t nb)
 }
 
 /* The whole frame (every subject, unsolved ones with no bones) in proto_
- * form, in mm and the lab axes. */
-static int build_full(srv_enc *e, const srv_pub *pub)
+ * form, in mm and the lab axes, from subjects (pub's, or the filtered ones)
+ * into full[k]. */
+static int build_full(srv_enc *e, const srv_pub *pub, const srv_pub_subject *subjects, int k)
 {
-    if (e->full_built)
+    full_frame *ff = &e->full[k];
+    if (ff->built)
         return 0;
     size_t nb = 0;
     for (size_t i = 0; i < pub->nsubjects; i++)
-        nb += pub->subjects[i].subject->model->nbones;
+        nb += subjects[i].subject->model->nbones;
     if (ensure_scratch(e, pub->nsubjects, nb) < 0)
         return -1;
     nb = 0;
     for (size_t i = 0; i < pub->nsubjects; i++) {
-        const srv_pub_subject *ps = &pub->subjects[i];
+        const srv_pub_subject *ps = &subjects[i];
         const solver_subject *m = ps->subject->model;
-        proto_subject_frame *s = &e->full_subjects[i];
+        proto_subject_frame *s = &ff->subjects[i];
         s->name = ps->subject->name;
-        s->bones = &e->full_bones[nb];
-        s->gap_names = &e->full_gap_names[nb];
-        s->gaps_mm = &e->full_gaps[nb];
+        s->bones = &ff->bones[nb];
+        s->gap_names = &ff->gap_names[nb];
+        s->gaps_mm = &ff->gaps[nb];
         s->nbones = s->ngaps = 0;
         if (!ps->solved || !ps->poses)
             continue;
@@ -478,7 +515,7 @@ static int build_full(srv_enc *e, const srv_pub *pub)
         size_t g = 0;
         for (size_t b = 0; b < m->nbones; b++) {
             const solver_pose *p = &ps->poses[b];
-            proto_bone_frame *o = &e->full_bones[nb + b];
+            proto_bone_frame *o = &ff->bones[nb + b];
             o->name = m->bones[b].name;
             memcpy(o->p, p->p, sizeof o->p);
             memcpy(o->q, p->q, sizeof o->q);
@@ -486,27 +523,182 @@ static int build_full(srv_enc *e, const srv_pub *pub)
             o->err_mm = p->err_mm;
             o->markers = p->markers;
             if (m->bones[b].parent >= 0 && ps->gaps) {
-                e->full_gap_names[nb + g] = m->bones[b].name;
-                e->full_gaps[nb + g] = ps->gaps[b];
+                ff->gap_names[nb + g] = m->bones[b].name;
+                ff->gaps[nb + g] = ps->gaps[b];
                 g++;
             }
         }
         s->ngaps = g;
         nb += m->nbones;
     }
-    e->full.frame = (long)pub->frame;
-    e->full.rate = pub->rate;
-    e->full.timecode = pub->timecode;
-    e->full.nsubjects = pub->nsubjects;
-    e->full.subjects = e->full_subjects;
+    ff->f.frame = (long)pub->frame;
+    ff->f.rate = pub->rate;
+    ff->f.timecode = pub->timecode;
+    ff->f.nsubjects = pub->nsubjects;
+    ff->f.subjects = ff->subjects;
     e->live.session = pub->session_id;
     e->live.seq = pub->seq;
     e->live.capture_ns = pub->capture_ns;
     e->live.recv_ns = pub->recv_ns;
     e->live.solved_ns = pub->solved_ns;
     e->live.publish_ns = pub->publish_ns;
-    e->full_built = true;
+    ff->built = true;
     return 0;
+}
+
+/* ---- the filter ---- */
+
+void srv_enc_filter_params(srv_enc *e, const solver_oneeuro_params *p)
+{
+    if (solver_oneeuro_params_check(p, NULL) == SOLVER_OK)
+        e->fparams = *p;
+}
+
+void srv_enc_filter_params_from_config(const srv_config *cfg, solver_oneeuro_params *p)
+{
+    solver_oneeuro_params_default(p);
+    if (!cfg)
+        return;
+    p->min_cutoff_hz = cfg->filter_min_cutoff_hz;
+    p->beta = cfg->filter_beta;
+    p->d_cutoff_hz = cfg->filter_d_cutoff_hz;
+    p->rot_min_cutoff_hz = cfg->filter_rot_min_cutoff_hz;
+    p->rot_beta = cfg->filter_rot_beta;
+    p->max_dt_s = cfg->filter_max_dt_s;
+}
+
+const solver_oneeuro_params *srv_enc_filter_params_get(const srv_enc *e) { return &e->fparams; }
+
+/* Storage for the filter of pub's subjects: grown when a larger skeleton
+ * appears (the first frame after it), never in the steady state. */
+static int filter_storage(srv_enc *e, size_t ns, size_t nb)
+{
+    if (ns <= e->fcap_subjects && nb <= e->fcap_bones)
+        return 0;
+    ns = ns > e->fcap_subjects ? ns : e->fcap_subjects;
+    nb = nb > e->fcap_bones ? nb : e->fcap_bones;
+    ns = ns ? ns : 1;
+    nb = nb ? nb : 1;
+    if (grow((void **)&e->fsubj, ns, sizeof *e->fsubj) ||
+        grow((void **)&e->fpub, ns, sizeof *e->fpub) ||
+        grow((void **)&e->fbone, nb, sizeof *e->fbone) ||
+        grow((void **)&e->fpose, nb, sizeof *e->fpose))
+        return -1;
+    /* new slots belong to no subject: their first frame resets them */
+    for (size_t i = e->fcap_subjects; i < ns; i++)
+        e->fsubj[i] = (filt_subject){NULL, 0};
+    e->fcap_subjects = ns;
+    e->fcap_bones = nb;
+    return 0;
+}
+
+static void filter_forget(srv_enc *e)
+{
+    for (size_t i = 0; i < e->fcap_subjects; i++)
+        e->fsubj[i] = (filt_subject){NULL, 0};
+    e->fdone = false;
+}
+
+/* Time of pub's frame, s: its number over its rate (the source's own
+ * clock), or the capture time when the rate is unusable. */
+static double frame_time(const srv_pub *pub)
+{
+    if (isfinite(pub->rate) && pub->rate > 0)
+        return (double)pub->frame / pub->rate;
+    return (double)pub->capture_ns * 1e-9;
+}
+
+/* Runs the filter over pub once (later calls for the same frame return at
+ * once). Returns 0, or -1 when its storage could not grow (counted). */
+static int filter_run(srv_enc *e, const srv_pub *pub)
+{
+    if (e->fdone && e->fseq == pub->seq && e->fns == pub->publish_ns)
+        return 0;
+    size_t nb = 0;
+    for (size_t i = 0; i < pub->nsubjects; i++)
+        nb += pub->subjects[i].subject->model->nbones;
+    if (filter_storage(e, pub->nsubjects, nb) < 0) {
+        e->stats.filter_failed++;
+        return -1;
+    }
+    if (pub->session_id != e->fsession)
+        filter_forget(e); /* the sender restarted: its frame numbers too */
+    e->fsession = pub->session_id;
+    double t = frame_time(pub);
+    nb = 0;
+    for (size_t i = 0; i < pub->nsubjects; i++) {
+        const srv_pub_subject *ps = &pub->subjects[i];
+        const solver_subject *m = ps->subject->model;
+        filt_subject *fs = &e->fsubj[i];
+        solver_oneeuro_bone *fb = &e->fbone[nb];
+        solver_pose *fp = &e->fpose[nb];
+        nb += m->nbones;
+        e->fpub[i] = *ps;
+        if (fs->model != m || fs->generation != ps->subject->generation) {
+            /* another subject at this position (reload): start afresh */
+            solver_oneeuro_reset(fb, m->nbones);
+            fs->model = m;
+            fs->generation = ps->subject->generation;
+            e->stats.filter_resets++;
+        }
+        if (!ps->solved || !ps->poses)
+            continue; /* state kept; a long absence resets by max_dt_s */
+        for (size_t b = 0; b < m->nbones; b++) {
+            const solver_pose *in = &ps->poses[b];
+            fp[b] = *in; /* state, residual, markers and q_rel as solved */
+            solver_oneeuro_step(&fb[b], &e->fparams, t, in->p, in->q, in->state == SOLVER_LOST,
+                                fp[b].p, fp[b].q);
+        }
+        e->fpub[i].poses = fp;
+    }
+    e->fdone = true;
+    e->fseq = pub->seq;
+    e->fns = pub->publish_ns;
+    e->stats.filtered++;
+    return 0;
+}
+
+void srv_enc_filter_frame(srv_enc *e, const srv_pub *pub)
+{
+    if (!e || !e->fwant)
+        return;
+    if ((int32_t)(e->fwant_until - pub->seq) < 0) {
+        /* nobody asked for a filtered frame for longer than they decimate:
+         * stop, and start afresh when someone asks again */
+        e->fwant = false;
+        filter_forget(e);
+        return;
+    }
+    filter_run(e, pub);
+}
+
+bool srv_enc_filter_active(const srv_enc *e) { return e && e->fwant; }
+
+/* Marks a frame message as filtered: "filter":"oneeuro" before "subjects"
+ * in JSON, SRV_BIN_F_FILTERED in the binary header's flags. Returns the new
+ * length or -1 (no room). */
+static int mark_filtered(uint8_t *buf, size_t len, size_t cap, bool binary)
+{
+    if (binary) {
+        if (len < PROTO_BIN_HDR_LEN)
+            return -1;
+        buf[6] |= SRV_BIN_F_FILTERED;
+        return (int)len;
+    }
+    static const char key[] = ",\"subjects\":[";
+    static const char add[] = ",\"filter\":\"oneeuro\"";
+    size_t klen = sizeof key - 1, alen = sizeof add - 1;
+    /* the first occurrence is the key: names and strings come after it */
+    for (size_t i = 0; i + klen <= len; i++) {
+        if (memcmp(buf + i, key, klen) != 0)
+            continue;
+        if (len + alen > cap)
+            return -1;
+        memmove(buf + i + alen, buf + i, len - i);
+        memcpy(buf + i, add, alen);
+        return (int)(len + alen);
+    }
+    return -1;
 }
 
 static cache_entry *cache_find(srv_enc *e, const srv_fmt *f, int kind)
@@ -546,7 +738,19 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
         srv_buf_hold(c->buf);
         return c->buf;
     }
-    if (build_full(e, pub) < 0)
+    int k = f->opts.filter == SRV_FILTER_ONEEURO ? 1 : 0;
+    const srv_pub_subject *subjects = pub->subjects;
+    if (k) {
+        /* this subscriber expects frames until its next decimated one */
+        uint32_t until = pub->seq + f->opts.decimate;
+        if (!e->fwant || (int32_t)(until - e->fwant_until) > 0)
+            e->fwant_until = until;
+        e->fwant = true;
+        if (filter_run(e, pub) < 0)
+            return NULL;
+        subjects = e->fpub;
+    }
+    if (build_full(e, pub, subjects, k) < 0)
         return NULL;
     /* the subscriber's subset, minus the subjects this frame did not solve */
     for (size_t i = 0; i < pub->nsubjects; i++)
@@ -565,7 +769,7 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
     proto_frame_extra x = {&e->live, NULL, NULL};
     e->live.axes = f->opts.axes;
     e->live.skeleton = f->skel_gen;
-    if (proto_frame_select(&e->full, &v, &e->store, &sel, &x) < 0)
+    if (proto_frame_select(&e->full[k].f, &v, &e->store, &sel, &x) < 0)
         return NULL;
     srv_buf *b = srv_enc_buf_get(e);
     if (!b)
@@ -579,6 +783,8 @@ srv_buf *srv_enc_frame(srv_enc *e, const srv_pub *pub, const srv_fmt *f)
         if (n > 0 && b->data[n - 1] == '\n')
             n--; /* one message per WebSocket frame: no line terminator */
     }
+    if (n >= 0 && k)
+        n = mark_filtered(b->data, (size_t)n, b->cap, b->binary);
     if (n < 0) {
         e->stats.too_big++;
         srv_buf_release(b);

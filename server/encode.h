@@ -29,6 +29,26 @@
  * after every output saw the frame, and a lookup for a different frame
  * clears it first.
  *
+ * Filter. Subscribers with filter=oneeuro get the same frames with every
+ * bone's pose One Euro filtered (solver/oneeuro.h), encoded once per format
+ * key like the raw ones (the key ends in "&filter=oneeuro") and marked:
+ * "filter":"oneeuro" before "subjects" in JSON, SRV_BIN_F_FILTERED in the
+ * binary header's flags. The filter state (per subject position, per bone)
+ * lives in the srv_enc that encodes the frame, so with the daemon's shared
+ * cache it runs once per frame for every output. It runs only while someone
+ * wants it: the first filtered lookup of a frame runs it, and records that
+ * its subscriber expects frames up to seq + decimate; the outputs call
+ * srv_enc_filter_frame at the start of every frame(), which keeps it running
+ * through the frames decimation skips, and stops it (forgetting the state)
+ * once a frame passes that mark with no filtered lookup. State flags,
+ * residuals, markers and joint gaps are passed through unchanged; a lost bone
+ * is passed through and its filter restarts when it is tracked again; a new
+ * session id, a reloaded subject (model or generation changed) or a time step
+ * over max_dt_s restart it too. Time is frame / rate (the source's clock; the
+ * capture time when the rate is not usable). The filter's storage grows on
+ * the first frame of a larger skeleton, like the encoder's scratch; nothing
+ * else on the frame path allocates.
+ *
  * Lifetime. The pool is referenced by its creator (srv_enc_new ->
  * srv_enc_release) and by every buffer taken from it, so buffers still
  * queued on a closing socket keep it alive; the last reference frees it.
@@ -43,14 +63,19 @@
 #include <stdint.h>
 
 #include "protocol/stream.h"
+#include "server/config.h"
 #include "server/output.h"
 #include "server/subopts.h"
+#include "solver/oneeuro.h"
 
 #define SRV_ENC_CACHE_MAX 64    /* distinct (key, kind) encodings per frame */
 #define SRV_KEY_MAX 1200        /* canonical option string */
 #define SRV_FMT_SUBJECTS_MAX 64 /* subjects a subset can address */
 #define SRV_FMT_BONES_MAX 256   /* bones per subject a subset can address */
 #define SRV_BUF_DGRAMS_MAX 64   /* datagrams in a UDP datagram set */
+/* Binary frame header flag (byte 6, docs/stream.md): the poses are the
+ * filtered stream's. */
+#define SRV_BIN_F_FILTERED 0x10u
 
 typedef struct srv_enc srv_enc;
 
@@ -92,6 +117,9 @@ typedef struct srv_enc_stats {
     uint64_t too_big;    /* encodes failed: message over buf_size */
     uint64_t in_use;     /* buffers out of the free list now */
     uint64_t in_use_max;
+    uint64_t filtered;      /* frames run through the One Euro filter */
+    uint64_t filter_resets; /* subjects whose filter state started afresh */
+    uint64_t filter_failed; /* frames the filter's storage could not grow for */
 } srv_enc_stats;
 
 /* Allocates the pool (the only allocation until the skeleton grows the
@@ -167,6 +195,22 @@ srv_buf *srv_enc_frame_udp(srv_enc *e, srv_enc *msgs, const srv_pub *pub, const 
 /* The skeleton message in f's units and axes (always JSON text), cached per
  * skeleton generation. New reference (a heap buffer) or NULL on ENOMEM. */
 srv_buf *srv_enc_skeleton(srv_enc *e, const srv_skeleton *sk, const srv_fmt *f);
+
+/* The filter's parameters from now on (checked with
+ * solver_oneeuro_params_check; invalid ones are ignored). srv_enc_new starts
+ * with solver_oneeuro_params_default. */
+void srv_enc_filter_params(srv_enc *e, const solver_oneeuro_params *p);
+const solver_oneeuro_params *srv_enc_filter_params_get(const srv_enc *e);
+/* The config's "filter.oneeuro" section as parameters (defaults for cfg
+ * NULL). */
+void srv_enc_filter_params_from_config(const srv_config *cfg, solver_oneeuro_params *p);
+/* Runs the filter over pub's frame if a filtered subscriber still expects
+ * frames (see Filter above); once per frame however often it is called.
+ * Outputs call it with srv_enc_for_pub(own, pub) at the start of frame().
+ * e may be NULL. */
+void srv_enc_filter_frame(srv_enc *e, const srv_pub *pub);
+/* Whether the filter is running (a filtered subscriber is being served). */
+bool srv_enc_filter_active(const srv_enc *e);
 
 /* Drops the per-frame cache (the daemon's pub-cache clear hook; takes the
  * srv_enc as void *). */

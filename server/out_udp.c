@@ -308,6 +308,19 @@ static void on_subscribe(out_udp *o, const struct sockaddr *sa, const proto_inge
         srv_log_warn("udp_out", "subscribe from %s refused: %s", peer, err);
         return;
     }
+    if (sub.flags & PROTO_INGEST_SUB_F_FILTERED) {
+        /* the flag asks for what filter=oneeuro asks; a query naming
+         * another filter contradicts it */
+        if (opts.filter_given && opts.filter != SRV_FILTER_ONEEURO) {
+            o->stats.bad_options++;
+            srv_log_warn("udp_out",
+                         "subscribe from %s refused: the filtered flag with filter=none "
+                         "in the query",
+                         peer);
+            return;
+        }
+        opts.filter = SRV_FILTER_ONEEURO;
+    }
     uint64_t max_ms = (uint64_t)(o->cfg.lease_s * 1000.0);
     uint64_t lease = sub.lease_ms && sub.lease_ms < max_ms ? sub.lease_ms : max_ms;
     if (lease < 100)
@@ -453,6 +466,8 @@ static void udp_frame(srv_output *base, const srv_pub *pub)
      * from our own pool: a backed-up UDP subscriber never takes buffers the
      * WebSocket output needs. */
     srv_enc *shared = srv_enc_for_pub(NULL, pub);
+    /* the filtered stream's filter runs where the messages are encoded */
+    srv_enc_filter_frame(shared ? shared : o->enc, pub);
     frag_arg a = {o, PROTO_INGEST_T_FRAME_OUT, ++o->seq};
     for (size_t i = 0; i < o->nsubs; i++) {
         udp_sub *s = &o->subs[i];
@@ -555,6 +570,9 @@ static void udp_reconfig(srv_output *base, const srv_config *cfg)
 {
     out_udp *o = container_of(base, out_udp, base);
     o->cfg.lease_s = cfg->lease_s; /* targets and queue depth need a restart */
+    solver_oneeuro_params p;
+    srv_enc_filter_params_from_config(cfg, &p);
+    srv_enc_filter_params(o->enc, &p);
 }
 
 static const srv_udp_out_stats *stats_of(srv_output *base)
@@ -669,5 +687,8 @@ int srv_udp_output_new(srv_daemon *d, srv_output **out)
     const srv_config *cfg = srv_daemon_config(d);
     if (cfg->max_clients)
         uc.max_subscribers = cfg->max_clients;
-    return srv_udp_output_open(srv_daemon_loop(d), &uc, out);
+    int r = srv_udp_output_open(srv_daemon_loop(d), &uc, out);
+    if (r == 0)
+        udp_reconfig(*out, cfg);
+    return r;
 }

@@ -49,7 +49,17 @@ static void ws_skeleton(srv_output *o, const srv_skeleton *sk)
 static void ws_frame(srv_output *o, const srv_pub *pub)
 {
     out_ws *w = container_of(o, out_ws, base);
+    /* keeps the filtered stream's filter running through decimated frames */
+    srv_enc_filter_frame(srv_enc_for_pub(w->enc, pub), pub);
     srv_http_publish(w->http, pub);
+}
+
+static void ws_reconfig(srv_output *o, const srv_config *cfg)
+{
+    out_ws *w = container_of(o, out_ws, base);
+    solver_oneeuro_params p;
+    srv_enc_filter_params_from_config(cfg, &p);
+    srv_enc_filter_params(w->enc, &p);
 }
 
 static void ws_health(srv_output *o, json_t *subs)
@@ -75,9 +85,16 @@ static void ws_metrics(srv_output *o, srv_text *out)
         "bonecap_encode_buffers_in_use{output=\"websocket\"} %llu\n"
         "# HELP bonecap_encode_pool_empty_total Encodings failed for want of a buffer.\n"
         "# TYPE bonecap_encode_pool_empty_total counter\n"
-        "bonecap_encode_pool_empty_total{output=\"websocket\"} %llu\n",
+        "bonecap_encode_pool_empty_total{output=\"websocket\"} %llu\n"
+        "# HELP bonecap_filter_frames_total Frames run through the One Euro filter.\n"
+        "# TYPE bonecap_filter_frames_total counter\n"
+        "bonecap_filter_frames_total{output=\"websocket\"} %llu\n"
+        "# HELP bonecap_filter_resets_total Subjects whose filter started afresh.\n"
+        "# TYPE bonecap_filter_resets_total counter\n"
+        "bonecap_filter_resets_total{output=\"websocket\"} %llu\n",
         (unsigned long long)s->encodes, (unsigned long long)s->hits, (unsigned long long)s->in_use,
-        (unsigned long long)s->pool_empty);
+        (unsigned long long)s->pool_empty, (unsigned long long)s->filtered,
+        (unsigned long long)s->filter_resets);
 }
 
 static void http_done(void *arg)
@@ -98,7 +115,7 @@ static void ws_close(srv_output *o, void (*done)(srv_output *o))
 }
 
 static const srv_output_ops ws_ops = {
-    "websocket", ws_skeleton, ws_frame, ws_health, ws_metrics, NULL, ws_close,
+    "websocket", ws_skeleton, ws_frame, ws_health, ws_metrics, ws_reconfig, ws_close,
 };
 
 int srv_ws_output_open(uv_loop_t *loop, const srv_http_config *hc, const srv_http_hooks *hooks,
@@ -152,6 +169,7 @@ int srv_http_output_new(srv_daemon *d, srv_output **out)
         return r;
     out_ws *w = container_of(o, out_ws, base);
     w->d = d;
+    ws_reconfig(o, srv_daemon_config(d));
     srv_daemon_set_pub_cache(d, w->enc, srv_enc_cache_clear);
     *out = o;
     return 0;

@@ -200,8 +200,13 @@ int srv_subopts_parse(const char *q, size_t len, srv_subopts *out, char *err, si
             break;
         }
         case 6:
-            if (strcmp(val, "none") != 0)
-                return fail(err, errsize, "%s: '%s' is not none (no filters yet)", key, val);
+            if (strcmp(val, "none") == 0)
+                o.filter = SRV_FILTER_NONE;
+            else if (strcmp(val, "oneeuro") == 0)
+                o.filter = SRV_FILTER_ONEEURO;
+            else
+                return fail(err, errsize, "%s: '%s' is not none or oneeuro", key, val);
+            o.filter_given = true;
             break;
         }
     }
@@ -244,6 +249,12 @@ int srv_subopts_key(const srv_subopts *o, char *buf, size_t size)
                 return -1;
             n += (size_t)r;
         }
+    }
+    if (o->filter == SRV_FILTER_ONEEURO) {
+        r = snprintf(buf + n, size - n, "&filter=oneeuro");
+        if (r < 0 || (size_t)r >= size - n)
+            return -1;
+        n += (size_t)r;
     }
     return (int)n;
 }

@@ -7,7 +7,8 @@
  *   decimate=N              1..1000, every Nth published frame; default 1
  *   subjects=A,B            only these subjects (names); default all
  *   bones=pelvis,femur_l    only these bones, in every subject; default all
- *   filter=none             accepted for compatibility; no other value
+ *   filter=none|oneeuro     the raw stream (default) or the One Euro filtered
+ *                           one (docs/stream.md, "Filtered stream")
  *
  * Values are percent-decoded ('+' is a space). A key given twice, an unknown
  * key, an empty or bad value are errors that name the key and the value.
@@ -28,11 +29,17 @@
 
 typedef enum srv_format { SRV_FORMAT_JSON = 0, SRV_FORMAT_BINARY = 1 } srv_format;
 
+/* Which stream a subscriber gets: the solver's poses as they are, or the
+ * same frames with every bone's pose One Euro filtered (server/encode.h). */
+typedef enum srv_filter { SRV_FILTER_NONE = 0, SRV_FILTER_ONEEURO = 1 } srv_filter;
+
 typedef struct srv_subopts {
     srv_format format;
     proto_units units;
     proto_axes axes;
     unsigned decimate;                           /* >= 1 */
+    srv_filter filter;                           /* SRV_FILTER_NONE */
+    bool filter_given;                           /* filter= was in the query */
     size_t nsubjects;                            /* 0: all */
     const char *subjects[SRV_SUBOPTS_NAMES_MAX]; /* point into text */
     size_t nbones;                               /* 0: all */
@@ -54,8 +61,10 @@ int srv_subopts_parse(const char *q, size_t len, srv_subopts *o, char *err, size
 void srv_subopts_copy(srv_subopts *dst, const srv_subopts *src);
 
 /* Canonical form of everything except decimate, e.g.
- * "format=json&units=m&axes=zup&subjects=A,B&bones=" - two subscribers get
- * the same encoded bytes exactly when their keys are equal. Returns the
+ * "format=json&units=m&axes=zup&subjects=A,B&bones=", with "&filter=oneeuro"
+ * appended for the filtered stream (the raw stream's key has no filter
+ * part) - two subscribers get the same encoded bytes exactly when their
+ * keys are equal. Returns the
  * length, or -1 when size is too small. */
 int srv_subopts_key(const srv_subopts *o, char *buf, size_t size);
 
