@@ -86,6 +86,38 @@ static void test_keys_equal_when_output_bytes_equal(void **state)
     assert_int_equal(srv_subopts_key(&a, ka, 10), -1);
 }
 
+/* filter=oneeuro selects the filtered stream and shows in the key (so its
+ * encodings are never shared with the raw stream's); filter=none is the
+ * raw stream with the raw stream's key, given or not. */
+static void test_filter_selects_the_filtered_stream_and_keys_apart(void **state)
+{
+    srv_subopts o, raw, none;
+    char err[256], k[256], kr[256], kn[256];
+    assert_int_equal(parse("units=mm&filter=oneeuro&decimate=3", &o, err), 0);
+    assert_int_equal(o.filter, SRV_FILTER_ONEEURO);
+    assert_true(o.filter_given);
+    assert_int_equal(o.decimate, 3);
+    assert_int_equal(parse("units=mm", &raw, err), 0);
+    assert_int_equal(raw.filter, SRV_FILTER_NONE);
+    assert_false(raw.filter_given);
+    assert_int_equal(parse("filter=none&units=mm", &none, err), 0);
+    assert_int_equal(none.filter, SRV_FILTER_NONE);
+    assert_true(none.filter_given);
+    assert_int_equal(srv_subopts_key(&o, k, sizeof k),
+                     (int)strlen("format=json&units=mm&axes=zup&subjects=&bones=&filter=oneeuro"));
+    assert_string_equal(k, "format=json&units=mm&axes=zup&subjects=&bones=&filter=oneeuro");
+    srv_subopts_key(&raw, kr, sizeof kr);
+    srv_subopts_key(&none, kn, sizeof kn);
+    assert_string_equal(kr, "format=json&units=mm&axes=zup&subjects=&bones=");
+    assert_string_equal(kn, kr);
+    /* a buffer that holds the raw key but not the filter part */
+    assert_int_equal(srv_subopts_key(&o, k, strlen(kr) + 5), -1);
+    /* a copy keeps it */
+    srv_subopts c;
+    srv_subopts_copy(&c, &o);
+    assert_int_equal(c.filter, SRV_FILTER_ONEEURO);
+}
+
 static void expect_error(const char *q, const char *want)
 {
     srv_subopts o;
@@ -108,7 +140,10 @@ static void test_bad_values_are_named(void **state)
     expect_error("decimate=2x", "decimate: '2x' is not an integer 1..1000");
     expect_error("decimate=", "decimate: empty value");
     expect_error("decimate", "decimate: empty value");
-    expect_error("filter=lowpass", "filter: 'lowpass' is not none (no filters yet)");
+    expect_error("filter=lowpass", "filter: 'lowpass' is not none or oneeuro");
+    expect_error("filter=oneeuro&filter=none", "filter: given twice");
+    expect_error("filter=", "filter: empty value");
+    expect_error("filter=OneEuro", "filter: 'OneEuro' is not none or oneeuro");
     expect_error(
         "color=red",
         "'color': unknown option (format, units, axes, decimate, subjects, bones, filter)");
@@ -132,6 +167,7 @@ int main(void)
         cmocka_unit_test(test_every_option_parses),
         cmocka_unit_test(test_copy_repoints_names),
         cmocka_unit_test(test_keys_equal_when_output_bytes_equal),
+        cmocka_unit_test(test_filter_selects_the_filtered_stream_and_keys_apart),
         cmocka_unit_test(test_bad_values_are_named),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
