@@ -16,6 +16,35 @@
 #include "server/subopts.h"
 #include "solver/solve.h"
 
+/* ---- allocation counting (glibc), as in test_solve.c: the filtered
+ * stream's frame path must not allocate ---- */
+#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
+#define COUNT_ALLOCS 1
+extern void *__libc_malloc(size_t);
+extern void *__libc_calloc(size_t, size_t);
+extern void *__libc_realloc(void *, size_t);
+static volatile int count_allocs;
+static volatile long nallocs;
+void *malloc(size_t n)
+{
+    if (count_allocs)
+        nallocs++;
+    return __libc_malloc(n);
+}
+void *calloc(size_t a, size_t b)
+{
+    if (count_allocs)
+        nallocs++;
+    return __libc_calloc(a, b);
+}
+void *realloc(void *p, size_t n)
+{
+    if (count_allocs)
+        nallocs++;
+    return __libc_realloc(p, n);
+}
+#endif
+
 #define S2 0.70710678118654752440
 
 static void assert_near(double a, double b, double tol)
@@ -519,6 +548,255 @@ static void test_skeleton_message_converts_rest_pose(void **state)
             PROTO_ETRUNC);
 }
 
+/* ---- the filtered stream ---- */
+
+static uint64_t lcg_state = 12345;
+static double noise(void)
+{
+    double s = 0; /* a sum of uniforms: about Gaussian, sd 1 */
+    for (int i = 0; i < 12; i++) {
+        lcg_state = lcg_state * 6364136223846793005ull + 1442695040888963407ull;
+        s += (double)(lcg_state >> 11) / 9007199254740992.0;
+    }
+    return s - 6.0;
+}
+
+/* Frame i of the fake: bone 0 of each subject at rest at x = 100 mm with
+ * 0.5 mm noise, bone 1 predicted at a fixed place. */
+static void fake_frame(fake *f, uint32_t i)
+{
+    f->pub.seq = i + 1;
+    f->pub.frame = 1000 + i;
+    f->pub.publish_ns = 1000000ull * (i + 1);
+    for (int s = 0; s < 2; s++) {
+        f->poses[s][0].p[0] = 100.0 + 0.5 * noise();
+        f->poses[s][0].state = SOLVER_TRACKED;
+    }
+}
+
+/* Decodes a binary frame message; returns its flags byte. */
+static int bin_bone0_x(const srv_buf *b, double *x, uint8_t *state1)
+{
+    uint8_t tmp[512];
+    assert_true(b->len <= sizeof tmp);
+    memcpy(tmp, b->data, b->len);
+    int flags = tmp[6];
+    tmp[6] &= (uint8_t)~SRV_BIN_F_FILTERED; /* the strict decoder predates the bit */
+    proto_bin_subject subj[2];
+    proto_bin_bone bones[4];
+    proto_bin_frame d = {.max_subjects = 2, .subjects = subj, .max_bones = 4, .bones = bones};
+    assert_int_equal(proto_frame_bin_decode(tmp, b->len, &d, NULL), 0);
+    assert_int_equal(d.nbones, 4);
+    *x = bones[0].p[0];
+    *state1 = bones[1].state;
+    return flags;
+}
+
+/* One encoding per format for the filtered stream too, marked in JSON and
+ * binary, state flags kept, the same frame numbers as the raw stream, and
+ * the jitter of a bone at rest reduced several times. */
+static void test_filtered_stream_is_encoded_once_marked_and_smoother(void **state)
+{
+    fake f;
+    fake_init(&f);
+    srv_enc *e;
+    srv_enc_config cfg = {16, 4096, 0};
+    assert_int_equal(srv_enc_new(&cfg, &e), 0);
+    srv_fmt raw, filt, filt2, rawbin, filtbin;
+    fmt_of(&raw, "units=mm", &f.sk);
+    fmt_of(&filt, "units=mm&filter=oneeuro", &f.sk);
+    fmt_of(&filt2, "filter=oneeuro&units=mm&decimate=2", &f.sk);
+    fmt_of(&rawbin, "format=binary&units=mm", &f.sk);
+    fmt_of(&filtbin, "format=binary&units=mm&filter=oneeuro", &f.sk);
+    double sr = 0, sf = 0;
+    int n = 0;
+    for (uint32_t i = 0; i < 600; i++) {
+        fake_frame(&f, i);
+        srv_enc_filter_frame(e, &f.pub);
+        srv_buf *a = srv_enc_frame(e, &f.pub, &raw);
+        srv_buf *b = srv_enc_frame(e, &f.pub, &filt);
+        srv_buf *b2 = srv_enc_frame(e, &f.pub, &filt2);
+        srv_buf *c = srv_enc_frame(e, &f.pub, &rawbin);
+        srv_buf *d = srv_enc_frame(e, &f.pub, &filtbin);
+        assert_true(a && b && b2 && c && d);
+        assert_ptr_equal(b, b2); /* same key: shared */
+        assert_ptr_not_equal(a, b);
+        const char *ja = (const char *)a->data, *jb = (const char *)b->data;
+        assert_null(strstr(ja, "\"filter\""));
+        const char *mark = strstr(jb, ",\"filter\":\"oneeuro\",\"subjects\":[");
+        assert_non_null(mark);
+        assert_true((size_t)(mark - jb) < 300);
+        assert_int_equal(jb[b->len - 1], '}');
+        char num[32];
+        snprintf(num, sizeof num, "\"frame\":%u,", 1000 + i);
+        assert_non_null(strstr(ja, num));
+        assert_non_null(strstr(jb, num));
+        /* states pass through: bone 1 is predicted in both */
+        assert_non_null(strstr(jb, "\"name\":\"femur_l\""));
+        assert_non_null(strstr(jb, "\"state\":\"predicted\""));
+        double xr, xf;
+        uint8_t st_r, st_f;
+        assert_int_equal(bin_bone0_x(c, &xr, &st_r) & SRV_BIN_F_FILTERED, 0);
+        assert_int_equal(bin_bone0_x(d, &xf, &st_f) & SRV_BIN_F_FILTERED, SRV_BIN_F_FILTERED);
+        assert_int_equal(st_r, 1);
+        assert_int_equal(st_f, 1);
+        assert_int_equal(c->len, d->len);
+        if (i >= 250) {
+            sr += (xr - 100) * (xr - 100);
+            sf += (xf - 100) * (xf - 100);
+            n++;
+        }
+        srv_buf_release(a);
+        srv_buf_release(b);
+        srv_buf_release(b2);
+        srv_buf_release(c);
+        srv_buf_release(d);
+    }
+    const srv_enc_stats *st = srv_enc_stats_get(e);
+    assert_int_equal(st->encodes, 600 * 4);
+    assert_int_equal(st->hits, 600);
+    assert_int_equal(st->filtered, 600); /* once per frame, not per subscriber */
+    assert_int_equal(st->filter_resets, 2);
+    sr = sqrt(sr / n);
+    sf = sqrt(sf / n);
+    print_message("encoder: bone at rest, raw %.3f mm, filtered %.4f mm RMS\n", sr, sf);
+    assert_true(sr > 0.4 && sr < 0.6);
+    assert_true(sf < sr / 5);
+    srv_enc_cache_clear(e);
+    assert_int_equal(srv_enc_free_count(e), 16);
+    srv_enc_release(e);
+    fake_fini(&f);
+}
+
+/* A lost bone is passed through and not smoothed across: after a jump
+ * while lost, the first tracked frame is the raw pose exactly. A reloaded
+ * subject (new generation) restarts too. */
+static void test_filter_restarts_after_a_loss_and_a_reload(void **state)
+{
+    fake f;
+    fake_init(&f);
+    srv_enc *e;
+    srv_enc_config cfg = {8, 4096, 0};
+    assert_int_equal(srv_enc_new(&cfg, &e), 0);
+    srv_fmt fm;
+    fmt_of(&fm, "format=binary&units=mm&filter=oneeuro", &f.sk);
+    double x;
+    uint8_t s1;
+    for (uint32_t i = 0; i < 50; i++) {
+        fake_frame(&f, i);
+        f.poses[0][0].p[0] = 100;
+        srv_buf *b = srv_enc_frame(e, &f.pub, &fm);
+        bin_bone0_x(b, &x, &s1);
+        srv_buf_release(b);
+    }
+    assert_near(x, 100, 1e-4);
+    /* lost, and moved 80 mm meanwhile */
+    for (uint32_t i = 50; i < 55; i++) {
+        fake_frame(&f, i);
+        f.poses[0][0].p[0] = 180;
+        f.poses[0][0].state = SOLVER_LOST;
+        srv_buf *b = srv_enc_frame(e, &f.pub, &fm);
+        bin_bone0_x(b, &x, &s1);
+        assert_near(x, 180, 1e-4); /* passed through */
+        srv_buf_release(b);
+    }
+    fake_frame(&f, 55);
+    f.poses[0][0].p[0] = 180.25;
+    srv_buf *b = srv_enc_frame(e, &f.pub, &fm);
+    bin_bone0_x(b, &x, &s1);
+    assert_near(x, 180.25, 1e-4); /* re-acquired: starts at the sample */
+    srv_buf_release(b);
+    fake_frame(&f, 56);
+    f.poses[0][0].p[0] = 190;
+    b = srv_enc_frame(e, &f.pub, &fm);
+    bin_bone0_x(b, &x, &s1);
+    assert_true(x > 180.25 && x < 185); /* and filters from there */
+    srv_buf_release(b);
+    uint64_t resets = srv_enc_stats_get(e)->filter_resets;
+    f.views[0].generation = 2; /* subject 0 reloaded */
+    fake_frame(&f, 57);
+    f.poses[0][0].p[0] = 300;
+    b = srv_enc_frame(e, &f.pub, &fm);
+    bin_bone0_x(b, &x, &s1);
+    assert_near(x, 300, 1e-4);
+    srv_buf_release(b);
+    assert_int_equal(srv_enc_stats_get(e)->filter_resets, resets + 1);
+    srv_enc_cache_clear(e);
+    srv_enc_release(e);
+    fake_frame(&f, 0);
+    fake_fini(&f);
+}
+
+/* The filter runs on every frame while a decimated filtered subscriber is
+ * served (srv_enc_filter_frame from the outputs), not only on the frames it
+ * receives; it stops decimate + 1 frames after the last request; no
+ * allocation in the steady state; nothing runs without a filtered
+ * subscriber. */
+static void test_filter_runs_through_decimation_stops_and_never_allocates(void **state)
+{
+    fake f;
+    fake_init(&f);
+    srv_enc *e;
+    srv_enc_config cfg = {8, 4096, 0};
+    assert_int_equal(srv_enc_new(&cfg, &e), 0);
+    srv_fmt raw, fm;
+    fmt_of(&raw, "units=mm", &f.sk);
+    fmt_of(&fm, "units=mm&filter=oneeuro&decimate=4", &f.sk);
+    uint32_t i = 0;
+    for (; i < 40; i++) { /* raw subscribers only: the filter never runs */
+        fake_frame(&f, i);
+        srv_enc_filter_frame(e, &f.pub);
+        srv_buf_release(srv_enc_frame(e, &f.pub, &raw));
+    }
+    assert_int_equal(srv_enc_stats_get(e)->filtered, 0);
+    assert_false(srv_enc_filter_active(e));
+    long total = 0;
+    for (; i < 440; i++) {
+        fake_frame(&f, i);
+#ifdef COUNT_ALLOCS
+        nallocs = 0;
+        count_allocs = i >= 48; /* after the first frames grew the storage */
+#endif
+        srv_enc_filter_frame(e, &f.pub);
+        if (i % 4 == 0)
+            srv_buf_release(srv_enc_frame(e, &f.pub, &fm));
+        srv_buf_release(srv_enc_frame(e, &f.pub, &raw));
+#ifdef COUNT_ALLOCS
+        count_allocs = 0;
+        total += nallocs;
+#endif
+    }
+    assert_int_equal(total, 0);
+    assert_true(srv_enc_filter_active(e));
+    assert_int_equal(srv_enc_stats_get(e)->filtered, 400); /* every frame */
+    for (; i < 460; i++) {                                 /* the subscriber left */
+        fake_frame(&f, i);
+        srv_enc_filter_frame(e, &f.pub);
+    }
+    /* its last request (frame 436) expected frames up to 440 */
+    assert_int_equal(srv_enc_stats_get(e)->filtered, 401);
+    assert_false(srv_enc_filter_active(e));
+    /* params: invalid ones are ignored, valid ones taken */
+    solver_oneeuro_params p;
+    solver_oneeuro_params_default(&p);
+    p.beta = 0.5;
+    srv_enc_filter_params(e, &p);
+    assert_near(srv_enc_filter_params_get(e)->beta, 0.5, 0);
+    p.min_cutoff_hz = -1;
+    srv_enc_filter_params(e, &p);
+    assert_near(srv_enc_filter_params_get(e)->min_cutoff_hz, 1.0, 0);
+    srv_enc_cache_clear(e);
+    srv_enc_release(e);
+    fake_fini(&f);
+#ifdef COUNT_ALLOCS
+    count_allocs = 1;
+    void *volatile m = malloc(16); /* the counter works */
+    count_allocs = 0;
+    free(m);
+    assert_int_equal(nallocs, 1);
+#endif
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -532,6 +810,9 @@ int main(void)
         cmocka_unit_test(test_binary_decode_rejects_truncation_and_corruption),
         cmocka_unit_test(test_json_live_fields_and_solve_output_unchanged),
         cmocka_unit_test(test_skeleton_message_converts_rest_pose),
+        cmocka_unit_test(test_filtered_stream_is_encoded_once_marked_and_smoother),
+        cmocka_unit_test(test_filter_restarts_after_a_loss_and_a_reload),
+        cmocka_unit_test(test_filter_runs_through_decimation_stops_and_never_allocates),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }

@@ -779,6 +779,59 @@ static void test_subscribe_rejects_hostile_values(void **state)
     assert_int_equal(err.offset, 27);
 }
 
+/* The optional flags after the query: an old subscriber's message (no
+ * flags) decodes with flags 0 and is encoded byte for byte as before; the
+ * filtered bit round-trips as 4 little-endian bytes; unknown bits, and a
+ * tail of other than 4 bytes, are refused where they are. */
+static void test_subscribe_flags_are_optional_and_strict(void **state)
+{
+    proto_error err;
+    proto_ingest_subscribe s = {.lease_ms = 5000};
+    strcpy(s.query, "units=mm&axes=yup-left");
+    s.query_len = strlen(s.query);
+    s.flags = PROTO_INGEST_SUB_F_FILTERED;
+    uint8_t buf[64];
+    int n = proto_ingest_subscribe_encode(&s, buf, sizeof buf);
+    assert_int_equal(n, (int)sizeof golden_sub + 4);
+    assert_memory_equal(buf, golden_sub, sizeof golden_sub);
+    static const uint8_t flags_le[4] = {0x01, 0x00, 0x00, 0x00};
+    assert_memory_equal(buf + sizeof golden_sub, flags_le, 4);
+    assert_int_equal(proto_ingest_subscribe_encode(&s, buf, sizeof golden_sub + 3), PROTO_ETRUNC);
+    proto_ingest_subscribe d;
+    memset(&d, 0x5a, sizeof d);
+    assert_int_equal(proto_ingest_subscribe_decode(buf, (size_t)n, &d, &err), 0);
+    assert_int_equal(d.flags, PROTO_INGEST_SUB_F_FILTERED);
+    assert_int_equal(d.lease_ms, 5000);
+    assert_string_equal(d.query, "units=mm&axes=yup-left");
+    /* the old message: flags 0 */
+    memset(&d, 0x5a, sizeof d);
+    assert_int_equal(proto_ingest_subscribe_decode(golden_sub, sizeof golden_sub, &d, &err), 0);
+    assert_int_equal(d.flags, 0);
+    /* 1..3 bytes of a tail: trailing garbage at the end of the query */
+    for (size_t k = 1; k < 4; k++) {
+        proto_ingest_subscribe d0;
+        memset(&d, 0x5a, sizeof d);
+        d0 = d;
+        assert_int_equal(proto_ingest_subscribe_decode(buf, sizeof golden_sub + k, &d, &err),
+                         PROTO_EFORMAT);
+        assert_int_equal(err.offset, (long)sizeof golden_sub);
+        assert_memory_equal(&d, &d0, sizeof d);
+    }
+    /* 5 bytes: not a flags field either, trailing bytes after the query */
+    buf[n] = 0;
+    assert_int_equal(proto_ingest_subscribe_decode(buf, (size_t)n + 1, &d, &err), PROTO_EFORMAT);
+    assert_int_equal(err.offset, (long)sizeof golden_sub);
+    /* an unknown bit: unsupported, named at the flags */
+    buf[sizeof golden_sub + 1] = 0x80;
+    memset(&d, 0x5a, sizeof d);
+    proto_ingest_subscribe d1 = d;
+    assert_int_equal(proto_ingest_subscribe_decode(buf, (size_t)n, &d, &err), PROTO_EUNSUP);
+    assert_int_equal(err.offset, (long)sizeof golden_sub);
+    assert_memory_equal(&d, &d1, sizeof d);
+    s.flags = 0x2;
+    assert_int_equal(proto_ingest_subscribe_encode(&s, buf, sizeof buf), PROTO_EINVAL);
+}
+
 static void test_text_validation_follows_utf8(void **state)
 {
     const struct {
@@ -1401,6 +1454,7 @@ int main(void)
         cmocka_unit_test(test_desc_rejects_hostile_values),
         cmocka_unit_test(test_encoders_refuse_what_decoders_reject),
         cmocka_unit_test(test_subscribe_rejects_hostile_values),
+        cmocka_unit_test(test_subscribe_flags_are_optional_and_strict),
         cmocka_unit_test(test_text_validation_follows_utf8),
         cmocka_unit_test(test_header_rejects_hostile_values),
         cmocka_unit_test(test_fragmenter_cuts_equal_pieces),
