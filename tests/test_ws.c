@@ -1016,6 +1016,212 @@ static void test_backed_up_udp_subscribers_cost_websocket_subscribers_no_frame(v
     fx_close(&f);
 }
 
+/* ---- the filtered stream ---- */
+
+static double ws_noise(uint64_t *st)
+{
+    double s = 0;
+    for (int i = 0; i < 12; i++) {
+        *st = *st * 6364136223846793005ull + 1442695040888963407ull;
+        s += (double)(*st >> 11) / 9007199254740992.0;
+    }
+    return s - 6.0;
+}
+
+/* One frame with the pelvis at rest at x = 100 mm plus 0.5 mm noise, through
+ * the UDP output (uo, may be NULL) and the WebSocket output with the shared
+ * cache, as the daemon does. */
+static void fx_publish_noisy(fx *f, srv_output *uo, uint64_t *st)
+{
+    f->seq++;
+    for (int i = 0; i < 3; i++) {
+        solver_pose *p = &f->poses[i];
+        memset(p, 0, sizeof *p);
+        p->p[0] = 100.0 + 0.5 * ws_noise(st), p->p[1] = 20.0 * i, p->p[2] = 900.0;
+        p->q[3] = 1;
+        p->state = i == 2 ? SOLVER_PREDICTED : SOLVER_TRACKED;
+        p->markers = 3;
+        f->gaps[i] = i ? 0.25 * i : NAN;
+    }
+    srv_pub_subject ps = {&f->view, f->poses, f->gaps, true};
+    srv_pub pub;
+    memset(&pub, 0, sizeof pub);
+    pub.session_id = 5;
+    pub.seq = f->seq;
+    pub.frame = 100 + f->seq;
+    pub.rate = 250;
+    pub.publish_ns = f->seq;
+    pub.nsubjects = 1;
+    pub.subjects = &ps;
+    srv_enc *we = srv_ws_output_enc(f->out);
+    pub.cache = we;
+    if (uo)
+        uo->ops->frame(uo, &pub);
+    f->out->ops->frame(f->out, &pub);
+    srv_enc_cache_clear(we);
+}
+
+/* x of the pelvis, the frame number and whether the frame says it is
+ * filtered, from a JSON frame message; states must be the solver's. */
+static void frame_pelvis(const char *msg, double *x, long *frame, bool *filtered)
+{
+    json_error_t e;
+    json_t *j = json_loads(msg, 0, &e);
+    assert_non_null(j);
+    assert_string_equal(json_string_value(json_object_get(j, "type")), "frame");
+    *frame = json_int(j, "frame");
+    json_t *fl = json_object_get(j, "filter");
+    *filtered = fl && json_is_string(fl) && strcmp(json_string_value(fl), "oneeuro") == 0;
+    json_t *bones = json_object_get(json_array_get(json_object_get(j, "subjects"), 0), "bones");
+    *x = json_real_value(json_array_get(json_object_get(json_array_get(bones, 0), "p"), 0));
+    assert_string_equal(json_string_value(json_object_get(json_array_get(bones, 0), "state")),
+                        "tracked");
+    assert_string_equal(json_string_value(json_object_get(json_array_get(bones, 2), "state")),
+                        "predicted");
+    json_decref(j);
+}
+
+/* A raw and a filtered WebSocket subscriber on the same output get the same
+ * frame numbers; the filtered one's frames say so and their jitter is
+ * several times lower; a UDP subscriber asking with the subscribe flag
+ * (no filter= in its query) gets the filtered frames too, encoded from the
+ * same shared cache, with the filter run once per frame. */
+static void test_filtered_and_raw_subscribers_same_frames_filtered_smoother(void **state)
+{
+    fx f;
+    fx_open(&f, 256);
+    int fr = tu_tcp_connect(f.port, 0), ff = tu_tcp_connect(f.port, 0);
+    rx rr = {0}, rf = {0};
+    assert_int_equal(ws_handshake(&f, fr, &rr, "/stream?units=mm"), 101);
+    assert_int_equal(ws_handshake(&f, ff, &rf, "/stream?units=mm&filter=oneeuro"), 101);
+    char *msg;
+    size_t len;
+    assert_int_equal(ws_next(&f, fr, &rr, &msg, &len, 2000), 1); /* skeletons */
+    free(msg);
+    assert_int_equal(ws_next(&f, ff, &rf, &msg, &len, 2000), 1);
+    free(msg);
+
+    srv_udp_out_config uc;
+    srv_udp_out_config_init(&uc, NULL);
+    uc.addr.port = 0;
+    srv_output *uo;
+    assert_int_equal(srv_udp_output_open(&f.loop, &uc, &uo), 0);
+    uo->ops->skeleton(uo, &f.sk);
+    int sport, us = udp_sock(&sport);
+    {
+        proto_ingest_subscribe sb = {0};
+        strcpy(sb.query, "units=mm");
+        sb.query_len = strlen(sb.query);
+        sb.flags = PROTO_INGEST_SUB_F_FILTERED;
+        uint8_t m[64], dg[1200];
+        size_t dl;
+        int ml = proto_ingest_subscribe_encode(&sb, m, sizeof m);
+        assert_int_equal(ml, 6 + 8 + 4);
+        assert_int_equal(proto_ingest_fragment_into(PROTO_INGEST_T_SUBSCRIBE, 77, 1, m, (size_t)ml,
+                                                    0, dg, sizeof dg, &dl, 1),
+                         1);
+        struct sockaddr_in a = tu_loopback(srv_udp_output_port(uo));
+        assert_int_equal(sendto(us, dg, dl, 0, (struct sockaddr *)&a, sizeof a), (ssize_t)dl);
+    }
+    pump(&f, 50);
+    assert_int_equal(srv_udp_output_stats(uo)->subscribes, 1);
+
+    enum { N = 200 };
+    uint64_t st = 99;
+    double sr = 0, sf = 0, su = 0;
+    int n = 0, nu = 0;
+    proto_reasm_config rc = {8, PROTO_INGEST_MSG_MAX, 16};
+    proto_reasm *ra;
+    assert_int_equal(proto_reasm_new(&rc, &ra), 0);
+    uint8_t dgb[2048];
+    for (int i = 1; i <= N; i++) {
+        fx_publish_noisy(&f, uo, &st);
+        double xr, xf;
+        long nr, nf;
+        bool fl_r, fl_f;
+        assert_int_equal(ws_next(&f, fr, &rr, &msg, &len, 2000), 1);
+        frame_pelvis(msg, &xr, &nr, &fl_r);
+        free(msg);
+        assert_int_equal(ws_next(&f, ff, &rf, &msg, &len, 2000), 1);
+        frame_pelvis(msg, &xf, &nf, &fl_f);
+        free(msg);
+        assert_int_equal(nr, 100 + i);
+        assert_int_equal(nf, nr);
+        assert_false(fl_r);
+        assert_true(fl_f);
+        if (i > 100) {
+            sr += (xr - 100) * (xr - 100);
+            sf += (xf - 100) * (xf - 100);
+            n++;
+        }
+        ssize_t got;
+        uv_run(&f.loop, UV_RUN_NOWAIT);
+        while ((got = recv(us, dgb, sizeof dgb, 0)) > 0) {
+            proto_ingest_msg m;
+            if (proto_reasm_push(ra, dgb, (size_t)got, &m, NULL) != 1 ||
+                m.type != PROTO_INGEST_T_FRAME_OUT)
+                continue;
+            char tmp[8192];
+            size_t l = m.len < sizeof tmp - 1 ? m.len : sizeof tmp - 1;
+            memcpy(tmp, m.payload, l);
+            tmp[l] = 0;
+            double xu;
+            long nfu;
+            bool flu;
+            frame_pelvis(tmp, &xu, &nfu, &flu);
+            assert_true(flu);
+            /* the same filter, the same bytes as the WebSocket's */
+            if (nfu == nf)
+                assert_true(fabs(xu - xf) < 1e-9);
+            if (nfu > 200) {
+                su += (xu - 100) * (xu - 100);
+                nu++;
+            }
+        }
+    }
+    pump(&f, 50);
+    ssize_t got;
+    while ((got = recv(us, dgb, sizeof dgb, 0)) > 0) {
+        proto_ingest_msg m;
+        if (proto_reasm_push(ra, dgb, (size_t)got, &m, NULL) == 1 &&
+            m.type == PROTO_INGEST_T_FRAME_OUT) {
+            char tmp[8192];
+            size_t l = m.len < sizeof tmp - 1 ? m.len : sizeof tmp - 1;
+            memcpy(tmp, m.payload, l);
+            tmp[l] = 0;
+            double xu;
+            long nfu;
+            bool flu;
+            frame_pelvis(tmp, &xu, &nfu, &flu);
+            assert_true(flu);
+            if (nfu > 200) {
+                su += (xu - 100) * (xu - 100);
+                nu++;
+            }
+        }
+    }
+    sr = sqrt(sr / n);
+    sf = sqrt(sf / n);
+    su = nu ? sqrt(su / nu) : NAN;
+    print_message("WebSocket: raw %.3f mm, filtered %.4f mm RMS jitter; UDP filtered %.4f mm "
+                  "(%d frames)\n",
+                  sr, sf, su, nu);
+    assert_true(sr > 0.35 && sr < 0.65);
+    assert_true(sf < sr / 4);
+    assert_true(nu >= 90);
+    assert_true(su < sr / 4);
+    const srv_enc_stats *es = srv_enc_stats_get(srv_ws_output_enc(f.out));
+    assert_int_equal(es->filtered, N); /* once per frame for three subscribers */
+    proto_reasm_free(ra);
+    close(us);
+    close(fr);
+    close(ff);
+    free(rr.buf);
+    free(rf.buf);
+    uo->ops->close(uo, tu_output_closed_cb);
+    fx_close(&f);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -1031,6 +1237,7 @@ int main(void)
         cmocka_unit_test(test_udp_static_target_subscribe_heartbeat_and_lease_expiry),
         cmocka_unit_test(test_udp_renewal_with_new_units_resends_the_skeleton_in_them),
         cmocka_unit_test(test_backed_up_udp_subscribers_cost_websocket_subscribers_no_frame),
+        cmocka_unit_test(test_filtered_and_raw_subscribers_same_frames_filtered_smoother),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
