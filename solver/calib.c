@@ -188,28 +188,79 @@ typedef struct bone_def {
     const char *name, *parent, *unity, *roll_ref;
     int group;
     const char *anchor_marker; /* the joint slides with this parent marker */
+    int joint;                 /* joint model (global mode), J_* below */
 } bone_def;
 
+/* Joint models of the built-in model (subject.h solver_joint; bone-local
+ * axes x anterior, y proximal, z right, so flexion is about z on both
+ * sides; ranges generous but anatomical, ab/adduction and axial rotation
+ * symmetric because their sign flips with the side). */
+enum {
+    J_FREE,
+    J_HIP,
+    J_KNEE,
+    J_ANKLE,
+    J_TOES,
+    J_TRUNK,
+    J_HEAD,
+    J_SHOULDER,
+    J_ELBOW,
+    J_RADIUS,
+    J_WRIST
+};
+
+typedef struct joint_def {
+    solver_joint_type type;
+    double axes[2][3];
+    int nranges;
+    double range_deg[3][2];
+} joint_def;
+
+static const joint_def pig_joints[] = {
+    [J_FREE] = {SOLVER_JOINT_FREE, {{0, 0, 1}, {1, 0, 0}}, 0, {{0}}},
+    /* hip: ab/adduction, axial rotation, flexion (+) / extension */
+    [J_HIP] = {SOLVER_JOINT_BALL, {{0, 0, 1}, {1, 0, 0}}, 3, {{-60, 60}, {-70, 70}, {-50, 140}}},
+    /* knee: flexion is negative about z (the shank swings back) */
+    [J_KNEE] = {SOLVER_JOINT_HINGE, {{0, 0, 1}, {1, 0, 0}}, 1, {{-160, 15}}},
+    /* ankle: dorsi/plantar flexion about z, then inversion/eversion about x */
+    [J_ANKLE] = {SOLVER_JOINT_UNIVERSAL, {{0, 0, 1}, {1, 0, 0}}, 2, {{-70, 60}, {-50, 50}}},
+    [J_TOES] = {SOLVER_JOINT_FIXED, {{0, 0, 1}, {1, 0, 0}}, 0, {{0}}},
+    /* torso on the pelvis: side bending, axial twist, flexion (-) */
+    [J_TRUNK] = {SOLVER_JOINT_BALL, {{0, 0, 1}, {1, 0, 0}}, 3, {{-50, 50}, {-60, 60}, {-100, 60}}},
+    [J_HEAD] = {SOLVER_JOINT_BALL, {{0, 0, 1}, {1, 0, 0}}, 3, {{-70, 70}, {-90, 90}, {-80, 80}}},
+    [J_SHOULDER] = {SOLVER_JOINT_BALL,
+                    {{0, 0, 1}, {1, 0, 0}},
+                    3,
+                    {{-160, 160}, {-120, 120}, {-100, 180}}},
+    /* elbow: flexion is positive about z */
+    [J_ELBOW] = {SOLVER_JOINT_HINGE, {{0, 0, 1}, {1, 0, 0}}, 1, {{-15, 160}}},
+    /* radius on the ulna: pronation/supination about the forearm's long
+     * axis (the axis itself is set per subject, see radius_axis) */
+    [J_RADIUS] = {SOLVER_JOINT_HINGE, {{0, 1, 0}, {1, 0, 0}}, 1, {{-100, 100}}},
+    /* wrist: flexion/extension about z, then radial/ulnar deviation about x */
+    [J_WRIST] = {SOLVER_JOINT_UNIVERSAL, {{0, 0, 1}, {1, 0, 0}}, 2, {{-90, 90}, {-45, 45}}},
+};
+
 static const bone_def pig_bones[] = {
-    {"pelvis", NULL, "Hips", NULL, G_LOWER, NULL},
-    {"femur_l", "pelvis", "LeftUpperLeg", NULL, G_LOWER, NULL},
-    {"tibia_l", "femur_l", "LeftLowerLeg", NULL, G_LOWER, NULL},
-    {"talus_l", "tibia_l", "LeftFoot", NULL, G_LOWER, NULL},
-    {"toes_l", "talus_l", "LeftToes", NULL, G_LOWER, NULL},
-    {"femur_r", "pelvis", "RightUpperLeg", NULL, G_LOWER, NULL},
-    {"tibia_r", "femur_r", "RightLowerLeg", NULL, G_LOWER, NULL},
-    {"talus_r", "tibia_r", "RightFoot", NULL, G_LOWER, NULL},
-    {"toes_r", "talus_r", "RightToes", NULL, G_LOWER, NULL},
-    {"torso", "pelvis", "Spine", NULL, G_UPPER, NULL},
-    {"head", "torso", "Head", NULL, G_HEAD, NULL},
-    {"humerus_l", "torso", "LeftUpperArm", "LWRB", G_UPPER, "LSHO"},
-    {"ulna_l", "humerus_l", "", NULL, G_UPPER, NULL},
-    {"radius_l", "ulna_l", "LeftLowerArm", "LWRB", G_UPPER, NULL},
-    {"hand_l", "radius_l", "LeftHand", NULL, G_HAND, NULL},
-    {"humerus_r", "torso", "RightUpperArm", "RWRB", G_UPPER, "RSHO"},
-    {"ulna_r", "humerus_r", "", NULL, G_UPPER, NULL},
-    {"radius_r", "ulna_r", "RightLowerArm", "RWRB", G_UPPER, NULL},
-    {"hand_r", "radius_r", "RightHand", NULL, G_HAND, NULL},
+    {"pelvis", NULL, "Hips", NULL, G_LOWER, NULL, J_FREE},
+    {"femur_l", "pelvis", "LeftUpperLeg", NULL, G_LOWER, NULL, J_HIP},
+    {"tibia_l", "femur_l", "LeftLowerLeg", NULL, G_LOWER, NULL, J_KNEE},
+    {"talus_l", "tibia_l", "LeftFoot", NULL, G_LOWER, NULL, J_ANKLE},
+    {"toes_l", "talus_l", "LeftToes", NULL, G_LOWER, NULL, J_TOES},
+    {"femur_r", "pelvis", "RightUpperLeg", NULL, G_LOWER, NULL, J_HIP},
+    {"tibia_r", "femur_r", "RightLowerLeg", NULL, G_LOWER, NULL, J_KNEE},
+    {"talus_r", "tibia_r", "RightFoot", NULL, G_LOWER, NULL, J_ANKLE},
+    {"toes_r", "talus_r", "RightToes", NULL, G_LOWER, NULL, J_TOES},
+    {"torso", "pelvis", "Spine", NULL, G_UPPER, NULL, J_TRUNK},
+    {"head", "torso", "Head", NULL, G_HEAD, NULL, J_HEAD},
+    {"humerus_l", "torso", "LeftUpperArm", "LWRB", G_UPPER, "LSHO", J_SHOULDER},
+    {"ulna_l", "humerus_l", "", NULL, G_UPPER, NULL, J_ELBOW},
+    {"radius_l", "ulna_l", "LeftLowerArm", "LWRB", G_UPPER, NULL, J_RADIUS},
+    {"hand_l", "radius_l", "LeftHand", NULL, G_HAND, NULL, J_WRIST},
+    {"humerus_r", "torso", "RightUpperArm", "RWRB", G_UPPER, "RSHO", J_SHOULDER},
+    {"ulna_r", "humerus_r", "", NULL, G_UPPER, NULL, J_ELBOW},
+    {"radius_r", "ulna_r", "RightLowerArm", "RWRB", G_UPPER, NULL, J_RADIUS},
+    {"hand_r", "radius_r", "RightHand", NULL, G_HAND, NULL, J_WRIST},
 };
 #define NPIG_BONES (sizeof pig_bones / sizeof pig_bones[0])
 
@@ -286,6 +337,7 @@ typedef struct mbone {
     char unity[32], mesh[256], roll_ref[SOLVER_NAME_MAX], anchor_marker[SOLVER_NAME_MAX];
     double joint_weight;
     const char *models_json; /* borrowed from the model */
+    solver_joint joint;
 } mbone;
 
 typedef struct mmarker {
@@ -342,6 +394,12 @@ static int mmodel_init(mmodel *m, const solver_subject *s)
             copy_name(b->roll_ref, sizeof b->roll_ref, pig_bones[i].roll_ref);
             copy_name(b->anchor_marker, sizeof b->anchor_marker, pig_bones[i].anchor_marker);
             b->joint_weight = DEFAULT_JOINT_WEIGHT;
+            const joint_def *jd = &pig_joints[pig_bones[i].joint];
+            b->joint.type = jd->type;
+            b->joint.given = true;
+            memcpy(b->joint.axes, jd->axes, sizeof b->joint.axes);
+            b->joint.nranges = jd->nranges;
+            memcpy(b->joint.range_deg, jd->range_deg, sizeof b->joint.range_deg);
         }
         for (size_t i = 0; i < nm; i++) {
             copy_name(m->markers[i].name, SOLVER_NAME_MAX, pig_markers[i].name);
@@ -368,6 +426,7 @@ static int mmodel_init(mmodel *m, const solver_subject *s)
                       s->markers[sb->anchor_marker].name);
         b->joint_weight = sb->joint_weight > 0 ? sb->joint_weight : DEFAULT_JOINT_WEIGHT;
         b->models_json = sb->models_json;
+        b->joint = sb->joint;
     }
     for (size_t i = 0; i < nm; i++) {
         const solver_marker *sm = &s->markers[i];
@@ -382,6 +441,41 @@ static int mmodel_init(mmodel *m, const solver_subject *s)
             copy_name(m->assign[i].bone, SOLVER_NAME_MAX, s->bones[s->assign[i].bone].name);
     }
     return 0;
+}
+
+/* A radius hinged on its ulna pronates about the line from its origin (the
+ * elbow centre) to the ulna's marker farthest from it (WRB, on the ulnar
+ * styloid), else to the ulna's distal end: the forearm's long axis through
+ * the distal radio-ulnar joint. Set in the radius frame of subject s. */
+static void radius_axis(solver_subject *s, size_t i)
+{
+    solver_bone *b = &s->bones[i];
+    if (strncmp(b->name, "radius", 6) || b->joint.type != SOLVER_JOINT_HINGE || b->parent < 0 ||
+        strncmp(s->bones[b->parent].name, "ulna", 4))
+        return;
+    const solver_bone *u = &s->bones[b->parent];
+    double Rr[9], Ru[9], far[3], best = -1;
+    vm_quat_to_mat(Rr, b->rest_q);
+    vm_quat_to_mat(Ru, u->rest_q);
+    vm_mat_mulv(far, Ru, u->distal);
+    vm_add(far, far, u->rest_p);
+    for (size_t m = 0; m < s->nmarkers; m++) {
+        if (s->markers[m].bone != b->parent)
+            continue;
+        double w[3];
+        vm_mat_mulv(w, Ru, s->markers[m].pos);
+        vm_add(w, w, u->rest_p);
+        double dd = vm_dist(w, b->rest_p);
+        if (dd > best) {
+            best = dd;
+            vm_copy(far, w);
+        }
+    }
+    double d[3], l[3];
+    vm_sub(d, far, b->rest_p);
+    vm_mat_tmulv(l, Rr, d);
+    if (vm_normalize(l) > 1.0)
+        vm_copy(b->joint.axes[0], l);
 }
 
 /* ---- marker access ---- */
@@ -1298,6 +1392,7 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
         b->roll_ref = -1;
         b->anchor_marker = -1;
         b->joint_weight = mm.bones[i].joint_weight;
+        b->joint = mm.bones[i].joint;
         if (mm.bones[i].models_json) {
             b->models_json = strdup(mm.bones[i].models_json);
             if (!b->models_json) {
@@ -1404,6 +1499,9 @@ int calib_static(const calib_input *in, solver_subject **out, calib_report *rep,
             }
         }
     }
+
+    for (size_t i = 0; i < s->nbones; i++)
+        radius_axis(s, i);
 
     /* The model's assign map travels with the subject. */
     if (mm.nassign) {

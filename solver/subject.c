@@ -61,6 +61,78 @@ static void bone_defaults(solver_bone *b)
     b->roll_ref = -1;
     b->anchor_marker = -1;
     b->joint_weight = 10.0;
+    b->joint.type = SOLVER_JOINT_BALL;
+    vm_set(b->joint.axes[0], 0, 0, 1);
+    vm_set(b->joint.axes[1], 1, 0, 0);
+}
+
+const char *solver_joint_type_name(solver_joint_type t)
+{
+    switch (t) {
+    case SOLVER_JOINT_FREE: return "free";
+    case SOLVER_JOINT_BALL: return "ball";
+    case SOLVER_JOINT_HINGE: return "hinge";
+    case SOLVER_JOINT_UNIVERSAL: return "universal";
+    case SOLVER_JOINT_FIXED: return "fixed";
+    default: return "?";
+    }
+}
+
+int solver_joint_ncoords(solver_joint_type t)
+{
+    switch (t) {
+    case SOLVER_JOINT_FREE: return 6;
+    case SOLVER_JOINT_BALL: return 3;
+    case SOLVER_JOINT_HINGE: return 1;
+    case SOLVER_JOINT_UNIVERSAL: return 2;
+    default: return 0;
+    }
+}
+
+int solver_joint_nrot(solver_joint_type t)
+{
+    return t == SOLVER_JOINT_FREE ? 3 : solver_joint_ncoords(t);
+}
+
+/* Number of axes a joint type reads from "axes". */
+static int joint_naxes(solver_joint_type t)
+{
+    return t == SOLVER_JOINT_HINGE ? 1 : t == SOLVER_JOINT_UNIVERSAL ? 2 : 0;
+}
+
+/* Default joint of a bone that has none given; checks (and normalises the
+ * axes of) one that has. Returns 0 or a static message. */
+static const char *joint_check(solver_joint *j, bool root)
+{
+    if (!j->given) {
+        j->type = root ? SOLVER_JOINT_FREE : SOLVER_JOINT_BALL;
+        j->nranges = 0;
+        return NULL;
+    }
+    if (j->type < SOLVER_JOINT_FREE || j->type > SOLVER_JOINT_FIXED)
+        return "unknown joint type";
+    if (root && j->type != SOLVER_JOINT_FREE && j->type != SOLVER_JOINT_FIXED)
+        return "the root's joint must be \"free\" or \"fixed\"";
+    if (!root && j->type == SOLVER_JOINT_FREE)
+        return "only the root may have a \"free\" joint";
+    for (int k = 0; k < joint_naxes(j->type); k++) {
+        double n = vm_norm(j->axes[k]);
+        if (!vm_isfinite3(j->axes[k]) || !(fabs(n - 1.0) <= SUBJECT_QUAT_TOL))
+            return "joint axis not a finite unit vector";
+        vm_scale(j->axes[k], j->axes[k], 1.0 / n);
+    }
+    if (j->type == SOLVER_JOINT_UNIVERSAL && fabs(vm_dot(j->axes[0], j->axes[1])) > 0.99)
+        return "universal joint axes (nearly) parallel";
+    if (j->nranges != 0 && j->nranges != solver_joint_nrot(j->type))
+        return "joint range_deg needs one [lo, hi] per rotational coordinate";
+    if (j->type == SOLVER_JOINT_FREE && j->nranges)
+        return "a free joint takes no range_deg";
+    for (int k = 0; k < j->nranges; k++) {
+        double lo = j->range_deg[k][0], hi = j->range_deg[k][1];
+        if (!(lo >= -360 && hi <= 360 && lo <= hi))
+            return "joint range_deg needs -360 <= lo <= hi <= 360";
+    }
+    return NULL;
 }
 
 static void marker_defaults(solver_marker *m)
@@ -188,8 +260,9 @@ static int subject_check(solver_subject *s, solver_error *err)
         err_set(err, 0, 0, "$.predict_max_s", "must be in [0, 10] s");
         return SOLVER_ESCHEMA;
     }
-    if (strcmp(s->mode, "local") != 0) {
-        err_set(err, 0, 0, "$.mode", "unsupported mode '%.15s' (allowed: \"local\")", s->mode);
+    if (strcmp(s->mode, "local") != 0 && strcmp(s->mode, "global") != 0) {
+        err_set(err, 0, 0, "$.mode", "unsupported mode '%.15s' (allowed: \"local\", \"global\")",
+                s->mode);
         return SOLVER_ESCHEMA;
     }
     for (size_t i = 0; i < s->nbones; i++) {
@@ -228,6 +301,11 @@ static int subject_check(solver_subject *s, solver_error *err)
             (b->parent < 0 || s->markers[b->anchor_marker].bone != b->parent)) {
             err_set(err, 0, 0, path, "bone '%s': anchor_marker '%s' must ride the parent bone",
                     b->name, s->markers[b->anchor_marker].name);
+            return SOLVER_ESCHEMA;
+        }
+        const char *jmsg = joint_check(&b->joint, b->parent < 0);
+        if (jmsg) {
+            err_set(err, 0, 0, path, "bone '%s': %s", b->name, jmsg);
             return SOLVER_ESCHEMA;
         }
         b->length = vm_dist(b->distal, b->proximal);
@@ -837,11 +915,83 @@ typedef struct pbone {
     int resolved;              /* parent file index, -1 for a root */
 } pbone;
 
+/* "joint": {"type": ..., "axes": [[x,y,z],...], "range_deg": [[lo,hi],...]}
+ * (axes: hinge 1, universal 2, default z then x; range_deg optional). */
+static int rd_joint(pctx *c, json_t *v, solver_joint *j, bool root)
+{
+    static const char *const keys[] = {"type", "axes", "range_deg", NULL};
+    static const solver_joint_type types[] = {SOLVER_JOINT_FREE, SOLVER_JOINT_BALL,
+                                              SOLVER_JOINT_HINGE, SOLVER_JOINT_UNIVERSAL,
+                                              SOLVER_JOINT_FIXED};
+    solver_joint t = *j;
+    json_t *x;
+    TRY(want_type(c, v, JSON_OBJECT,
+                  "a joint object {\"type\": ..., \"axes\": ..., \"range_deg\": ...}"));
+    TRY(check_keys(c, v, keys));
+    TRY(key_need(c, v, "type", "", &x));
+    const char *tn = json_string_value(x);
+    size_t k = 0;
+    for (; tn && k < sizeof types / sizeof types[0]; k++)
+        if (strcmp(tn, solver_joint_type_name(types[k])) == 0)
+            break;
+    if (!tn || k == sizeof types / sizeof types[0])
+        return perr(c, AT_VALUE,
+                    "unknown joint type (allowed: \"free\", \"ball\", \"hinge\", \"universal\", "
+                    "\"fixed\")");
+    t.type = types[k];
+    if (root && t.type != SOLVER_JOINT_FREE && t.type != SOLVER_JOINT_FIXED)
+        return perr(c, AT_VALUE, "the root's joint must be \"free\" or \"fixed\"");
+    if (!root && t.type == SOLVER_JOINT_FREE)
+        return perr(c, AT_VALUE, "only the root may have a \"free\" joint");
+    pop(c);
+
+    int na = joint_naxes(t.type);
+    if ((x = key_get(c, v, "axes"))) {
+        TRY(want_type(c, x, JSON_ARRAY, "an array of unit vectors"));
+        if (json_array_size(x) != (size_t)na)
+            return perr(c, AT_VALUE, "a %s joint takes %d axes, got %zu", tn, na,
+                        json_array_size(x));
+        for (int a = 0; a < na; a++) {
+            push_index(c, (size_t)a);
+            TRY(rd_numbers(c, json_array_get(x, (size_t)a), t.axes[a], 3));
+            double n = vm_norm(t.axes[a]);
+            if (!(fabs(n - 1.0) <= SUBJECT_QUAT_TOL))
+                return perr(c, AT_VALUE, "not a unit vector (|a| = %.6g, tolerance 1e-3)", n);
+            pop(c);
+        }
+        if (na == 2 && fabs(vm_dot(t.axes[0], t.axes[1])) > 0.99)
+            return perr(c, AT_VALUE, "universal joint axes (nearly) parallel");
+    }
+    pop(c);
+
+    int nr = solver_joint_nrot(t.type);
+    t.nranges = 0;
+    if ((x = key_get(c, v, "range_deg"))) {
+        TRY(want_type(c, x, JSON_ARRAY, "an array of [lo, hi] pairs"));
+        if (t.type == SOLVER_JOINT_FREE || json_array_size(x) != (size_t)nr)
+            return perr(c, AT_VALUE, "a %s joint takes %d ranges, got %zu", tn,
+                        t.type == SOLVER_JOINT_FREE ? 0 : nr, json_array_size(x));
+        for (int r = 0; r < nr; r++) {
+            push_index(c, (size_t)r);
+            TRY(rd_numbers(c, json_array_get(x, (size_t)r), t.range_deg[r], 2));
+            if (!(t.range_deg[r][0] >= -360 && t.range_deg[r][1] <= 360 &&
+                  t.range_deg[r][0] <= t.range_deg[r][1]))
+                return perr(c, AT_VALUE, "need -360 <= lo <= hi <= 360");
+            pop(c);
+        }
+        t.nranges = nr;
+    }
+    pop(c);
+    t.given = true;
+    *j = t;
+    return 0;
+}
+
 static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
 {
     static const char *const keys[] = {
-        "name",  "parent", "rest",     "proximal",      "distal",       "length", "axes",
-        "unity", "mesh",   "roll_ref", "anchor_marker", "joint_weight", "models", NULL};
+        "name", "parent",   "rest",          "proximal",     "distal", "length", "axes", "unity",
+        "mesh", "roll_ref", "anchor_marker", "joint_weight", "models", "joint",  NULL};
     static const char *const rest_keys[] = {"p", "q", NULL};
     json_t *v;
 
@@ -935,6 +1085,10 @@ static int parse_bone(pctx *c, json_t *jb, solver_bone *b, pbone *pb)
 
     if ((v = key_get(c, jb, "models")))
         TRY(rd_verbatim(c, v, &b->models_json));
+    pop(c);
+
+    if ((v = key_get(c, jb, "joint")))
+        TRY(rd_joint(c, v, &b->joint, pb->parent == NULL));
     pop(c);
     return 0;
 }
@@ -1113,10 +1267,12 @@ static int parse_root(pctx *c, json_t *root, solver_subject **out)
     pop(c);
 
     if ((v = key_get(c, root, "mode"))) {
-        if (!json_is_string(v) || strcmp(json_string_value(v), "local") != 0) {
-            rc = perr(c, AT_VALUE, "unsupported mode (allowed: \"local\")");
+        const char *mv = json_string_value(v);
+        if (!mv || (strcmp(mv, "local") != 0 && strcmp(mv, "global") != 0)) {
+            rc = perr(c, AT_VALUE, "unsupported mode (allowed: \"local\", \"global\")");
             goto fail;
         }
+        snprintf(s->mode, sizeof s->mode, "%s", mv);
     }
     pop(c);
 
@@ -1437,6 +1593,26 @@ static json_t *dverbatim(dctx *d, const char *text)
     return v;
 }
 
+static json_t *djoint(dctx *d, const solver_joint *j)
+{
+    json_t *o = json_object();
+    dset(d, o, "type", json_string(solver_joint_type_name(j->type)));
+    int na = joint_naxes(j->type);
+    if (na) {
+        json_t *a = json_array();
+        for (int k = 0; k < na; k++)
+            dpush(d, a, dnums(d, j->axes[k], 3));
+        dset(d, o, "axes", a);
+    }
+    if (j->nranges) {
+        json_t *r = json_array();
+        for (int k = 0; k < j->nranges && k < SOLVER_JOINT_MAX_RANGES; k++)
+            dpush(d, r, dnums(d, j->range_deg[k], 2));
+        dset(d, o, "range_deg", r);
+    }
+    return o;
+}
+
 /* Jansson's indented output puts every number on its own line; rewrite
  * arrays that hold only scalars onto one line ("[0.0, 0.0, 950.0]") so a
  * subject file stays readable. In place: it only removes whitespace, and
@@ -1563,6 +1739,8 @@ char *solver_subject_dump(const solver_subject *s)
         dset(&d, jb, "joint_weight", json_real(b->joint_weight));
         if (b->models_json)
             dset(&d, jb, "models", dverbatim(&d, b->models_json));
+        if (b->joint.given)
+            dset(&d, jb, "joint", djoint(&d, &b->joint));
         dpush(&d, bones, jb);
     }
     dset(&d, root, "bones", bones);

@@ -33,6 +33,45 @@ typedef struct solver_error {
     char msg[200];
 } solver_error;
 
+/* Joint model of a bone: how it moves relative to its parent in the global
+ * solver mode (solver/global.h; the local mode ignores it). The joint
+ * rotation J is relative to the rest pose and expressed in the bone's own
+ * frame: R_bone = R_parent * rest_rel * J.
+ *   free       root only: 3 translations + a free rotation (6 coordinates)
+ *   ball       a free rotation, 3 coordinates (the rotation vector of J,
+ *              components about the bone-local x, y, z axes)
+ *   hinge      J = Rot(axes[0], a0), 1 coordinate
+ *   universal  J = Rot(axes[0], a0) Rot(axes[1], a1), 2 coordinates
+ *   fixed      J = I, none (the bone rides its parent rigidly)
+ * Ranges (degrees) bound the rotational coordinates (ball: each rotation
+ * vector component; none for free). Default when absent: the root free,
+ * every other bone ball, unlimited. */
+typedef enum solver_joint_type {
+    SOLVER_JOINT_FREE = 0,
+    SOLVER_JOINT_BALL = 1,
+    SOLVER_JOINT_HINGE = 2,
+    SOLVER_JOINT_UNIVERSAL = 3,
+    SOLVER_JOINT_FIXED = 4
+} solver_joint_type;
+
+#define SOLVER_JOINT_MAX_RANGES 3
+
+typedef struct solver_joint {
+    solver_joint_type type;
+    bool given;        /* set by the file or by code (then written back);
+                          false: the default above, filled in by finish */
+    double axes[2][3]; /* bone-local unit axes (hinge: [0]; universal: both) */
+    int nranges;       /* 0 (unlimited) or the joint's rotational coordinates */
+    double range_deg[SOLVER_JOINT_MAX_RANGES][2]; /* [lo, hi] per coordinate */
+} solver_joint;
+
+/* "free", "ball", "hinge", "universal", "fixed"; "?" otherwise. */
+const char *solver_joint_type_name(solver_joint_type t);
+/* Coordinates of a joint type: 6, 3, 1, 2, 0 (0 for an unknown value). */
+int solver_joint_ncoords(solver_joint_type t);
+/* Rotational coordinates (those ranges apply to): 3, 3, 1, 2, 0. */
+int solver_joint_nrot(solver_joint_type t);
+
 typedef struct solver_bone {
     char name[SOLVER_NAME_MAX];
     int parent;          /* index into bones, -1 for the root */
@@ -51,6 +90,7 @@ typedef struct solver_bone {
                                 -1 if none (e.g. the shoulder follows SHO) */
     char *models_json;   /* per-bone models (twist, skid...) kept verbatim
                                 as compact JSON text, NULL if none; owned */
+    solver_joint joint;  /* joint to the parent (global mode) */
 
     /* derived at load (not stored in the file) */
     double joint_in_parent[3]; /* this origin in the parent's frame */
@@ -73,7 +113,8 @@ typedef struct solver_assign {
 typedef struct solver_subject {
     char name[64];
     char model[64];         /* model it was calibrated from, or "" */
-    char mode[16];          /* "local" (foundation); "global" later */
+    char mode[16];          /* "local" (per-bone fits, solve.h) or "global"
+                               (whole-body joint coordinates, global.h) */
     double marker_diameter; /* mm */
     double predict_max_s;   /* how long a bone may be predicted before lost */
     size_t nbones;

@@ -1,0 +1,943 @@
+/* global.c - whole-body solver mode (global.h, docs/global.md).
+ *
+ * DESIGN. solver_global_new() numbers the joint coordinates bone by bone
+ * (parents first, so every ancestor's coordinates come before a bone's own)
+ * and stores, per bone, the list of coordinates on its path from the root:
+ * a marker on bone b depends on exactly those. It allocates every buffer a
+ * frame needs (state, a saved copy for rejected steps, the normal matrix,
+ * residuals, history), so solver_global_solve() never allocates.
+ *
+ * State: per bone the joint rotation J (a quaternion for free and ball
+ * joints; angles for hinge and universal joints, J rebuilt from them) and
+ * the root's origin. Forward kinematics, parents first:
+ *     R_b = R_parent rest_rel J_b,   p_b = p_parent + R_parent joint_in_parent
+ * (the root: R = rest_R J, p = its origin), so every child origin is on its
+ * parent's joint centre. Each coordinate k turns its bone (and everything
+ * below) about a world axis w_k through the bone's origin o_k, or (root
+ * translations) moves it along a world axis; a marker at x therefore has the
+ * analytic derivative dx/dq_k = w_k x (x - o_k), or w_k. Rotations of free and
+ * ball joints are parameterised by increments about the bone's current local
+ * axes (J <- J exp(d)), whose world axes are the columns of R_b; a hinge
+ * turns about R_b a; a universal joint's first angle about R_parent rest_rel
+ * a0, its second about R_b a1.
+ *
+ * Each iteration re-weights the residuals r_m = x_m - y_m with the Cauchy
+ * weights 1 / (1 + |r|^2/c^2) (IRLS for the loss c^2/2 log(1 + |r|^2/c^2)),
+ * forms J^T W J and J^T W r over the visible markers, and solves
+ * (H + lambda diag(H) + eps I) d = -g by Cholesky; the step is applied,
+ * projected onto the ranges of motion, and kept only when the robust cost
+ * drops (then lambda shrinks; else it grows and the step is retried).
+ * Coordinates no visible marker depends on have zero columns, so the
+ * damping leaves them where prediction put them.
+ */
+#include "solver/global.h"
+#include "solver/vecmath.h"
+
+#include <stdbool.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Largest rotation (rad) a prediction may extrapolate (as the local mode). */
+#define GLOBAL_PREDICT_MAX_ANGLE (0.5 * M_PI)
+/* Cold start: at least this many iterations, the first half unweighted. */
+#define GLOBAL_COLD_ITER 40
+/* A marker farther than GLOBAL_REJECT robust scales from the skeleton gets
+ * no weight at all (a swapped or mislabelled marker whose bone has nothing
+ * else to hold it would still creep towards it under the Cauchy weight
+ * alone): in a warm frame from the start (the prediction is close), after a
+ * cold start from this many robust iterations on. */
+#define GLOBAL_REJECT_ITER 2
+#define GLOBAL_REJECT 4.0
+/* Rejected steps in a row before an iteration gives up. */
+#define GLOBAL_MAX_REJECT 6
+/* Damping bounds (relative to the diagonal). */
+#define GLOBAL_LAMBDA_MIN 1e-9
+#define GLOBAL_LAMBDA_MAX 1e8
+
+typedef struct gbone {
+    solver_joint_type type;
+    int c0, nc;          /* first coordinate, count */
+    double a0[3], a1[3]; /* hinge / universal axes, bone-local */
+    int nr;              /* ranges (rad) on the rotational coordinates */
+    double lo[3], hi[3];
+    bool has_markers; /* some marker of the subject lies in its subtree */
+} gbone;
+
+typedef struct ghist {
+    int n; /* tracked snapshots stored, 0..2; [1] newest */
+    double t[2];
+    double q[2][4]; /* joint quaternion (free, ball) */
+    double a[2][2]; /* angles (hinge, universal) */
+    double p[2][3]; /* root origin */
+} ghist;
+
+struct solver_global {
+    const solver_subject *subj; /* borrowed */
+    solver_global_opts o;
+    size_t nb, nm, nc;
+    gbone *gb;
+    double *rel_R; /* [nb][9] rest rotation relative to the parent (root: rest_R) */
+
+    /* Coordinates of bone b's path from the root: chidx[chstart[b]..+chcount[b]). */
+    int *chstart, *chcount, *chidx;
+    int maxch;
+    int *cbone; /* [nc] bone of coordinate k */
+
+    /* State (current) and its saved copy (the last accepted point). */
+    double *jq, *jq_s;   /* [nb][4] */
+    double *ang, *ang_s; /* [nb][2] */
+    double rootp[3], rootp_s[3];
+
+    /* Forward kinematics of the current state. */
+    double *R, *p; /* [nb][9], [nb][3] */
+    double *ax;    /* [nc][3] world axis of coordinate k */
+
+    /* Per frame. */
+    int *vis; /* visible marker indices */
+    size_t nvis;
+    int *subvis;            /* [nb] visible markers in bone b's subtree */
+    bool *pred;             /* [nb] coordinates predicted this frame */
+    bool *cut;              /* [nm] marker rejected this iteration */
+    int *keep;              /* [nb] markers not rejected in bone b's subtree */
+    double *res;            /* [nm][3] residuals of visible markers */
+    double *wr;             /* [nm] robust weights */
+    double *H, *A, *gv, *d; /* nc*nc, nc*nc, nc, nc */
+    double *cols;           /* [maxch][3] */
+
+    /* Per bone output and history. */
+    solver_state *st;
+    double *err;
+    int *used;
+    ghist *hist;
+    bool warm; /* a previous solution exists */
+    bool have_t;
+    double last_t;
+
+    double *rwork;        /* rigid fit work */
+    double *pa, *pb, *pw; /* rigid fit points, nm each */
+};
+
+void solver_global_opts_init(solver_global_opts *o)
+{
+    if (!o)
+        return;
+    o->max_iter = 8;
+    o->huber_mm = 10.0;
+    o->lambda0 = 1e-3;
+    o->tol = 1e-6;
+}
+
+size_t solver_global_ncoords(const solver_global *g) { return g ? g->nc : 0; }
+
+void solver_global_free(solver_global *g)
+{
+    if (!g)
+        return;
+    free(g->gb);
+    free(g->rel_R);
+    free(g->chstart);
+    free(g->chcount);
+    free(g->chidx);
+    free(g->cbone);
+    free(g->jq);
+    free(g->jq_s);
+    free(g->ang);
+    free(g->ang_s);
+    free(g->R);
+    free(g->p);
+    free(g->ax);
+    free(g->vis);
+    free(g->subvis);
+    free(g->pred);
+    free(g->cut);
+    free(g->keep);
+    free(g->res);
+    free(g->wr);
+    free(g->H);
+    free(g->A);
+    free(g->gv);
+    free(g->d);
+    free(g->cols);
+    free(g->st);
+    free(g->err);
+    free(g->used);
+    free(g->hist);
+    free(g->rwork);
+    free(g->pa);
+    free(g->pb);
+    free(g->pw);
+    free(g);
+}
+
+static double clampd(double x, double lo, double hi) { return x < lo ? lo : x > hi ? hi : x; }
+
+/* Rotation vector of a unit quaternion (angle in [0, pi]). */
+static void quat_to_rotvec(double v[3], const double q_in[4])
+{
+    double q[4] = {q_in[0], q_in[1], q_in[2], q_in[3]};
+    vm_quat_canon(q);
+    double s = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]);
+    if (s < 1e-12) {
+        vm_set(v, 2 * q[0], 2 * q[1], 2 * q[2]);
+        return;
+    }
+    double ang = 2 * atan2(s, q[3]);
+    vm_set(v, q[0] / s * ang, q[1] / s * ang, q[2] / s * ang);
+}
+
+static void rotvec_to_quat(double q[4], const double v[3])
+{
+    double a = vm_norm(v);
+    if (a < 1e-12) {
+        q[0] = 0.5 * v[0];
+        q[1] = 0.5 * v[1];
+        q[2] = 0.5 * v[2];
+        q[3] = 1;
+        vm_quat_canon(q);
+        return;
+    }
+    double axis[3];
+    vm_scale(axis, v, 1.0 / a);
+    vm_quat_axis_angle(q, axis, a);
+}
+
+/* Projects bone b's joint state onto its ranges of motion. */
+static void project(solver_global *g, size_t b)
+{
+    const gbone *j = &g->gb[b];
+    if (!j->nr)
+        return;
+    if (j->type == SOLVER_JOINT_HINGE || j->type == SOLVER_JOINT_UNIVERSAL) {
+        for (int k = 0; k < j->nr; k++)
+            g->ang[2 * b + k] = clampd(g->ang[2 * b + k], j->lo[k], j->hi[k]);
+        return;
+    }
+    if (j->type != SOLVER_JOINT_BALL)
+        return;
+    double v[3];
+    quat_to_rotvec(v, g->jq + 4 * b);
+    bool out = false;
+    for (int k = 0; k < 3; k++) {
+        double c = clampd(v[k], j->lo[k], j->hi[k]);
+        out |= c != v[k];
+        v[k] = c;
+    }
+    if (out)
+        rotvec_to_quat(g->jq + 4 * b, v);
+}
+
+/* Joint rotation of bone b as a matrix. */
+static void joint_mat(const solver_global *g, size_t b, double J[9])
+{
+    const gbone *j = &g->gb[b];
+    double q[4];
+    switch (j->type) {
+    case SOLVER_JOINT_FREE:
+    case SOLVER_JOINT_BALL: vm_quat_to_mat(J, g->jq + 4 * b); return;
+    case SOLVER_JOINT_HINGE:
+        vm_quat_axis_angle(q, j->a0, g->ang[2 * b]);
+        vm_quat_to_mat(J, q);
+        return;
+    case SOLVER_JOINT_UNIVERSAL: {
+        double q1[4];
+        vm_quat_axis_angle(q, j->a0, g->ang[2 * b]);
+        vm_quat_axis_angle(q1, j->a1, g->ang[2 * b + 1]);
+        vm_quat_mul(q, q, q1);
+        vm_quat_to_mat(J, q);
+        return;
+    }
+    default: vm_mat_identity(J); return;
+    }
+}
+
+/* Forward kinematics of the current state, with the coordinates' world axes. */
+static void fk(solver_global *g)
+{
+    const solver_subject *s = g->subj;
+    for (size_t b = 0; b < g->nb; b++) {
+        const gbone *j = &g->gb[b];
+        const solver_bone *sb = &s->bones[b];
+        double F[9], J[9], *R = g->R + 9 * b, *p = g->p + 3 * b;
+        if (sb->parent < 0) {
+            memcpy(F, g->rel_R + 9 * b, sizeof F);
+            if (j->type == SOLVER_JOINT_FREE)
+                vm_copy(p, g->rootp);
+            else
+                vm_copy(p, sb->rest_p);
+        } else {
+            const double *Rp = g->R + 9 * (size_t)sb->parent, *pp = g->p + 3 * (size_t)sb->parent;
+            double o[3];
+            vm_mat_mul(F, Rp, g->rel_R + 9 * b);
+            vm_mat_mulv(o, Rp, sb->joint_in_parent);
+            vm_add(p, pp, o);
+        }
+        joint_mat(g, b, J);
+        vm_mat_mul(R, F, J);
+        double *ax = g->ax + 3 * (size_t)j->c0;
+        switch (j->type) {
+        case SOLVER_JOINT_FREE:
+            vm_set(ax, 1, 0, 0);
+            vm_set(ax + 3, 0, 1, 0);
+            vm_set(ax + 6, 0, 0, 1);
+            for (int k = 0; k < 3; k++)
+                vm_mat_col(ax + 9 + 3 * k, R, k);
+            break;
+        case SOLVER_JOINT_BALL:
+            for (int k = 0; k < 3; k++)
+                vm_mat_col(ax + 3 * k, R, k);
+            break;
+        case SOLVER_JOINT_HINGE: vm_mat_mulv(ax, R, j->a0); break;
+        case SOLVER_JOINT_UNIVERSAL:
+            vm_mat_mulv(ax, F, j->a0);
+            vm_mat_mulv(ax + 3, R, j->a1);
+            break;
+        default: break;
+        }
+    }
+}
+
+/* Residuals of the visible markers under the current kinematics; returns
+ * the (robust, when c > 0) cost over the markers not cut. reweight: refresh
+ * the robust weights and, when cut, the set of rejected markers (those
+ * beyond GLOBAL_REJECT c, except that the visible markers below a bone's
+ * parent are never all rejected: a whole limb off its prediction is lost
+ * tracking to recover from, not a labelling error). */
+static double residuals(solver_global *g, const double *xyz, double c, bool reweight, bool cut)
+{
+    const solver_subject *s = g->subj;
+    double c2 = c * c, t2 = GLOBAL_REJECT * GLOBAL_REJECT * c2;
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        const solver_marker *mk = &s->markers[m];
+        double x[3], *r = g->res + 3 * m;
+        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mk->pos);
+        vm_add(x, x, g->p + 3 * (size_t)mk->bone);
+        vm_sub(r, x, xyz + 3 * m);
+    }
+    if (reweight) {
+        memset(g->keep, 0, g->nb * sizeof *g->keep);
+        for (size_t v = 0; v < g->nvis; v++) {
+            size_t m = (size_t)g->vis[v];
+            double e2 = vm_dot(g->res + 3 * m, g->res + 3 * m);
+            g->cut[m] = cut && c > 0 && e2 > t2;
+            if (!g->cut[m])
+                for (int b = s->markers[m].bone; b >= 0; b = s->bones[b].parent)
+                    g->keep[b]++;
+        }
+        for (size_t v = 0; v < g->nvis; v++) {
+            size_t m = (size_t)g->vis[v];
+            int b = s->markers[m].bone, a = s->bones[b].parent >= 0 ? s->bones[b].parent : b;
+            if (g->cut[m] && g->keep[a] == 0)
+                g->cut[m] = false;
+        }
+    }
+    double cost = 0;
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        const solver_marker *mk = &s->markers[m];
+        double e2 = vm_dot(g->res + 3 * m, g->res + 3 * m);
+        if (g->cut[m]) {
+            if (reweight)
+                g->wr[m] = 0;
+            continue;
+        }
+        if (c > 0) {
+            cost += mk->weight * 0.5 * c2 * log1p(e2 / c2);
+            if (reweight)
+                g->wr[m] = 1.0 / (1.0 + e2 / c2);
+        } else {
+            cost += mk->weight * 0.5 * e2;
+            if (reweight)
+                g->wr[m] = 1.0;
+        }
+    }
+    return cost;
+}
+
+/* H (lower triangle) and g of the current point. */
+static void normal_equations(solver_global *g)
+{
+    const solver_subject *s = g->subj;
+    size_t nc = g->nc;
+    memset(g->H, 0, nc * nc * sizeof *g->H);
+    memset(g->gv, 0, nc * sizeof *g->gv);
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        const solver_marker *mk = &s->markers[m];
+        size_t b = (size_t)mk->bone;
+        const int *ch = g->chidx + g->chstart[b];
+        int n = g->chcount[b];
+        double x[3], w = mk->weight * g->wr[m];
+        const double *r = g->res + 3 * m;
+        vm_mat_mulv(x, g->R + 9 * b, mk->pos);
+        vm_add(x, x, g->p + 3 * b);
+        for (int i = 0; i < n; i++) {
+            int k = ch[i];
+            const double *a = g->ax + 3 * (size_t)k;
+            double *col = g->cols + 3 * i;
+            int kb = g->cbone[k];
+            if (g->gb[kb].type == SOLVER_JOINT_FREE && k - g->gb[kb].c0 < 3) {
+                vm_copy(col, a);
+            } else {
+                double lev[3];
+                vm_sub(lev, x, g->p + 3 * (size_t)kb);
+                vm_cross(col, a, lev);
+            }
+            g->gv[k] += w * vm_dot(col, r);
+            double *Hk = g->H + (size_t)k * nc;
+            for (int j = 0; j <= i; j++)
+                Hk[ch[j]] += w * vm_dot(col, g->cols + 3 * j);
+        }
+    }
+}
+
+/* Solves (H + lambda diag H + eps I) d = -g by Cholesky (lower, in A).
+ * Returns false when the matrix is not positive definite. */
+static bool solve_step(solver_global *g, double lambda)
+{
+    size_t n = g->nc;
+    double dmax = 0;
+    for (size_t i = 0; i < n; i++)
+        if (g->H[i * n + i] > dmax)
+            dmax = g->H[i * n + i];
+    double eps = 1e-9 * dmax + 1e-12;
+    for (size_t i = 0; i < n; i++) {
+        for (size_t j = 0; j < i; j++)
+            g->A[i * n + j] = g->H[i * n + j];
+        g->A[i * n + i] = g->H[i * n + i] * (1 + lambda) + eps;
+    }
+    for (size_t j = 0; j < n; j++) {
+        double *Aj = g->A + j * n;
+        double dj = Aj[j];
+        for (size_t k = 0; k < j; k++)
+            dj -= Aj[k] * Aj[k];
+        if (!(dj > 0))
+            return false;
+        dj = sqrt(dj);
+        Aj[j] = dj;
+        for (size_t i = j + 1; i < n; i++) {
+            double *Ai = g->A + i * n;
+            double sum = Ai[j];
+            for (size_t k = 0; k < j; k++)
+                sum -= Ai[k] * Aj[k];
+            Ai[j] = sum / dj;
+        }
+    }
+    /* L y = -g, then L^T d = y. */
+    for (size_t i = 0; i < n; i++) {
+        const double *Ai = g->A + i * n;
+        double sum = -g->gv[i];
+        for (size_t k = 0; k < i; k++)
+            sum -= Ai[k] * g->d[k];
+        g->d[i] = sum / Ai[i];
+    }
+    for (size_t i = n; i-- > 0;) {
+        double sum = g->d[i];
+        for (size_t k = i + 1; k < n; k++)
+            sum -= g->A[k * n + i] * g->d[k];
+        g->d[i] = sum / g->A[i * n + i];
+    }
+    return true;
+}
+
+static void save_state(solver_global *g)
+{
+    memcpy(g->jq_s, g->jq, 4 * g->nb * sizeof *g->jq);
+    memcpy(g->ang_s, g->ang, 2 * g->nb * sizeof *g->ang);
+    vm_copy(g->rootp_s, g->rootp);
+}
+
+static void restore_state(solver_global *g)
+{
+    memcpy(g->jq, g->jq_s, 4 * g->nb * sizeof *g->jq);
+    memcpy(g->ang, g->ang_s, 2 * g->nb * sizeof *g->ang);
+    vm_copy(g->rootp, g->rootp_s);
+}
+
+/* Right-multiplies the quaternion q by exp(v) (v a small rotation vector). */
+static void quat_step(double q[4], const double v[3])
+{
+    double e[4];
+    rotvec_to_quat(e, v);
+    vm_quat_mul(q, q, e);
+    vm_quat_canon(q);
+}
+
+/* State = saved state + d, projected. Returns max |d|. */
+static double apply_step(solver_global *g)
+{
+    double dmax = 0;
+    for (size_t k = 0; k < g->nc; k++)
+        if (fabs(g->d[k]) > dmax)
+            dmax = fabs(g->d[k]);
+    restore_state(g);
+    for (size_t b = 0; b < g->nb; b++) {
+        const gbone *j = &g->gb[b];
+        const double *d = g->d + j->c0;
+        switch (j->type) {
+        case SOLVER_JOINT_FREE:
+            vm_add(g->rootp, g->rootp, d);
+            quat_step(g->jq + 4 * b, d + 3);
+            break;
+        case SOLVER_JOINT_BALL: quat_step(g->jq + 4 * b, d); break;
+        case SOLVER_JOINT_HINGE: g->ang[2 * b] += d[0]; break;
+        case SOLVER_JOINT_UNIVERSAL:
+            g->ang[2 * b] += d[0];
+            g->ang[2 * b + 1] += d[1];
+            break;
+        default: break;
+        }
+        project(g, b);
+    }
+    return dmax;
+}
+
+/* Levenberg-Marquardt from the current state; returns the iterations used.
+ * plain: iterations (from the first) without robust weights. Leaves the
+ * residuals of the final state in res. */
+static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut_from,
+              double *cost_out)
+{
+    double lambda = g->o.lambda0, c = g->o.huber_mm, cost = 0;
+    fk(g);
+    int it = 0;
+    for (; it < iters && g->nvis > 0; it++) {
+        double cw = it < plain ? 0 : c;
+        bool cut = it >= cut_from;
+        cost = residuals(g, xyz, cw, true, cut);
+        normal_equations(g);
+        save_state(g);
+        bool accepted = false;
+        double step = 0;
+        for (int tries = 0; tries < GLOBAL_MAX_REJECT && !accepted; tries++) {
+            if (!solve_step(g, lambda)) {
+                lambda = fmin(lambda * 10 + 1e-6, GLOBAL_LAMBDA_MAX);
+                continue;
+            }
+            step = apply_step(g);
+            fk(g);
+            double nc = residuals(g, xyz, cw, false, cut);
+            if (nc <= cost) {
+                cost = nc;
+                accepted = true;
+                lambda = fmax(lambda * 0.3, GLOBAL_LAMBDA_MIN);
+            } else {
+                lambda = fmin(lambda * 10, GLOBAL_LAMBDA_MAX);
+            }
+        }
+        if (!accepted) {
+            restore_state(g);
+            fk(g);
+            cost = residuals(g, xyz, cw, false, cut);
+            it++;
+            break;
+        }
+        if (step < g->o.tol) {
+            it++;
+            break;
+        }
+    }
+    if (it == 0)
+        cost = residuals(g, xyz, c, true, false);
+    *cost_out = cost;
+    return it;
+}
+
+static void hist_push(ghist *h, double t, const double q[4], const double a[2], const double p[3])
+{
+    if (h->n >= 1) {
+        h->t[0] = h->t[1];
+        memcpy(h->q[0], h->q[1], sizeof h->q[0]);
+        memcpy(h->a[0], h->a[1], sizeof h->a[0]);
+        vm_copy(h->p[0], h->p[1]);
+    }
+    h->t[1] = t;
+    memcpy(h->q[1], q, sizeof h->q[1]);
+    memcpy(h->a[1], a, sizeof h->a[1]);
+    vm_copy(h->p[1], p);
+    if (h->n < 2)
+        h->n++;
+}
+
+/* Bone b's coordinates from its history at time t; false when it has none
+ * or the horizon has passed (the coordinates are then left alone). */
+static bool predict(solver_global *g, size_t b, double t)
+{
+    const ghist *h = &g->hist[b];
+    if (h->n == 0 || !(t - h->t[1] <= g->subj->predict_max_s))
+        return false;
+    double *q = g->jq + 4 * b, *a = g->ang + 2 * b;
+    memcpy(q, h->q[1], 4 * sizeof *q);
+    memcpy(a, h->a[1], 2 * sizeof *a);
+    if (b == 0)
+        vm_copy(g->rootp, h->p[1]);
+    double span = h->n == 2 ? h->t[1] - h->t[0] : 0;
+    if (span > 0) {
+        double f = (t - h->t[1]) / span;
+        double qc[4], dq[4], v[3];
+        vm_quat_conj(qc, h->q[0]);
+        vm_quat_mul(dq, qc, h->q[1]); /* local step from [0] to [1] */
+        quat_to_rotvec(v, dq);
+        double ang = vm_norm(v) * f;
+        if (ang > GLOBAL_PREDICT_MAX_ANGLE)
+            vm_scale(v, v, GLOBAL_PREDICT_MAX_ANGLE / vm_norm(v));
+        else
+            vm_scale(v, v, f);
+        quat_step(q, v);
+        for (int k = 0; k < 2; k++)
+            a[k] += f * (h->a[1][k] - h->a[0][k]);
+        if (b == 0)
+            for (int k = 0; k < 3; k++)
+                g->rootp[k] += f * (h->p[1][k] - h->p[0][k]);
+    }
+    project(g, b);
+    return true;
+}
+
+void solver_global_reset(solver_global *g)
+{
+    if (!g)
+        return;
+    for (size_t b = 0; b < g->nb; b++) {
+        vm_quat_identity(g->jq + 4 * b);
+        g->ang[2 * b] = g->ang[2 * b + 1] = 0;
+        project(g, b);
+        g->hist[b].n = 0;
+        g->st[b] = SOLVER_LOST;
+        g->err[b] = 0;
+        g->used[b] = 0;
+    }
+    vm_copy(g->rootp, g->subj->bones[0].rest_p);
+    g->warm = false;
+    g->have_t = false;
+    g->last_t = 0;
+    fk(g);
+}
+
+int solver_global_new(const solver_subject *s, const solver_global_opts *o, solver_global **out)
+{
+    solver_global_opts def;
+    solver_global_opts_init(&def);
+    if (!o)
+        o = &def;
+    if (!s || !out || !s->bones || s->nbones == 0 || (s->nmarkers && !s->markers) ||
+        o->max_iter < 1 || o->max_iter > 1000 || !(o->huber_mm > 0) || !(o->lambda0 >= 0) ||
+        !(o->tol >= 0))
+        return SOLVER_EINVAL;
+    size_t nb = s->nbones, nm = s->nmarkers;
+    for (size_t i = 0; i < nb; i++) {
+        const solver_bone *b = &s->bones[i];
+        if (b->parent < -1 || b->parent >= (int)i || (i > 0) != (b->parent >= 0))
+            return SOLVER_EINVAL;
+        if (b->joint.type < SOLVER_JOINT_FREE || b->joint.type > SOLVER_JOINT_FIXED ||
+            (b->parent >= 0 && b->joint.type == SOLVER_JOINT_FREE) ||
+            (b->parent < 0 && b->joint.type != SOLVER_JOINT_FREE &&
+             b->joint.type != SOLVER_JOINT_FIXED))
+            return SOLVER_EINVAL;
+    }
+    for (size_t k = 0; k < nm; k++)
+        if (s->markers[k].bone < 0 || s->markers[k].bone >= (int)nb)
+            return SOLVER_EINVAL;
+
+    solver_global *g = calloc(1, sizeof *g);
+    if (!g)
+        return SOLVER_ENOMEM;
+    g->subj = s;
+    g->o = *o;
+    g->nb = nb;
+    g->nm = nm;
+    int rc = SOLVER_ENOMEM;
+    g->gb = calloc(nb, sizeof *g->gb);
+    g->rel_R = calloc(9 * nb, sizeof *g->rel_R);
+    g->chstart = calloc(nb, sizeof *g->chstart);
+    g->chcount = calloc(nb, sizeof *g->chcount);
+    g->jq = calloc(4 * nb, sizeof *g->jq);
+    g->jq_s = calloc(4 * nb, sizeof *g->jq_s);
+    g->ang = calloc(2 * nb, sizeof *g->ang);
+    g->ang_s = calloc(2 * nb, sizeof *g->ang_s);
+    g->R = calloc(9 * nb, sizeof *g->R);
+    g->p = calloc(3 * nb, sizeof *g->p);
+    g->vis = calloc(nm ? nm : 1, sizeof *g->vis);
+    g->subvis = calloc(nb, sizeof *g->subvis);
+    g->pred = calloc(nb, sizeof *g->pred);
+    g->cut = calloc(nm ? nm : 1, sizeof *g->cut);
+    g->keep = calloc(nb, sizeof *g->keep);
+    g->res = calloc(3 * (nm ? nm : 1), sizeof *g->res);
+    g->wr = calloc(nm ? nm : 1, sizeof *g->wr);
+    g->st = calloc(nb, sizeof *g->st);
+    g->err = calloc(nb, sizeof *g->err);
+    g->used = calloc(nb, sizeof *g->used);
+    g->hist = calloc(nb, sizeof *g->hist);
+    g->rwork = calloc(solver_rigid_work_size(), sizeof *g->rwork);
+    g->pa = calloc(3 * (nm ? nm : 1), sizeof *g->pa);
+    g->pb = calloc(3 * (nm ? nm : 1), sizeof *g->pb);
+    g->pw = calloc(nm ? nm : 1, sizeof *g->pw);
+    if (!g->gb || !g->rel_R || !g->chstart || !g->chcount || !g->jq || !g->jq_s || !g->ang ||
+        !g->ang_s || !g->R || !g->p || !g->vis || !g->subvis || !g->pred || !g->cut || !g->keep ||
+        !g->res || !g->wr || !g->st || !g->err || !g->used || !g->hist || !g->rwork || !g->pa ||
+        !g->pb || !g->pw)
+        goto fail;
+
+    /* Coordinates, bones in order; joint tables. */
+    size_t nc = 0;
+    for (size_t i = 0; i < nb; i++) {
+        const solver_joint *sj = &s->bones[i].joint;
+        gbone *j = &g->gb[i];
+        j->type = sj->type;
+        j->c0 = (int)nc;
+        j->nc = solver_joint_ncoords(sj->type);
+        nc += (size_t)j->nc;
+        vm_copy(j->a0, sj->axes[0]);
+        vm_copy(j->a1, sj->axes[1]);
+        j->nr = sj->nranges;
+        for (int k = 0; k < j->nr && k < 3; k++) {
+            j->lo[k] = sj->range_deg[k][0] * M_PI / 180;
+            j->hi[k] = sj->range_deg[k][1] * M_PI / 180;
+        }
+        double q[4];
+        memcpy(q, s->bones[i].rest_q_rel, sizeof q);
+        vm_quat_canon(q);
+        vm_quat_to_mat(g->rel_R + 9 * i, q);
+    }
+    g->nc = nc;
+    for (size_t k = 0; k < nm; k++)
+        for (int b = s->markers[k].bone; b >= 0; b = s->bones[b].parent)
+            g->gb[b].has_markers = true;
+
+    /* Paths from the root. */
+    size_t total = 0;
+    for (size_t i = 0; i < nb; i++) {
+        int n = 0;
+        for (int b = (int)i; b >= 0; b = s->bones[b].parent)
+            n += g->gb[b].nc;
+        g->chstart[i] = (int)total;
+        g->chcount[i] = n;
+        total += (size_t)n;
+        if (n > g->maxch)
+            g->maxch = n;
+    }
+    g->chidx = calloc(total ? total : 1, sizeof *g->chidx);
+    g->cbone = calloc(nc ? nc : 1, sizeof *g->cbone);
+    g->ax = calloc(3 * (nc ? nc : 1), sizeof *g->ax);
+    g->H = calloc(nc ? nc * nc : 1, sizeof *g->H);
+    g->A = calloc(nc ? nc * nc : 1, sizeof *g->A);
+    g->gv = calloc(nc ? nc : 1, sizeof *g->gv);
+    g->d = calloc(nc ? nc : 1, sizeof *g->d);
+    g->cols = calloc(3 * (size_t)(g->maxch ? g->maxch : 1), sizeof *g->cols);
+    if (!g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d || !g->cols)
+        goto fail;
+    for (size_t i = 0; i < nb; i++) {
+        /* Root first: walk up, then fill from the far end. */
+        int pos = g->chstart[i] + g->chcount[i];
+        for (int b = (int)i; b >= 0; b = s->bones[b].parent)
+            for (int k = g->gb[b].nc - 1; k >= 0; k--)
+                g->chidx[--pos] = g->gb[b].c0 + k;
+        for (int k = 0; k < g->gb[i].nc; k++)
+            g->cbone[g->gb[i].c0 + k] = (int)i;
+    }
+
+    solver_global_reset(g);
+    *out = g;
+    return SOLVER_OK;
+fail:
+    solver_global_free(g);
+    return rc;
+}
+
+/* First frame (or after the root was lost): rest pose, the root placed by a
+ * rigid fit of its own visible markers (or by the centroid of all visible
+ * markers when it has fewer than three). */
+static void cold_start(solver_global *g, const double *xyz)
+{
+    const solver_subject *s = g->subj;
+    for (size_t b = 0; b < g->nb; b++) {
+        vm_quat_identity(g->jq + 4 * b);
+        g->ang[2 * b] = g->ang[2 * b + 1] = 0;
+        project(g, b);
+    }
+    vm_copy(g->rootp, s->bones[0].rest_p);
+    if (g->gb[0].type != SOLVER_JOINT_FREE)
+        return;
+    fk(g);
+    size_t n = 0;
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        if (s->markers[m].bone != 0)
+            continue;
+        vm_copy(g->pa + 3 * n, s->markers[m].pos);
+        vm_copy(g->pb + 3 * n, xyz + 3 * m);
+        g->pw[n] = s->markers[m].weight;
+        n++;
+    }
+    double R[9], t[3];
+    if (n >= 3 && solver_rigid_fit(g->pa, g->pb, g->pw, n, R, t, g->rwork) == SOLVER_OK) {
+        /* R = rest_R J  =>  J = rest_R^T R */
+        double J[9];
+        vm_mat_tmul(J, g->rel_R, R);
+        vm_mat_to_quat(g->jq, J);
+        vm_copy(g->rootp, t);
+        return;
+    }
+    double cm[3] = {0, 0, 0}, cx[3] = {0, 0, 0};
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        const solver_marker *mk = &s->markers[m];
+        double x[3];
+        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mk->pos);
+        vm_add(x, x, g->p + 3 * (size_t)mk->bone);
+        vm_add(cm, cm, x);
+        vm_add(cx, cx, xyz + 3 * m);
+    }
+    if (g->nvis) {
+        double d[3];
+        vm_sub(d, cx, cm);
+        vm_axpy(g->rootp, g->rootp, 1.0 / (double)g->nvis, d);
+    }
+}
+
+void solver_global_coords(const solver_global *g, double *q)
+{
+    if (!g || !q)
+        return;
+    for (size_t b = 0; b < g->nb; b++) {
+        const gbone *j = &g->gb[b];
+        double *o = q + j->c0;
+        switch (j->type) {
+        case SOLVER_JOINT_FREE:
+            vm_copy(o, g->rootp);
+            quat_to_rotvec(o + 3, g->jq + 4 * b);
+            break;
+        case SOLVER_JOINT_BALL: quat_to_rotvec(o, g->jq + 4 * b); break;
+        case SOLVER_JOINT_HINGE: o[0] = g->ang[2 * b]; break;
+        case SOLVER_JOINT_UNIVERSAL:
+            o[0] = g->ang[2 * b];
+            o[1] = g->ang[2 * b + 1];
+            break;
+        default: break;
+        }
+    }
+}
+
+/* Visible markers and, per bone, how many lie in its subtree. */
+static void gather(solver_global *g, const double *xyz)
+{
+    const solver_subject *s = g->subj;
+    memset(g->subvis, 0, g->nb * sizeof *g->subvis);
+    g->nvis = 0;
+    for (size_t m = 0; m < g->nm; m++) {
+        if (!vm_isfinite3(xyz + 3 * m))
+            continue;
+        g->vis[g->nvis++] = (int)m;
+        for (int b = s->markers[m].bone; b >= 0; b = s->bones[b].parent)
+            g->subvis[b]++;
+    }
+}
+
+/* Per-bone residuals and states after the solve. */
+static void finish_frame(solver_global *g, double t_s, solver_global_stats *st, double cost,
+                         int iters)
+{
+    const solver_subject *s = g->subj;
+    double sum = 0;
+    size_t used = 0;
+    memset(g->err, 0, g->nb * sizeof *g->err);
+    memset(g->used, 0, g->nb * sizeof *g->used);
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        const double *r = g->res + 3 * m;
+        double e2 = vm_dot(r, r);
+        size_t b = (size_t)s->markers[m].bone;
+        g->err[b] += e2;
+        g->used[b]++;
+        sum += e2;
+        used++;
+    }
+    for (size_t b = 0; b < g->nb; b++) {
+        g->err[b] = g->used[b] ? sqrt(g->err[b] / g->used[b]) : 0.0;
+        int par = s->bones[b].parent;
+        if (!g->gb[b].has_markers) {
+            g->st[b] = par >= 0 ? g->st[par] : SOLVER_LOST;
+        } else if (g->subvis[b] > 0) {
+            g->st[b] = SOLVER_TRACKED;
+            hist_push(&g->hist[b], t_s, g->jq + 4 * b, g->ang + 2 * b, g->rootp);
+        } else {
+            g->st[b] = g->pred[b] ? SOLVER_PREDICTED : SOLVER_LOST;
+        }
+        /* A bone under a lost parent cannot be placed either. */
+        if (par >= 0 && g->st[par] == SOLVER_LOST)
+            g->st[b] = SOLVER_LOST;
+    }
+    if (st) {
+        st->iterations = iters;
+        st->cost = cost;
+        st->rms_mm = used ? sqrt(sum / (double)used) : 0.0;
+        st->markers_used = used;
+    }
+}
+
+int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_pose *poses,
+                        double *gaps, solver_global_stats *st)
+{
+    if (!g || !xyz || !poses)
+        return SOLVER_EINVAL;
+    if (g->have_t && !(t_s > g->last_t))
+        solver_global_reset(g);
+    g->have_t = true;
+    g->last_t = t_s;
+    const solver_subject *s = g->subj;
+
+    gather(g, xyz);
+    /* Uninformed joints take their predicted coordinates. */
+    for (size_t b = 0; b < g->nb; b++)
+        g->pred[b] = g->gb[b].has_markers && g->subvis[b] == 0 && predict(g, b, t_s);
+
+    double cost = 0;
+    int iters = 0;
+    if (g->nvis == 0) {
+        fk(g);
+    } else if (!g->warm || g->subvis[0] == 0) {
+        cold_start(g, xyz);
+        int n = g->o.max_iter * 5 > GLOBAL_COLD_ITER ? g->o.max_iter * 5 : GLOBAL_COLD_ITER;
+        iters = lm(g, xyz, n, n / 2, n, &cost);
+        g->warm = true;
+    } else {
+        /* Warm start: the last solution moved on by its last velocity. */
+        for (size_t b = 0; b < g->nb; b++)
+            if (g->subvis[b] > 0 && g->hist[b].n == 2)
+                predict(g, b, t_s);
+        iters = lm(g, xyz, g->o.max_iter, 0, 0, &cost);
+    }
+    finish_frame(g, t_s, st, cost, iters);
+    if (g->subvis[0] == 0 && g->st[0] == SOLVER_LOST)
+        g->warm = false;
+
+    for (size_t i = 0; i < g->nb; i++) {
+        solver_pose *o = &poses[i];
+        int par = s->bones[i].parent;
+        vm_copy(o->p, g->p + 3 * i);
+        vm_mat_to_quat(o->q, g->R + 9 * i);
+        if (par < 0) {
+            memcpy(o->q_rel, o->q, sizeof o->q_rel);
+        } else {
+            double qc[4], qp[4];
+            vm_mat_to_quat(qp, g->R + 9 * (size_t)par);
+            vm_quat_conj(qc, qp);
+            vm_quat_mul(o->q_rel, qc, o->q);
+            vm_quat_canon(o->q_rel);
+        }
+        o->state = g->st[i];
+        o->err_mm = g->err[i];
+        o->markers = g->used[i];
+        if (gaps) {
+            if (par >= 0 && g->st[i] != SOLVER_LOST && g->st[par] != SOLVER_LOST) {
+                double j[3];
+                vm_mat_mulv(j, g->R + 9 * (size_t)par, s->bones[i].joint_in_parent);
+                vm_add(j, g->p + 3 * (size_t)par, j);
+                gaps[i] = vm_dist(j, g->p + 3 * i);
+            } else {
+                gaps[i] = NAN;
+            }
+        }
+    }
+    return SOLVER_OK;
+}
