@@ -413,6 +413,221 @@ static void test_circle_refuses_a_ball_joint_and_no_motion(void **st)
     pair_free(&k);
 }
 
+/* --------------------------------------------------------- skid laws --- */
+
+/* RMS over frames and markers of bone-local offsets from the static
+ * positions: observed (truth poses) vs the law's prediction. */
+static void skid_errors(const solver_subject *s, const solver_skid *k, const session *ss,
+                        const char *bone, double *before, double *after)
+{
+    int b = solver_subject_bone_find(s, bone);
+    double *pos = malloc(s->nmarkers * 3 * sizeof *pos);
+    assert_non_null(pos);
+    double sb = 0, sa = 0;
+    size_t cnt = 0;
+    for (size_t i = 0; i < ss->n; i++) {
+        const solver_pose *P = ss->truth + i * ss->nb;
+        solver_skid_positions(k, P, pos);
+        for (size_t m = 0; m < s->nmarkers; m++) {
+            const double *x = ss->xyz + 3 * (i * ss->nm + m);
+            if (s->markers[m].bone != b || !vm_isfinite3(x))
+                continue;
+            double w[3], l[3], qc[4];
+            vm_sub(w, x, P[b].p);
+            vm_quat_conj(qc, P[b].q);
+            vm_quat_rotate(l, qc, w);
+            sb += vm_dist(l, s->markers[m].pos) * vm_dist(l, s->markers[m].pos);
+            sa += vm_dist(l, pos + 3 * m) * vm_dist(l, pos + 3 * m);
+            cnt++;
+        }
+    }
+    free(pos);
+    *before = sqrt(sb / (double)cnt);
+    *after = sqrt(sa / (double)cnt);
+}
+
+static void test_skid_laws_fitted_on_true_poses_predict_held_out_skid(void **st)
+{
+    (void)st;
+    solver_subject *s = load_model(false);
+    session fit = record(s, 20, 12, 0.5, 3);
+    solver_skid_fit_config cfg;
+    solver_skid_fit_config_init(&cfg);
+    solver_skid_fit_stat *stat = calloc(s->nmarkers, sizeof *stat);
+    assert_non_null(stat);
+    solver_error err;
+    assert_int_equal(solver_skid_fit(s, fit.n, fit.truth, fit.xyz, &cfg, stat, &err), 0);
+    int lthi = solver_subject_marker_find(s, "LTHI");
+    print_message("fit LTHI: %zu frames, %zu terms, %.2f -> %.2f mm\n", stat[lthi].frames,
+                  stat[lthi].terms, stat[lthi].rms_before, stat[lthi].rms_after);
+    assert_true(stat[lthi].frames == fit.n);
+    assert_true(stat[lthi].terms >= 3);
+    /* the laws survive a dump and parse */
+    char *txt = solver_subject_dump(s);
+    assert_non_null(txt);
+    assert_non_null(strstr(txt, "\"skid\""));
+    solver_subject *s2 = NULL;
+    assert_int_equal(solver_subject_parse(txt, strlen(txt), "dump", &s2, &err), 0);
+    free(txt);
+    solver_skid *k = NULL;
+    int rc = solver_skid_new(s2, &k, &err);
+    if (rc != 0)
+        fail_msg("solver_skid_new: %s: %s", err.path, err.msg);
+    assert_true(solver_skid_count(k) >= 20);
+    /* held out: the 20 s after the fitted ones, same skid (same seed), noise-free */
+    session all = record(s2, 40, 12, 0, 3);
+    session test = {all.n - fit.n, all.nm, all.nb, all.xyz + fit.n * all.nm * 3,
+                    all.truth + fit.n * all.nb};
+    const char *bones[] = {"femur_l", "tibia_l", "humerus_r", "torso", "pelvis"};
+    for (size_t i = 0; i < sizeof bones / sizeof bones[0]; i++) {
+        double before, after;
+        skid_errors(s2, k, &test, bones[i], &before, &after);
+        print_message("skid %-9s held out: %.2f mm RMS -> %.2f mm with the laws\n", bones[i],
+                      before, after);
+        assert_true(before > 1.5);
+        /* the torso's markers depend on four joints (12 angles): its law
+         * generalises least (0.93 of 1.73 mm as measured) */
+        assert_true(after < (i == 3 ? 0.6 : 0.25) * before);
+    }
+    solver_skid_free(k);
+    session_free(&all);
+    session_free(&fit);
+    free(stat);
+    solver_subject_free(s2);
+    solver_subject_free(s);
+}
+
+/* The torso posed from its five markers at the law's positions against the
+ * static ones, at held-out frames: the bone error falls. */
+static void test_skid_positions_reduce_the_bone_error_of_a_rigid_fit(void **st)
+{
+    (void)st;
+    solver_subject *s = load_model(false);
+    session fit = record(s, 20, 12, 0.5, 5);
+    solver_skid_fit_config cfg;
+    solver_skid_fit_config_init(&cfg);
+    solver_error err;
+    assert_int_equal(solver_skid_fit(s, fit.n, fit.truth, fit.xyz, &cfg, NULL, &err), 0);
+    solver_skid *k = NULL;
+    assert_int_equal(solver_skid_new(s, &k, &err), 0);
+    session all = record(s, 30, 12, 0.5, 5); /* the 10 s after the fitted ones */
+    session test = {all.n - fit.n, all.nm, all.nb, all.xyz + fit.n * all.nm * 3,
+                    all.truth + fit.n * all.nb};
+    int b = solver_subject_bone_find(s, "torso");
+    double *pos = malloc(s->nmarkers * 3 * sizeof *pos), a[2][8 * 3], w[8 * 3], wt[8];
+    double *work = malloc(solver_rigid_work_size() * sizeof *work);
+    assert_true(pos && work);
+    double se[2] = {0, 0}, sd[2] = {0, 0};
+    for (size_t i = 0; i < test.n; i++) {
+        const solver_pose *P = test.truth + i * test.nb;
+        solver_skid_positions(k, P, pos);
+        size_t n = 0;
+        for (size_t m = 0; m < s->nmarkers && n < 8; m++) {
+            const double *x = test.xyz + 3 * (i * test.nm + m);
+            if (s->markers[m].bone != b || !vm_isfinite3(x))
+                continue;
+            vm_copy(a[0] + 3 * n, s->markers[m].pos);
+            vm_copy(a[1] + 3 * n, pos + 3 * m);
+            vm_copy(w + 3 * n, x);
+            wt[n++] = 1;
+        }
+        for (int v = 0; v < 2; v++) {
+            double R[9], t[3], q[4];
+            assert_int_equal(solver_rigid_fit(a[v], w, wt, n, R, t, work), 0);
+            vm_mat_to_quat(q, R);
+            se[v] += vm_dist(t, P[b].p) * vm_dist(t, P[b].p);
+            double ang = vm_quat_angle_between(q, P[b].q) / DEG;
+            sd[v] += ang * ang;
+        }
+    }
+    for (int v = 0; v < 2; v++) {
+        se[v] = sqrt(se[v] / (double)test.n);
+        sd[v] = sqrt(sd[v] / (double)test.n);
+    }
+    print_message("torso rigid fit: static positions %.2f mm / %.2f deg, skid laws %.2f mm / "
+                  "%.2f deg RMS\n",
+                  se[0], sd[0], se[1], sd[1]);
+    assert_true(se[1] < 0.7 * se[0]);
+    assert_true(sd[1] < 0.7 * sd[0]);
+    free(pos);
+    free(work);
+    solver_skid_free(k);
+    session_free(&all);
+    session_free(&fit);
+    solver_subject_free(s);
+}
+
+static void test_skid_new_rejects_bad_laws_and_ignores_name_lists(void **st)
+{
+    (void)st;
+    solver_subject *s = load_model(false);
+    int b = solver_subject_bone_find(s, "femur_l");
+    solver_skid *k = NULL;
+    solver_error err;
+    struct {
+        const char *json, *msg;
+    } cases[] = {
+        {"{\"skid\":{\"markers\":{\"LASI\":{\"terms\":[]}}}}", "not a marker of bone femur_l"},
+        {"{\"skid\":{\"markers\":{\"LTHI\":{}}}}", "needs \"terms\""},
+        {"{\"skid\":{\"markers\":{\"LTHI\":{\"terms\":[{\"joint\":\"pelvis\",\"angle\":"
+         "\"flexion\"}]}}}}",
+         "not a bone with a parent"},
+        {"{\"skid\":{\"markers\":{\"LTHI\":{\"terms\":[{\"joint\":\"femur_l\",\"angle\":"
+         "\"twist\"}]}}}}",
+         "not flexion"},
+        {"{\"skid\":{\"markers\":{\"LTHI\":{\"terms\":[{\"joint\":\"femur_l\",\"angle\":"
+         "\"flexion\",\"coef\":[[1,2,3]],\"range_deg\":[0,1]}]}}}}",
+         "coef must be"},
+        {"{\"skid\":{\"markers\":{\"LTHI\":{\"terms\":[{\"joint\":\"femur_l\",\"angle\":"
+         "\"flexion\",\"coef\":[[1,2,3],[0,0,0]],\"range_deg\":[5,1]}]}}}}",
+         "need lo <= hi"},
+    };
+    for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
+        free(s->bones[b].models_json);
+        s->bones[b].models_json = strdup(cases[i].json);
+        k = (solver_skid *)&err; /* must stay untouched */
+        assert_int_equal(solver_skid_new(s, &k, &err), SOLVER_ESCHEMA);
+        assert_ptr_equal(k, (solver_skid *)&err);
+        if (!strstr(err.msg, cases[i].msg))
+            fail_msg("case %zu: %s: %s", i, err.path, err.msg);
+    }
+    /* a good law: evaluated, clamped to its range */
+    free(s->bones[b].models_json);
+    s->bones[b].models_json =
+        strdup("{\"skid\":{\"markers\":{\"LTHI\":{\"offset\":[1,0,0],\"terms\":[{\"joint\":"
+               "\"tibia_l\",\"angle\":\"flexion\",\"coef\":[[10,0,0],[0,5,0]],\"range_deg\":[-"
+               "57.29577951308232,0]}]}}}}");
+    assert_int_equal(solver_skid_new(s, &k, &err), 0);
+    assert_int_equal(solver_skid_count(k), 1);
+    solver_pose *P = calloc(s->nbones, sizeof *P);
+    double *pos = malloc(s->nmarkers * 3 * sizeof *pos);
+    assert_true(P && pos);
+    for (size_t i = 0; i < s->nbones; i++)
+        memcpy(P[i].q_rel, s->bones[i].rest_q_rel, sizeof P[i].q_rel);
+    int t = solver_subject_bone_find(s, "tibia_l"), m = solver_subject_marker_find(s, "LTHI");
+    const double z[3] = {0, 0, 1};
+    double J[4];
+    vm_quat_axis_angle(J, z, -2.0); /* beyond the range: clamped to -1 rad */
+    vm_quat_mul(P[t].q_rel, s->bones[t].rest_q_rel, J);
+    solver_skid_positions(k, P, pos);
+    const double *p0 = s->markers[m].pos;
+    assert_true(fabs(pos[3 * m] - (p0[0] + 1 - 10)) < 1e-9);
+    assert_true(fabs(pos[3 * m + 1] - (p0[1] + 5)) < 1e-9);
+    assert_true(fabs(pos[3 * m + 2] - p0[2]) < 1e-9);
+    int lkne = solver_subject_marker_find(s, "LKNE");
+    assert_memory_equal(pos + 3 * lkne, s->markers[lkne].pos, 3 * sizeof(double));
+    solver_skid_free(k);
+    /* the placeholder form: a list of names declares no laws */
+    free(s->bones[b].models_json);
+    s->bones[b].models_json = strdup("{\"skid\":{\"sigma_mm\":4.5,\"markers\":[\"LTHI\"]}}");
+    assert_int_equal(solver_skid_new(s, &k, &err), 0);
+    assert_int_equal(solver_skid_count(k), 0);
+    solver_skid_free(k);
+    free(P);
+    free(pos);
+    solver_subject_free(s);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -425,6 +640,9 @@ int main(void)
         cmocka_unit_test(test_sphere_finds_the_hip_from_two_thigh_markers),
         cmocka_unit_test(test_circle_finds_the_knee_axis_from_two_shank_markers),
         cmocka_unit_test(test_circle_refuses_a_ball_joint_and_no_motion),
+        cmocka_unit_test(test_skid_laws_fitted_on_true_poses_predict_held_out_skid),
+        cmocka_unit_test(test_skid_positions_reduce_the_bone_error_of_a_rigid_fit),
+        cmocka_unit_test(test_skid_new_rejects_bad_laws_and_ignores_name_lists),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
