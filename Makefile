@@ -96,8 +96,8 @@ bench: all $(BENCH_BIN)
 # The peer: Simbody's Assembler on the same skeleton and frames (docs/peer.md).
 # Calibrates the real session's static trial and synthesises a walk into
 # PEER_OUT, then runs bench/peer_simbody.cpp (built without -DNDEBUG: Debian's
-# Simbody crashes otherwise). The bonecap side is global mode once
-# solver/global.h exists, local mode before.
+# Simbody crashes otherwise). The bonecap side is global mode once solver/
+# defines solver_global_solve, local mode before.
 PEER_OUT ?= /tmp/bonecap-peer
 PEER_BIN := $(B)/bench/peer_simbody
 $(PEER_BIN): bench/peer_simbody.cpp $(LIB_SOLVER) $(LIB_PROTO) $(wildcard solver/*.h protocol/*.h)

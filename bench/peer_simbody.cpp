@@ -309,8 +309,10 @@ struct run_result {
     size_t bad = 0;         /* observed samples without a finite model marker */
     size_t failures = 0;    /* peer: track() threw and assemble() took over */
     double mean = 0, p50 = 0, p99 = 0, max = 0, rms_mm = 0;
-    long steps = 0; /* peer: assembly steps over all frames */
-    int nq = 0;     /* peer: generalised coordinates */
+    long steps = 0;                  /* peer: assembly steps over all frames */
+    int nq = 0;                      /* peer: generalised coordinates */
+    size_t range_frames = 0;         /* peer: frames whose solution leaves a range of motion */
+    std::vector<size_t> range_bones; /* peer: those frames per bone */
 };
 
 static void finish(run_result &r)
@@ -438,6 +440,39 @@ static void peer_residual(const trial &tr, size_t f, const Markers &mk, run_resu
     }
 }
 
+/* True when the solution in state leaves a joint's range of motion (as
+ * bonecap reads it: hinge / universal angles, ball rotation-vector
+ * components in the bone frame) by more than 0.01 degree. */
+static bool out_of_range(const trial &tr, const peer_model &pm, const State &state,
+                         std::vector<size_t> &per_bone)
+{
+    bool out = false;
+    const double tol = 0.01 * Pi / 180;
+    for (size_t b = 0; b < tr.subj->nbones; b++) {
+        const joint_spec &j = tr.joints[b];
+        double c[3];
+        int n = 0;
+        if (j.type == J_HINGE || j.type == J_UNIVERSAL) {
+            n = j.type == J_HINGE ? 1 : 2;
+            for (int k = 0; k < n; k++)
+                c[k] = pm.mob[b].getOneQ(state, k);
+        } else if (j.type == J_BALL) {
+            Vec4 aa = pm.mob[b].getMobilizerTransform(state).R().convertRotationToAngleAxis();
+            n = 3;
+            for (int k = 0; k < 3; k++)
+                c[k] = aa[0] * aa[k + 1];
+        }
+        for (int k = 0; k < n && k < j.nrange; k++)
+            if (c[k] < j.range_deg[k][0] * Pi / 180 - tol ||
+                c[k] > j.range_deg[k][1] * Pi / 180 + tol) {
+                per_bone[b]++;
+                out = true;
+                break;
+            }
+    }
+    return out;
+}
+
 static bool run_peer(const trial &tr, double accuracy, bool ranges, run_result &r, std::string &why)
 {
     peer_model pm;
@@ -445,6 +480,7 @@ static bool run_peer(const trial &tr, double accuracy, bool ranges, run_result &
     try {
         build_peer(tr.subj, tr.joints, pm, state);
         r.nq = state.getNQ();
+        r.range_bones.assign(tr.subj->nbones, 0);
         Assembler ik(pm.sys);
         ik.setAccuracy(accuracy);
         ik.adoptAssemblyGoal(pm.markers);
@@ -472,6 +508,8 @@ static bool run_peer(const trial &tr, double accuracy, bool ranges, run_result &
             double t1 = now_ns();
             r.us.push_back((t1 - t0) * 1e-3);
             peer_residual(tr, f, *pm.markers, r);
+            pm.sys.realize(state, Stage::Position); /* untimed: for the range check */
+            r.range_frames += out_of_range(tr, pm, state, r.range_bones);
         }
         r.steps = ik.getNumAssemblySteps() - steps0;
     } catch (const std::exception &e) {
@@ -549,12 +587,12 @@ static bool run_bonecap(const trial &tr, run_result &r, std::string &why)
 static int usage(int rc)
 {
     fprintf(rc ? stderr : stdout,
-            "usage: peer_simbody [--accuracy A] [--no-ranges] NAME SUBJECT.json TRIAL.c3d "
+            "usage: peer_simbody [--accuracy A] NAME SUBJECT.json TRIAL.c3d "
             "[NAME SUBJECT.json TRIAL.c3d ...]\n"
             "  Solves every frame of each trial with Simbody's Assembler (Markers goal,\n"
-            "  warm-started) and with bonecap's solver; prints a table and BENCH lines.\n"
-            "  --accuracy A   Assembler::setAccuracy (default 1e-5)\n"
-            "  --no-ranges    no hinge/universal range bounds on the peer\n");
+            "  warm-started; once without and once with hinge/universal range bounds)\n"
+            "  and with bonecap's solver; prints a table and BENCH lines.\n"
+            "  --accuracy A   Assembler::setAccuracy (default 1e-5)\n");
     return rc;
 }
 
@@ -567,10 +605,31 @@ static void describe_joints(const trial &tr, char *buf, size_t size)
              n[3], n[4]);
 }
 
+/* One row of the table. */
+static void print_row(const char *trial_name, const char *solver_name, const run_result &r)
+{
+    printf("%-10s %-11s %7zu %10.2f %10.2f %10.2f %10.2f %10.4f %9zu\n", trial_name, solver_name,
+           r.us.size(), r.mean, r.p50, r.p99, r.max, r.rms_mm, r.range_frames);
+}
+
+static void print_bench(const char *prefix, const char *bm, const run_result &peer,
+                        const run_result &bc)
+{
+    printf("BENCH peer%s_us_mean %.2f us\n", prefix, peer.mean);
+    printf("BENCH peer%s_us_p99 %.2f us\n", prefix, peer.p99);
+    printf("BENCH peer%s_us_max %.2f us\n", prefix, peer.max);
+    printf("BENCH peer%s_resid_mm %.4f mm\n", prefix, peer.rms_mm);
+    printf("BENCH %s%s_us_mean %.2f us\n", bm, prefix, bc.mean);
+    printf("BENCH %s%s_us_p99 %.2f us\n", bm, prefix, bc.p99);
+    printf("BENCH %s%s_us_max %.2f us\n", bm, prefix, bc.max);
+    printf("BENCH %s%s_resid_mm %.4f mm\n", bm, prefix, bc.rms_mm);
+    printf("BENCH peer%s_speed_ratio %.2f x\n", prefix, peer.mean / bc.mean);
+    printf("BENCH peer%s_residual_ratio %.4f ratio\n", prefix, bc.rms_mm / peer.rms_mm);
+}
+
 int main(int argc, char **argv)
 {
     double accuracy = 1e-5;
-    bool ranges = true;
     std::vector<trial> trials;
     for (int i = 1; i < argc; i++) {
         if (!strcmp(argv[i], "--help") || !strcmp(argv[i], "-h"))
@@ -583,8 +642,6 @@ int main(int argc, char **argv)
                         argv[i]);
                 return 2;
             }
-        } else if (!strcmp(argv[i], "--no-ranges")) {
-            ranges = false;
         } else if (argv[i][0] == '-') {
             fprintf(stderr, "peer_simbody: unknown option '%s'\n", argv[i]);
             return usage(2);
@@ -605,32 +662,44 @@ int main(int argc, char **argv)
     std::string core = single_core();
     int vmaj = 0, vmin = 0, vbuild = 0;
     SimTK_version_simbody(&vmaj, &vmin, &vbuild);
-    printf(
-        "peer benchmark: Simbody %d.%d Assembler (Markers, track(), accuracy %g%s) vs bonecap %s "
-        "mode; one thread (%s)\n",
-        vmaj, vmin, accuracy, ranges ? ", hinge/universal ranges" : "", bonecap_mode, core.c_str());
-    std::vector<run_result> peer(trials.size()), bc(trials.size());
+    printf("peer benchmark: Simbody %d.%d Assembler (Markers, track(), accuracy %g) vs bonecap %s "
+           "mode; one thread (%s)\n",
+           vmaj, vmin, accuracy, bonecap_mode, core.c_str());
+    size_t n = trials.size();
+    std::vector<run_result> peer(n), peer_rom(n), bc(n);
     int rc = 0;
-    for (size_t i = 0; i < trials.size() && rc == 0; i++) {
+    for (size_t i = 0; i < n && rc == 0; i++) {
         trial &t = trials[i];
         std::string why;
         if (!load_subject(t, why) || !load_trial(t, why) ||
-            !run_peer(t, accuracy, ranges, peer[i], why) || !run_bonecap(t, bc[i], why)) {
+            !run_peer(t, accuracy, false, peer[i], why) ||
+            !run_peer(t, accuracy, true, peer_rom[i], why) || !run_bonecap(t, bc[i], why)) {
             fprintf(stderr, "peer_simbody: %s: %s\n", t.name.c_str(), why.c_str());
             rc = 1;
             break;
         }
         finish(peer[i]);
+        finish(peer_rom[i]);
         finish(bc[i]);
         char jd[128];
         describe_joints(t, jd, sizeof jd);
         printf("  %-10s %s: %zu frames at %g Hz, %zu/%zu markers mapped, %.1f%% samples observed\n",
                t.name.c_str(), t.trial_path.c_str(), t.nframes, t.rate, t.mapped, t.subj->nmarkers,
                100.0 * (double)t.observed / (double)(t.nframes * t.subj->nmarkers));
-        printf("  %-10s subject %s: %zu bones (%s), %zu markers; peer: %d q, %.2f assembly "
-               "steps/frame, %zu track failures\n",
+        printf("  %-10s subject %s: %zu bones (%s), %zu markers; peer: %d q, %zu+%zu track "
+               "failures\n",
                "", t.subject_path.c_str(), t.subj->nbones, jd, t.subj->nmarkers, peer[i].nq,
-               (double)peer[i].steps / (double)(t.nframes - 1), peer[i].failures);
+               peer[i].failures, peer_rom[i].failures);
+    }
+    for (size_t i = 0; i < n && rc == 0; i++) {
+        if (peer[i].range_frames == 0)
+            continue;
+        printf("  %-10s simbody leaves a range of motion at (bone: frames):",
+               trials[i].name.c_str());
+        for (size_t b = 0; b < trials[i].subj->nbones; b++)
+            if (peer[i].range_bones[b])
+                printf(" %s %zu", trials[i].subj->bones[b].name, peer[i].range_bones[b]);
+        printf("\n");
     }
     if (rc != 0) {
         for (trial &t : trials)
@@ -638,47 +707,35 @@ int main(int argc, char **argv)
         return rc;
     }
 
-    printf("\n%-10s %-8s %7s %10s %10s %10s %10s %11s\n", "trial", "solver", "frames", "mean_us",
-           "p50_us", "p99_us", "max_us", "resid_mm");
-    for (size_t i = 0; i < trials.size(); i++) {
-        const run_result *rs[2] = {&peer[i], &bc[i]};
-        const char *names[2] = {"simbody", bonecap_mode};
-        for (int k = 0; k < 2; k++)
-            printf("%-10s %-8s %7zu %10.2f %10.2f %10.2f %10.2f %11.4f\n", trials[i].name.c_str(),
-                   names[k], rs[k]->us.size(), rs[k]->mean, rs[k]->p50, rs[k]->p99, rs[k]->max,
-                   rs[k]->rms_mm);
-        printf("%-10s %-8s speed x%.1f (peer mean / bonecap mean), residual ratio %.3f "
-               "(bonecap / peer)\n",
-               trials[i].name.c_str(), "ratio", peer[i].mean / bc[i].mean,
-               bc[i].rms_mm / peer[i].rms_mm);
-        if (bc[i].bad || peer[i].bad)
-            printf(
-                "%-10s (observed samples without a finite model marker: peer %zu, bonecap %zu)\n",
-                trials[i].name.c_str(), peer[i].bad, bc[i].bad);
+    printf("\n%-10s %-11s %7s %10s %10s %10s %10s %10s %9s\n", "trial", "solver", "frames",
+           "mean_us", "p50_us", "p99_us", "max_us", "resid_mm", "off_range");
+    for (size_t i = 0; i < n; i++) {
+        const char *tn = trials[i].name.c_str();
+        print_row(tn, "simbody", peer[i]);
+        print_row(tn, "simbody_rom", peer_rom[i]);
+        print_row(tn, bonecap_mode, bc[i]);
+        printf("%-10s %-11s speed x%.1f (simbody mean / %s mean), residual ratio %.3f (%s / "
+               "simbody)\n",
+               tn, "ratio", peer[i].mean / bc[i].mean, bonecap_mode, bc[i].rms_mm / peer[i].rms_mm,
+               bonecap_mode);
+        if (bc[i].bad || peer[i].bad || peer_rom[i].bad)
+            printf("%-10s (observed samples without a finite model marker: simbody %zu, "
+                   "simbody_rom %zu, bonecap %zu)\n",
+                   tn, peer[i].bad, peer_rom[i].bad, bc[i].bad);
     }
-    printf("(frame 0, the cold start, is solved but not timed; resid_mm: RMS over all observed "
-           "marker samples)\n\n");
+    printf("(frame 0, the cold start, is solved but not timed; resid_mm: RMS over all observed\n"
+           " marker samples; simbody: no range bounds; simbody_rom: hinge/universal ranges as\n"
+           " Assembler::restrictQ; off_range: frames whose peer solution leaves a range of "
+           "motion)\n\n");
 
-    /* Headline: the first trial (make bench-peer puts the real one first). */
-    const char *bm = bonecap_mode;
-    printf("BENCH peer_us_mean %.2f us\n", peer[0].mean);
-    printf("BENCH peer_us_p99 %.2f us\n", peer[0].p99);
-    printf("BENCH peer_us_max %.2f us\n", peer[0].max);
-    printf("BENCH %s_us_mean %.2f us\n", bm, bc[0].mean);
-    printf("BENCH %s_us_p99 %.2f us\n", bm, bc[0].p99);
-    printf("BENCH %s_us_max %.2f us\n", bm, bc[0].max);
-    printf("BENCH peer_speed_ratio %.2f x\n", peer[0].mean / bc[0].mean);
-    printf("BENCH peer_residual_ratio %.4f ratio\n", bc[0].rms_mm / peer[0].rms_mm);
-    for (size_t i = 0; i < trials.size(); i++) {
-        const char *n = trials[i].name.c_str();
-        printf("BENCH peer_%s_us_mean %.2f us\n", n, peer[i].mean);
-        printf("BENCH peer_%s_us_p99 %.2f us\n", n, peer[i].p99);
-        printf("BENCH peer_%s_resid_mm %.4f mm\n", n, peer[i].rms_mm);
-        printf("BENCH %s_%s_us_mean %.2f us\n", bm, n, bc[i].mean);
-        printf("BENCH %s_%s_us_p99 %.2f us\n", bm, n, bc[i].p99);
-        printf("BENCH %s_%s_resid_mm %.4f mm\n", bm, n, bc[i].rms_mm);
-        printf("BENCH peer_%s_speed_ratio %.2f x\n", n, peer[i].mean / bc[i].mean);
-        printf("BENCH peer_%s_residual_ratio %.4f ratio\n", n, bc[i].rms_mm / peer[i].rms_mm);
+    /* Headline: the first trial (make bench-peer puts the real one first)
+     * against the unbounded peer, which converges best. */
+    print_bench("", bonecap_mode, peer[0], bc[0]);
+    for (size_t i = 0; i < n; i++) {
+        std::string pre = "_" + trials[i].name;
+        print_bench(pre.c_str(), bonecap_mode, peer[i], bc[i]);
+        printf("BENCH peer_rom_%s_us_mean %.2f us\n", trials[i].name.c_str(), peer_rom[i].mean);
+        printf("BENCH peer_rom_%s_resid_mm %.4f mm\n", trials[i].name.c_str(), peer_rom[i].rms_mm);
     }
     for (trial &t : trials)
         solver_subject_free(t.subj);
