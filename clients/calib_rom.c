@@ -34,7 +34,7 @@
 #define ROM_MAX_JOINTS 16
 
 typedef struct rom_opts {
-    const char *trial, *subject, *out, *joints, *verb;
+    const char *trial, *subject, *out, *joints;
     long frames[2];
     bool skid, quiet;
 } rom_opts;
@@ -76,7 +76,7 @@ static int parse_args(int argc, char **argv, rom_opts *o)
                   "trial\n",
         .col = 20,
         CLI_OPTS(opts),
-        .pos = {&o->verb, &o->trial},
+        .pos = {&o->trial},
     };
     int rc = cli_parse(&cmd, argc, argv);
     if (rc == CLI_EUNKNOWN)
@@ -310,7 +310,7 @@ static int do_joint(solver_subject *s, const rom_joint *j, const solver_pose *po
     double cw[3];
     vm_quat_rotate(cw, pbn->rest_q, r.c_parent);
     vm_add(cw, cw, pbn->rest_p);
-    double ac[3];
+    double ac[3] = {0, 0, 1};
     if (j->hinge) {
         if (vm_isfinite3(r.axis_child)) {
             vm_copy(ac, r.axis_child);
