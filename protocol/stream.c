@@ -533,7 +533,8 @@ int proto_frame_bin_decode(const uint8_t *buf, size_t len, proto_bin_frame *f, p
     if (hl > len)
         return bin_fail(err, PROTO_ETRUNC, len, "header longer than the message");
     uint8_t flags = buf[6];
-    if (flags & ~(PROTO_BIN_F_UNITS_M | PROTO_BIN_F_AXES_MASK | PROTO_BIN_F_LIVE))
+    if (flags &
+        ~(PROTO_BIN_F_UNITS_M | PROTO_BIN_F_AXES_MASK | PROTO_BIN_F_LIVE | PROTO_BIN_F_FILTERED))
         return bin_fail(err, PROTO_EFORMAT, 6, "unknown flag bits");
     unsigned axes = (flags & PROTO_BIN_F_AXES_MASK) >> 1;
     if (axes > 2)

@@ -168,6 +168,7 @@ int proto_skeleton_json(const proto_skeleton *sk, proto_units units, proto_axes 
 #define PROTO_BIN_F_UNITS_M 0x01u   /* positions in metres (else mm) */
 #define PROTO_BIN_F_AXES_MASK 0x06u /* proto_axes << 1 */
 #define PROTO_BIN_F_LIVE 0x08u      /* session/seq/timing fields are meaningful */
+#define PROTO_BIN_F_FILTERED 0x10u  /* poses One Euro filtered (?filter=oneeuro) */
 
 /* Bytes proto_frame_bin_encode writes for f. */
 size_t proto_frame_bin_size(const proto_frame *f);

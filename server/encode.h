@@ -75,7 +75,7 @@
 #define SRV_BUF_DGRAMS_MAX 64   /* datagrams in a UDP datagram set */
 /* Binary frame header flag (byte 6, docs/stream.md): the poses are the
  * filtered stream's. */
-#define SRV_BIN_F_FILTERED 0x10u
+#define SRV_BIN_F_FILTERED PROTO_BIN_F_FILTERED
 
 typedef struct srv_enc srv_enc;
 

@@ -473,7 +473,7 @@ static void test_binary_decode_rejects_truncation_and_corruption(void **state)
         {0, 'X', PROTO_EFORMAT, "bad magic (want \"BCF1\")"},
         {3, '2', PROTO_EUNSUP, "unsupported binary frame version"},
         {4, 80, PROTO_EFORMAT, "header length below 88"},
-        {6, 0x10, PROTO_EFORMAT, "unknown flag bits"},
+        {6, 0x20, PROTO_EFORMAT, "unknown flag bits"},
         {6, 0x06, PROTO_EFORMAT, "unknown axes"},
         {7, 1, PROTO_EFORMAT, "reserved byte not 0"},
         {83, 'x', PROTO_EFORMAT, "timecode not NUL-terminated"},
@@ -581,11 +581,11 @@ static int bin_bone0_x(const srv_buf *b, double *x, uint8_t *state1)
     assert_true(b->len <= sizeof tmp);
     memcpy(tmp, b->data, b->len);
     int flags = tmp[6];
-    tmp[6] &= (uint8_t)~SRV_BIN_F_FILTERED; /* the strict decoder predates the bit */
     proto_bin_subject subj[2];
     proto_bin_bone bones[4];
     proto_bin_frame d = {.max_subjects = 2, .subjects = subj, .max_bones = 4, .bones = bones};
     assert_int_equal(proto_frame_bin_decode(tmp, b->len, &d, NULL), 0);
+    assert_int_equal(d.flags, flags);
     assert_int_equal(d.nbones, 4);
     *x = bones[0].p[0];
     *state1 = bones[1].state;
