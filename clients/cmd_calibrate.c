@@ -19,6 +19,7 @@
 #include <sys/stat.h>
 
 #include "clients/cli_args.h"
+#include "clients/calib_rom.h"
 #include "clients/cmd.h"
 #include "clients/mri_cmds.h"
 #include "clients/static_input.h"
@@ -83,7 +84,8 @@ static int parse_args(int argc, char **argv, cal_opts *o)
     if (rc != 0)
         return rc;
     if (!o->verb || (strcmp(o->verb, "static") && strcmp(o->verb, "generic"))) {
-        fprintf(stderr, "bonecap calibrate: expected 'static', 'generic', 'mri' or 'twist'\n");
+        fprintf(stderr,
+                "bonecap calibrate: expected 'static', 'generic', 'rom', 'mri' or 'twist'\n");
         cli_usage(&cmd, stderr);
         return CLI_EUSAGE;
     }
@@ -395,6 +397,8 @@ int cmd_calibrate(int argc, char **argv)
         return calib_mri_main(argc - 1, argv + 1);
     if (argc >= 2 && !strcmp(argv[1], "twist"))
         return calib_twist_main(argc - 1, argv + 1);
+    if (argc >= 2 && !strcmp(argv[1], "rom"))
+        return calib_rom_main(argc - 1, argv + 1);
     cal_opts o;
     int rc = parse_args(argc, argv, &o);
     if (rc != 0)

@@ -13,7 +13,7 @@ static const struct {
 } cmds[] = {
     {"c3d", cmd_c3d, "c3d info FILE | c3d dump FILE [--frames A:B]   inspect a C3D/TRC recording"},
     {"calibrate", cmd_calibrate,
-     "calibrate static TRIAL.c3d [...] -o subject.json   build a subject"},
+     "calibrate static|generic|rom|mri|twist ... -o subject.json   build a subject"},
     {"solve", cmd_solve, "solve TRIAL.c3d --subject S.json [...]   bone poses for every frame"},
     {"replay", cmd_replay,
      "replay TRIAL.c3d --to HOST:PORT [--speed X] [--loop] [...]   recording as a live UDP feed"},
