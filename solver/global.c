@@ -34,13 +34,19 @@
 #include "solver/vecmath.h"
 
 #include <stdbool.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
 /* Largest rotation (rad) a prediction may extrapolate (as the local mode). */
 #define GLOBAL_PREDICT_MAX_ANGLE (0.5 * M_PI)
-/* Cold start: at least this many iterations, the first half unweighted. */
+/* Cold start: at least this many iterations, the first GLOBAL_COLD_PLAIN
+ * unweighted (the Cauchy loss alone holds outliers: nothing is known yet
+ * to reject them against). */
 #define GLOBAL_COLD_ITER 40
+#define GLOBAL_COLD_PLAIN 5
+/* Iterations of each proximal-to-distal stage of a cold start. */
+#define GLOBAL_COLD_STAGE 6
 /* A marker farther than GLOBAL_REJECT robust scales from the skeleton gets
  * no weight at all (a swapped or mislabelled marker whose bone has nothing
  * else to hold it would still creep towards it under the Cauchy weight
@@ -48,6 +54,14 @@
  * cold start from this many robust iterations on. */
 #define GLOBAL_REJECT_ITER 2
 #define GLOBAL_REJECT 4.0
+#define GLOBAL_REJECT_MED 4.0
+/* A marker rejected this many frames in a row is taken again, unweighted
+ * (plain least squares) until it agrees: persistent disagreement means the
+ * skeleton, not the label, is wrong, and the flat tail of the Cauchy loss
+ * would pull the skeleton back too slowly. */
+#define GLOBAL_READMIT 3
+/* Largest rotation (rad) of any coordinate in one step. */
+#define GLOBAL_MAX_ROT_STEP 0.2
 /* Rejected steps in a row before an iteration gives up. */
 #define GLOBAL_MAX_REJECT 6
 /* Damping bounds (relative to the diagonal). */
@@ -82,6 +96,9 @@ struct solver_global {
     int *chstart, *chcount, *chidx;
     int maxch;
     int *cbone; /* [nc] bone of coordinate k */
+    int *depth; /* [nb] 0 for the root, parent's + 1 */
+    int maxdepth;
+    int stage; /* coordinates of bones deeper than this are held (cold start) */
 
     /* State (current) and its saved copy (the last accepted point). */
     double *jq, *jq_s;   /* [nb][4] */
@@ -99,6 +116,8 @@ struct solver_global {
     bool *pred;             /* [nb] coordinates predicted this frame */
     bool *cut;              /* [nm] marker rejected this iteration */
     int *keep;              /* [nb] markers not rejected in bone b's subtree */
+    double *e2s;            /* [nm] squared residuals, scratch for the median */
+    int *ncut;              /* [nm] consecutive frames the marker ended rejected */
     double *res;            /* [nm][3] residuals of visible markers */
     double *wr;             /* [nm] robust weights */
     double *H, *A, *gv, *d; /* nc*nc, nc*nc, nc, nc */
@@ -139,6 +158,7 @@ void solver_global_free(solver_global *g)
     free(g->chcount);
     free(g->chidx);
     free(g->cbone);
+    free(g->depth);
     free(g->jq);
     free(g->jq_s);
     free(g->ang);
@@ -151,6 +171,8 @@ void solver_global_free(solver_global *g)
     free(g->pred);
     free(g->cut);
     free(g->keep);
+    free(g->e2s);
+    free(g->ncut);
     free(g->res);
     free(g->wr);
     free(g->H);
@@ -296,12 +318,45 @@ static void fk(solver_global *g)
     }
 }
 
+/* k-th smallest of x[0..n) (reorders x; quickselect, no allocation). */
+static double select_kth(double *x, size_t n, size_t k)
+{
+    size_t lo = 0, hi = n - 1;
+    while (lo < hi) {
+        double piv = x[lo + (hi - lo) / 2];
+        size_t i = lo, j = hi;
+        while (i <= j) {
+            while (x[i] < piv)
+                i++;
+            while (x[j] > piv)
+                j--;
+            if (i <= j) {
+                double t = x[i];
+                x[i] = x[j];
+                x[j] = t;
+                i++;
+                if (j == 0)
+                    break;
+                j--;
+            }
+        }
+        if (k <= j)
+            hi = j;
+        else if (k >= i)
+            lo = i;
+        else
+            break;
+    }
+    return x[k];
+}
+
 /* Residuals of the visible markers under the current kinematics; returns
  * the (robust, when c > 0) cost over the markers not cut. reweight: refresh
  * the robust weights and, when cut, the set of rejected markers (those
- * beyond GLOBAL_REJECT c, except that the visible markers below a bone's
- * parent are never all rejected: a whole limb off its prediction is lost
- * tracking to recover from, not a labelling error). */
+ * beyond GLOBAL_REJECT c and GLOBAL_REJECT_MED times the frame's median
+ * residual, except that two or more visible markers below a bone's parent
+ * are never all rejected: a whole limb off its prediction is lost tracking
+ * to recover from, not a labelling error). */
 static double residuals(solver_global *g, const double *xyz, double c, bool reweight, bool cut)
 {
     const solver_subject *s = g->subj;
@@ -315,11 +370,21 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
         vm_sub(r, x, xyz + 3 * m);
     }
     if (reweight) {
+        /* The threshold grows with the frame's median residual: when the
+         * whole skeleton is off its prediction nothing is an outlier. */
+        if (cut && c > 0 && g->nvis > 0) {
+            for (size_t v = 0; v < g->nvis; v++) {
+                const double *r = g->res + 3 * (size_t)g->vis[v];
+                g->e2s[v] = vm_dot(r, r);
+            }
+            double med = select_kth(g->e2s, g->nvis, g->nvis / 2);
+            t2 = fmax(t2, GLOBAL_REJECT_MED * GLOBAL_REJECT_MED * med);
+        }
         memset(g->keep, 0, g->nb * sizeof *g->keep);
         for (size_t v = 0; v < g->nvis; v++) {
             size_t m = (size_t)g->vis[v];
             double e2 = vm_dot(g->res + 3 * m, g->res + 3 * m);
-            g->cut[m] = cut && c > 0 && e2 > t2;
+            g->cut[m] = cut && c > 0 && e2 > t2 && g->ncut[m] < GLOBAL_READMIT;
             if (!g->cut[m])
                 for (int b = s->markers[m].bone; b >= 0; b = s->bones[b].parent)
                     g->keep[b]++;
@@ -327,7 +392,7 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
         for (size_t v = 0; v < g->nvis; v++) {
             size_t m = (size_t)g->vis[v];
             int b = s->markers[m].bone, a = s->bones[b].parent >= 0 ? s->bones[b].parent : b;
-            if (g->cut[m] && g->keep[a] == 0)
+            if (g->cut[m] && g->keep[a] == 0 && g->subvis[a] >= 2)
                 g->cut[m] = false;
         }
     }
@@ -341,7 +406,7 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
                 g->wr[m] = 0;
             continue;
         }
-        if (c > 0) {
+        if (c > 0 && g->ncut[m] < GLOBAL_READMIT) {
             cost += mk->weight * 0.5 * c2 * log1p(e2 / c2);
             if (reweight)
                 g->wr[m] = 1.0 / (1.0 + e2 / c2);
@@ -402,9 +467,10 @@ static bool solve_step(solver_global *g, double lambda)
             dmax = g->H[i * n + i];
     double eps = 1e-9 * dmax + 1e-12;
     for (size_t i = 0; i < n; i++) {
+        bool held = g->depth[g->cbone[i]] > g->stage;
         for (size_t j = 0; j < i; j++)
-            g->A[i * n + j] = g->H[i * n + j];
-        g->A[i * n + i] = g->H[i * n + i] * (1 + lambda) + eps;
+            g->A[i * n + j] = held || g->depth[g->cbone[j]] > g->stage ? 0.0 : g->H[i * n + j];
+        g->A[i * n + i] = held ? 1.0 : g->H[i * n + i] * (1 + lambda) + eps;
     }
     for (size_t j = 0; j < n; j++) {
         double *Aj = g->A + j * n;
@@ -426,7 +492,7 @@ static bool solve_step(solver_global *g, double lambda)
     /* L y = -g, then L^T d = y. */
     for (size_t i = 0; i < n; i++) {
         const double *Ai = g->A + i * n;
-        double sum = -g->gv[i];
+        double sum = g->depth[g->cbone[i]] > g->stage ? 0.0 : -g->gv[i];
         for (size_t k = 0; k < i; k++)
             sum -= Ai[k] * g->d[k];
         g->d[i] = sum / Ai[i];
@@ -466,10 +532,24 @@ static void quat_step(double q[4], const double v[3])
 /* State = saved state + d, projected. Returns max |d|. */
 static double apply_step(solver_global *g)
 {
-    double dmax = 0;
-    for (size_t k = 0; k < g->nc; k++)
+    double dmax = 0, rmax = 0;
+    for (size_t k = 0; k < g->nc; k++) {
         if (fabs(g->d[k]) > dmax)
             dmax = fabs(g->d[k]);
+        int b = g->cbone[k];
+        bool trans = g->gb[b].type == SOLVER_JOINT_FREE && (int)k - g->gb[b].c0 < 3;
+        if (!trans && fabs(g->d[k]) > rmax)
+            rmax = fabs(g->d[k]);
+    }
+    /* Trust region: near a singular configuration (e.g. a two-axis joint
+     * under one marker) the Gauss-Newton step can leap to the other branch
+     * of solutions; shorter steps stay on the branch being tracked. */
+    if (rmax > GLOBAL_MAX_ROT_STEP) {
+        double f = GLOBAL_MAX_ROT_STEP / rmax;
+        for (size_t k = 0; k < g->nc; k++)
+            g->d[k] *= f;
+        dmax *= f;
+    }
     restore_state(g);
     for (size_t b = 0; b < g->nb; b++) {
         const gbone *j = &g->gb[b];
@@ -607,6 +687,8 @@ void solver_global_reset(solver_global *g)
         g->err[b] = 0;
         g->used[b] = 0;
     }
+    memset(g->ncut, 0, (g->nm ? g->nm : 1) * sizeof *g->ncut);
+    memset(g->cut, 0, (g->nm ? g->nm : 1) * sizeof *g->cut);
     vm_copy(g->rootp, g->subj->bones[0].rest_p);
     g->warm = false;
     g->have_t = false;
@@ -651,6 +733,7 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->rel_R = calloc(9 * nb, sizeof *g->rel_R);
     g->chstart = calloc(nb, sizeof *g->chstart);
     g->chcount = calloc(nb, sizeof *g->chcount);
+    g->depth = calloc(nb, sizeof *g->depth);
     g->jq = calloc(4 * nb, sizeof *g->jq);
     g->jq_s = calloc(4 * nb, sizeof *g->jq_s);
     g->ang = calloc(2 * nb, sizeof *g->ang);
@@ -662,6 +745,8 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->pred = calloc(nb, sizeof *g->pred);
     g->cut = calloc(nm ? nm : 1, sizeof *g->cut);
     g->keep = calloc(nb, sizeof *g->keep);
+    g->e2s = calloc(nm ? nm : 1, sizeof *g->e2s);
+    g->ncut = calloc(nm ? nm : 1, sizeof *g->ncut);
     g->res = calloc(3 * (nm ? nm : 1), sizeof *g->res);
     g->wr = calloc(nm ? nm : 1, sizeof *g->wr);
     g->st = calloc(nb, sizeof *g->st);
@@ -672,10 +757,10 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->pa = calloc(3 * (nm ? nm : 1), sizeof *g->pa);
     g->pb = calloc(3 * (nm ? nm : 1), sizeof *g->pb);
     g->pw = calloc(nm ? nm : 1, sizeof *g->pw);
-    if (!g->gb || !g->rel_R || !g->chstart || !g->chcount || !g->jq || !g->jq_s || !g->ang ||
-        !g->ang_s || !g->R || !g->p || !g->vis || !g->subvis || !g->pred || !g->cut || !g->keep ||
-        !g->res || !g->wr || !g->st || !g->err || !g->used || !g->hist || !g->rwork || !g->pa ||
-        !g->pb || !g->pw)
+    if (!g->gb || !g->rel_R || !g->chstart || !g->chcount || !g->depth || !g->jq || !g->jq_s ||
+        !g->ang || !g->ang_s || !g->R || !g->p || !g->vis || !g->subvis || !g->pred || !g->cut ||
+        !g->keep || !g->e2s || !g->ncut || !g->res || !g->wr || !g->st || !g->err || !g->used ||
+        !g->hist || !g->rwork || !g->pa || !g->pb || !g->pw)
         goto fail;
 
     /* Coordinates, bones in order; joint tables. */
@@ -700,6 +785,12 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
         vm_quat_to_mat(g->rel_R + 9 * i, q);
     }
     g->nc = nc;
+    for (size_t i = 1; i < nb; i++) {
+        g->depth[i] = g->depth[s->bones[i].parent] + 1;
+        if (g->depth[i] > g->maxdepth)
+            g->maxdepth = g->depth[i];
+    }
+    g->stage = INT32_MAX;
     for (size_t k = 0; k < nm; k++)
         for (int b = s->markers[k].bone; b >= 0; b = s->bones[b].parent)
             g->gb[b].has_markers = true;
@@ -823,6 +914,7 @@ static void gather(solver_global *g, const double *xyz)
 {
     const solver_subject *s = g->subj;
     memset(g->subvis, 0, g->nb * sizeof *g->subvis);
+    memset(g->cut, 0, g->nm * sizeof *g->cut);
     g->nvis = 0;
     for (size_t m = 0; m < g->nm; m++) {
         if (!vm_isfinite3(xyz + 3 * m))
@@ -842,6 +934,20 @@ static void finish_frame(solver_global *g, double t_s, solver_global_stats *st, 
     size_t used = 0;
     memset(g->err, 0, g->nb * sizeof *g->err);
     memset(g->used, 0, g->nb * sizeof *g->used);
+    /* Frames in a row each marker ended beyond the rejection threshold
+     * (rejected or, once taken again, still disagreeing). */
+    double t2 = GLOBAL_REJECT * GLOBAL_REJECT * g->o.huber_mm * g->o.huber_mm;
+    for (size_t m = 0; m < g->nm; m++)
+        if (!g->cut[m])
+            g->ncut[m] = 0;
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        const double *r = g->res + 3 * m;
+        if (g->cut[m] || vm_dot(r, r) > t2)
+            g->ncut[m]++;
+        else
+            g->ncut[m] = 0;
+    }
     for (size_t v = 0; v < g->nvis; v++) {
         size_t m = (size_t)g->vis[v];
         const double *r = g->res + 3 * m;
@@ -897,8 +1003,14 @@ int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_
         fk(g);
     } else if (!g->warm || g->subvis[0] == 0) {
         cold_start(g, xyz);
+        /* Proximal to distal: the root first, then one level of joints
+         * more each stage, so distal joints do not leap to their range
+         * corners while the body is still far from its markers. */
+        for (g->stage = 0; g->stage < g->maxdepth; g->stage++)
+            iters += lm(g, xyz, GLOBAL_COLD_STAGE, GLOBAL_COLD_STAGE / 2, GLOBAL_COLD_STAGE, &cost);
+        g->stage = INT32_MAX;
         int n = g->o.max_iter * 5 > GLOBAL_COLD_ITER ? g->o.max_iter * 5 : GLOBAL_COLD_ITER;
-        iters = lm(g, xyz, n, n / 2, n, &cost);
+        iters += lm(g, xyz, n, 0, n / 2, &cost);
         g->warm = true;
     } else {
         /* Warm start: the last solution moved on by its last velocity. */
