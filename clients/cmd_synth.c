@@ -70,6 +70,14 @@ static int parse_args(int argc, char **argv, synth_opts *o)
         {"--skid-mm", "Y", CLI_DOUBLE, &o->cfg.skid_mm, .lo = 0, .hi = 200, .bad = nan_msg,
          .bad_range = "must be in [0, 200] mm, got %s",
          .help = "largest soft-tissue marker displacement (default 0)"},
+        {"--skid-min-mm", "Y", CLI_DOUBLE, &o->cfg.skid_min_mm, .lo = 0, .hi = 200, .bad = nan_msg,
+         .bad_range = "must be in [0, 200] mm, got %s",
+         .help = "smallest per-segment skid, <= --skid-mm (default 0: the role\n"
+                 "factors alone; 5 with --skid-mm 15 gives 5-15 mm, thigh largest)"},
+        {"--mislabel", "F", CLI_DOUBLE, &o->cfg.mislabel, .lo = 0, .hi = 0.5, .bad = nan_msg,
+         .bad_range = "must be a fraction in [0, 0.5], got %s",
+         .help = "fraction of visible samples swapped with the nearest other\n"
+                 "marker of the frame (default 0)"},
         {"--occlude", "P", CLI_DOUBLE, &o->cfg.occlude, .lo = 0, .hi = 1, .hi_open = true,
          .bad = nan_msg, .bad_range = "must be a probability in [0, 1), got %s",
          .help = "probability that a marker sample is missing, [0, 1) (default 0)"},
@@ -103,6 +111,11 @@ static int parse_args(int argc, char **argv, synth_opts *o)
     if (missing) {
         fprintf(stderr, "bonecap synth: %s is required\n", missing);
         cli_usage(&cmd, stderr);
+        return CLI_EUSAGE;
+    }
+    if (o->cfg.skid_min_mm > o->cfg.skid_mm) {
+        fprintf(stderr, "bonecap synth: --skid-min-mm %g exceeds --skid-mm %g\n",
+                o->cfg.skid_min_mm, o->cfg.skid_mm);
         return CLI_EUSAGE;
     }
     return 0;

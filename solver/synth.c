@@ -79,7 +79,9 @@ struct solver_synth {
     /* per-frame state */
     size_t frame;
     rng rng;
+    rng mrng;            /* mislabel draws (a separate stream) */
     bool *missing;       /* [nmarkers] occlusion chain state */
+    bool *swapped;       /* [nmarkers] mislabel scratch */
     double (*rotvec)[3]; /* [nbones] joint rotation vectors of this frame */
     solver_pose *poses;  /* [nbones] scratch when the caller passes no truth */
 };
@@ -201,6 +203,10 @@ int solver_synth_config_check(const solver_synth_config *cfg, const char **why)
         msg = "occlude: must be in [0, 1)";
     else if (!(cfg->occlude_run >= 0 && isfinite(cfg->occlude_run)))
         msg = "occlude_run: must be finite and >= 0";
+    else if (!(cfg->mislabel >= 0 && cfg->mislabel <= 0.5))
+        msg = "mislabel: must be in [0, 0.5]";
+    else if (!(cfg->skid_min_mm >= 0 && cfg->skid_min_mm <= cfg->skid_mm))
+        msg = "skid_min_mm: must be in [0, skid_mm]";
     if (msg) {
         if (why)
             *why = msg;
@@ -741,6 +747,8 @@ static void setup_skid(solver_synth *sy)
         rng_unit(&r, sm->u);
         rng_unit(&r, sm->a);
         sm->k = sy->cfg.skid_mm * role_skid[sy->bones[b].role];
+        if (sm->k < sy->cfg.skid_min_mm)
+            sm->k = sy->cfg.skid_min_mm;
         sm->njoints = 0;
         double wsum = 0;
         /* candidate joints: own (not for the root) and the children's, each
@@ -793,6 +801,7 @@ void solver_synth_free(solver_synth *sy)
     free(sy->bones);
     free(sy->markers);
     free(sy->missing);
+    free(sy->swapped);
     free(sy->rotvec);
     free(sy->poses);
     free(sy);
@@ -804,6 +813,7 @@ void solver_synth_reset(solver_synth *sy)
         return;
     sy->frame = 0;
     rng_seed(&sy->rng, sy->cfg.seed);
+    rng_seed(&sy->mrng, sy->cfg.seed ^ 0x6d69736c6162656cull);
     /* start each occlusion chain in its stationary distribution */
     for (size_t m = 0; m < sy->subject->nmarkers; m++) {
         double u = rng_uniform(&sy->rng); /* drawn even when unused: see next() */
@@ -831,9 +841,10 @@ int solver_synth_new(const solver_subject *subject, const solver_synth_config *c
     sy->bones = calloc(nb, sizeof *sy->bones);
     sy->markers = calloc(nm ? nm : 1, sizeof *sy->markers);
     sy->missing = calloc(nm ? nm : 1, sizeof *sy->missing);
+    sy->swapped = calloc(nm ? nm : 1, sizeof *sy->swapped);
     sy->rotvec = calloc(nb, sizeof *sy->rotvec);
     sy->poses = calloc(nb, sizeof *sy->poses);
-    if (!sy->bones || !sy->markers || !sy->missing || !sy->rotvec || !sy->poses)
+    if (!sy->bones || !sy->markers || !sy->missing || !sy->swapped || !sy->rotvec || !sy->poses)
         goto fail;
 
     /* walking direction: the root's anterior axis made horizontal */
@@ -886,6 +897,38 @@ int solver_synth_pose_at(const solver_synth *sy, double t_s, solver_pose *truth)
     return 0;
 }
 
+/* Swaps about a fraction cfg.mislabel of the visible samples in pairs of
+ * nearest neighbours (synth.h). One draw per marker, whatever happens. */
+static void mislabel(solver_synth *sy, double *xyz)
+{
+    size_t nm = sy->subject->nmarkers;
+    memset(sy->swapped, 0, nm * sizeof *sy->swapped);
+    for (size_t m = 0; m < nm; m++) {
+        double u = rng_uniform(&sy->mrng);
+        if (sy->swapped[m] || !isfinite(xyz[3 * m]) || !(u < sy->cfg.mislabel / 2))
+            continue;
+        size_t best = nm;
+        double bd = INFINITY;
+        for (size_t n = 0; n < nm; n++) {
+            if (n == m || sy->swapped[n] || !isfinite(xyz[3 * n]))
+                continue;
+            double d = vm_dist(xyz + 3 * m, xyz + 3 * n);
+            if (d < bd) {
+                bd = d;
+                best = n;
+            }
+        }
+        if (best == nm)
+            continue;
+        for (int k = 0; k < 3; k++) {
+            double t = xyz[3 * m + k];
+            xyz[3 * m + k] = xyz[3 * best + k];
+            xyz[3 * best + k] = t;
+        }
+        sy->swapped[m] = sy->swapped[best] = true;
+    }
+}
+
 int solver_synth_next(solver_synth *sy, double *xyz, solver_pose *truth)
 {
     if (!sy || !xyz)
@@ -925,6 +968,8 @@ int solver_synth_next(solver_synth *sy, double *xyz, solver_pose *truth)
         o[2] += sd * n2;
         poses[mk->bone].markers++;
     }
+    if (sy->cfg.mislabel > 0)
+        mislabel(sy, xyz);
     sy->frame++;
     return 0;
 }

@@ -31,7 +31,10 @@
  * 0.5 pelvis, trunk and unknown bones, 0.3 foot, toes, hand and clavicle,
  * 0.2 head and neck. Hence |skid_m| <= k_role * skid_mm <= skid_mm, the
  * skid is a smooth function of the joint angles, zero at rest and zero when
- * skid_mm is 0.
+ * skid_mm is 0. With skid_min_mm > 0 the per-segment scale k_role * skid_mm
+ * is raised to at least skid_min_mm (skid_mm 15, skid_min_mm 5: femur 15,
+ * humerus 12, tibia and forearm 9, pelvis and trunk 7.5, foot, hand, head
+ * 5 mm), so the segments range from skid_min_mm to skid_mm, thigh largest.
  *
  * Noise: each coordinate of each visible sample gets N(0, noise_mm^2).
  * Occlusion: per marker, a two-state Markov chain whose stationary missing
@@ -39,6 +42,14 @@
  * missing independently with probability occlude; with a longer
  * occlude_run (mean length of a missing run, frames) the misses come in
  * runs of that mean length at the same overall rate.
+ *
+ * Mislabels: with mislabel > 0, after noise and occlusion each visible
+ * sample, in marker order, starts a swap with probability mislabel / 2: it
+ * trades positions with the nearest other visible sample of the frame not
+ * yet swapped (a labeller confusing neighbours), so about a fraction
+ * mislabel of the visible samples carry another marker's position. The
+ * draws come from a second PRNG stream, so noise and occlusion are the same
+ * with or without mislabels.
  *
  * Pure: no I/O, no globals, no clocks. The same subject, config and seed
  * give the same bits. All memory is allocated by solver_synth_new().
@@ -74,9 +85,12 @@ typedef struct solver_synth_config {
     double occlude;     /* probability that a sample is missing, [0, 1) */
     double occlude_run; /* mean missing-run length in frames, >= 0 (0: independent) */
     uint64_t seed;
+    double mislabel;    /* fraction of visible samples swapped with a neighbour, [0, 0.5] */
+    double skid_min_mm; /* floor of the per-segment skid scale, [0, skid_mm] (0: none) */
 } solver_synth_config;
 
-/* Defaults: walk, 100 Hz, no noise, no skid, no occlusion, seed 1. */
+/* Defaults: walk, 100 Hz, no noise, no skid, no occlusion, seed 1, no
+ * mislabels, no skid floor. */
 void solver_synth_config_init(solver_synth_config *cfg);
 
 /* Checks a config. Returns 0, or SOLVER_EINVAL with a static message naming
