@@ -30,6 +30,8 @@
  * both the "previous rotation" of step 3 and the frozen pose of a lost bone.
  */
 #include "solve.h"
+#include "global.h"
+#include "skid.h"
 #include "twist.h"
 #include "vecmath.h"
 
@@ -54,6 +56,15 @@ typedef struct solver_hist {
 struct solver {
     const solver_subject *subj; /* borrowed */
     size_t nb, nm;
+    solver_global *glob; /* global mode: every frame goes to it */
+    solver_skid *skid;   /* skin-skid laws, NULL when the subject has none */
+    int skid_passes;     /* 1: laws at the previous frame's angles; 2: again at this frame's */
+    double *mpos;        /* [nm][3] bone-local marker positions used this frame */
+    solver_pose *prev;   /* [nb] last frame's output (the skid laws' angles) */
+    /* Global mode with skid laws: the subject as the global solver sees it,
+     * a shallow copy whose own marker table takes mpos every frame. */
+    solver_subject gsubj;
+    solver_marker *gmarkers; /* [nm] */
 
     int *mstart, *mcount, *midx; /* own markers of bone i: midx[mstart[i]..+mcount[i]) */
     int *cstart, *ccount, *cidx; /* children of bone i, the same way */
@@ -77,6 +88,12 @@ struct solver {
     double last_t;
     bool have_t;
     const double *xyz; /* this frame's markers, during solver_solve */
+
+    /* Snapshot of the per-bone state before a frame (second skid pass). */
+    double *R_s, *p_s, *q_s, *err_s;
+    solver_state *st_s;
+    int *used_s;
+    solver_hist *hist_s;
 
     /* Per-bone scratch, maxpts points. */
     size_t maxpts;
@@ -104,10 +121,28 @@ static void set_rest(solver *s, size_t i)
     vm_quat_canon(s->q + 4 * i);
 }
 
+/* The skid laws' angles start at rest (every joint angle 0). */
+static void prev_rest(solver *s)
+{
+    for (size_t i = 0; i < s->nb; i++) {
+        const solver_bone *b = &s->subj->bones[i];
+        solver_pose *o = &s->prev[i];
+        memset(o, 0, sizeof *o);
+        vm_copy(o->p, b->rest_p);
+        memcpy(o->q, b->rest_q, sizeof o->q);
+        memcpy(o->q_rel, b->parent < 0 ? b->rest_q : b->rest_q_rel, sizeof o->q_rel);
+        vm_quat_canon(o->q);
+        vm_quat_canon(o->q_rel);
+        o->state = SOLVER_LOST;
+    }
+}
+
 void solver_reset(solver *s)
 {
     if (!s)
         return;
+    solver_global_reset(s->glob);
+    prev_rest(s);
     for (size_t i = 0; i < s->nb; i++) {
         s->hist[i].n = 0;
         set_rest(s, i);
@@ -148,13 +183,128 @@ void solver_free(solver *s)
     free(s->pw);
     free(s->pidx);
     free(s->work);
+    free(s->mpos);
+    free(s->prev);
+    free(s->R_s);
+    free(s->p_s);
+    free(s->q_s);
+    free(s->err_s);
+    free(s->st_s);
+    free(s->used_s);
+    free(s->hist_s);
+    solver_skid_free(s->skid);
+    solver_global_free(s->glob);
+    free(s->gmarkers);
     free(s);
+}
+
+void solver_opts_init(solver_opts *o)
+{
+    if (!o)
+        return;
+    o->mode = NULL;
+    o->skid = -1;
+    o->skid_passes = 1;
+}
+
+const char *solver_mode(const solver *s) { return s && s->glob ? "global" : "local"; }
+
+size_t solver_skid_markers(const solver *s)
+{
+    return s && s->skid ? solver_skid_count(s->skid) : 0;
+}
+
+/* Roll marker of bone i at rest, in this bone's frame: R_rest^T (m_rest -
+ * rest_p), with m_rest from the rest pose of the marker's own bone and the
+ * marker's bone-local position of this frame (mpos). */
+static void roll_rest_update(solver *s, size_t i)
+{
+    const solver_subject *subject = s->subj;
+    const solver_bone *b = &subject->bones[i];
+    if (b->roll_ref < 0)
+        return;
+    const solver_marker *m = &subject->markers[b->roll_ref];
+    const solver_bone *mb = &subject->bones[m->bone];
+    double w[3], d[3];
+    vm_mat_mulv(w, s->rest_R + 9 * (size_t)m->bone, s->mpos + 3 * (size_t)b->roll_ref);
+    vm_add(w, w, mb->rest_p);
+    vm_sub(d, w, b->rest_p);
+    vm_mat_tmulv(s->roll_rest + 3 * i, s->rest_R + 9 * i, d);
 }
 
 int solver_new(const solver_subject *subject, solver **out)
 {
+    return solver_new_opts(subject, NULL, out);
+}
+
+/* Which mode: 1 global, 0 local, -1 neither. */
+static int mode_of(const solver_subject *subject, const solver_opts *o)
+{
+    const char *m = o->mode ? o->mode : subject->mode;
+    if (strcmp(m, "global") == 0)
+        return 1;
+    return strcmp(m, "local") == 0 || (!o->mode && m[0] == '\0') ? 0 : -1;
+}
+
+/* Skid laws, the marker positions they drive, the last frame's poses and
+ * the snapshot of the second pass; global mode last. */
+static int new_modes(solver *s, const solver_opts *o, int global)
+{
+    const solver_subject *subject = s->subj;
+    size_t nb = s->nb, nm = s->nm;
+    s->skid_passes = o->skid_passes;
+    s->mpos = calloc(3 * (nm ? nm : 1), sizeof *s->mpos);
+    s->prev = calloc(nb, sizeof *s->prev);
+    s->R_s = calloc(9 * nb, sizeof *s->R_s);
+    s->p_s = calloc(3 * nb, sizeof *s->p_s);
+    s->q_s = calloc(4 * nb, sizeof *s->q_s);
+    s->err_s = calloc(nb, sizeof *s->err_s);
+    s->st_s = calloc(nb, sizeof *s->st_s);
+    s->used_s = calloc(nb, sizeof *s->used_s);
+    s->hist_s = calloc(nb, sizeof *s->hist_s);
+    if (!s->mpos || !s->prev || !s->R_s || !s->p_s || !s->q_s || !s->err_s || !s->st_s ||
+        !s->used_s || !s->hist_s)
+        return SOLVER_ENOMEM;
+    for (size_t k = 0; k < nm; k++)
+        vm_copy(s->mpos + 3 * k, subject->markers[k].pos);
+    if (o->skid != 0) {
+        int r = solver_skid_new(subject, &s->skid, NULL);
+        if (r < 0)
+            return r;
+        if (solver_skid_count(s->skid) == 0) {
+            solver_skid_free(s->skid);
+            s->skid = NULL;
+        }
+    }
+    if (!global)
+        return SOLVER_OK;
+    const solver_subject *gs = subject;
+    if (s->skid) {
+        /* global.h has no per-frame marker position input: the global
+         * solver reads the borrowed subject's marker table every frame, so
+         * it gets a copy whose positions this solver rewrites. */
+        s->gmarkers = calloc(nm ? nm : 1, sizeof *s->gmarkers);
+        if (!s->gmarkers)
+            return SOLVER_ENOMEM;
+        if (nm)
+            memcpy(s->gmarkers, subject->markers, nm * sizeof *s->gmarkers);
+        s->gsubj = *subject;
+        s->gsubj.markers = s->gmarkers;
+        gs = &s->gsubj;
+    }
+    return solver_global_new(gs, NULL, &s->glob);
+}
+
+int solver_new_opts(const solver_subject *subject, const solver_opts *opts, solver **out)
+{
+    solver_opts def;
+    solver_opts_init(&def);
+    const solver_opts *o = opts ? opts : &def;
     if (!subject || !out || !subject->bones || subject->nbones == 0 ||
-        (subject->nmarkers && !subject->markers))
+        (subject->nmarkers && !subject->markers) || o->skid_passes < 1 || o->skid_passes > 2)
+        return SOLVER_EINVAL;
+    int global = mode_of(subject, o);
+    if (global < 0)
         return SOLVER_EINVAL;
     size_t nb = subject->nbones, nm = subject->nmarkers;
     /* The per-frame loop relies on these; subject_finish checks them too. */
@@ -254,19 +404,16 @@ int solver_new(const solver_subject *subject, solver **out)
         vm_quat_canon(q);
         vm_quat_to_mat(s->rel_R + 9 * i, q);
     }
-    /* Roll marker at rest, in this bone's frame: R_rest^T (m_rest - rest_p),
-     * with m_rest from the rest pose of the marker's own bone. */
+    rc = new_modes(s, o, global);
+    if (rc < 0)
+        goto fail;
+    rc = SOLVER_ENOMEM;
     for (size_t i = 0; i < nb; i++) {
         const solver_bone *b = &subject->bones[i];
         if (b->roll_ref < 0)
             continue;
         const solver_marker *m = &subject->markers[b->roll_ref];
-        const solver_bone *mb = &subject->bones[m->bone];
-        double w[3], d[3];
-        vm_mat_mulv(w, s->rest_R + 9 * (size_t)m->bone, m->pos);
-        vm_add(w, w, mb->rest_p);
-        vm_sub(d, w, b->rest_p);
-        vm_mat_tmulv(s->roll_rest + 3 * i, s->rest_R + 9 * i, d);
+        roll_rest_update(s, i);
         /* A descendant: the joint flexes about the local z of the child on
          * the way down, which in this bone's frame is rel_R(child) z. */
         for (int c = m->bone, a = subject->bones[c].parent; a >= 0;
@@ -322,7 +469,7 @@ static void joint_world(const solver *s, size_t i, double out[3])
     int am = b->anchor_marker;
     if (am >= 0 && s->xyz && vm_isfinite3(s->xyz + 3 * (size_t)am)) {
         double pred[3], dev[3];
-        vm_mat_mulv(pred, Rp, s->subj->markers[am].pos);
+        vm_mat_mulv(pred, Rp, s->mpos + 3 * (size_t)am);
         vm_add(pred, pred, pp);
         vm_sub(dev, s->xyz + 3 * (size_t)am, pred);
         vm_add(out, out, dev);
@@ -593,7 +740,7 @@ static bool solve_twist(solver *s, size_t i, const double *xyz, double t_s)
         if (!vm_isfinite3(x))
             continue;
         double f[3];
-        vm_mat_mulv(f, R, s->subj->markers[k].pos);
+        vm_mat_mulv(f, R, s->mpos + 3 * (size_t)k);
         vm_add(f, f, t);
         vm_sub(f, f, x);
         sum += vm_dot(f, f);
@@ -641,7 +788,7 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
         const double *x = xyz + 3 * (size_t)k;
         if (!vm_isfinite3(x))
             continue;
-        vm_copy(s->pa + 3 * n, subj->markers[k].pos);
+        vm_copy(s->pa + 3 * n, s->mpos + 3 * (size_t)k);
         vm_copy(s->pb + 3 * n, x);
         s->pw[n] = subj->markers[k].weight;
         s->pidx[n] = k;
@@ -738,21 +885,10 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
     hist_push(&s->hist[i], t_s, s->p + 3 * i, s->q + 4 * i);
 }
 
-int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, double *gaps)
+/* The caller's outputs from the current per-bone state. */
+static void write_poses(solver *s, solver_pose *poses, double *gaps)
 {
-    if (!s || !xyz || !poses)
-        return SOLVER_EINVAL;
-    /* Time going backwards (or not moving) starts a new stream. */
-    if (s->have_t && !(t_s > s->last_t))
-        solver_reset(s);
-    s->have_t = true;
-    s->last_t = t_s;
-
     const solver_subject *subj = s->subj;
-    s->xyz = xyz;
-    for (size_t i = 0; i < s->nb; i++)
-        solve_bone(s, i, xyz, t_s);
-
     for (size_t i = 0; i < s->nb; i++) {
         solver_pose *o = &poses[i];
         int par = subj->bones[i].parent;
@@ -779,6 +915,74 @@ int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, d
             }
         }
     }
+}
+
+/* Saves (save true) or restores the per-bone state a frame changes. */
+static void snapshot(solver *s, bool save)
+{
+    size_t nb = s->nb;
+#define SNAP(dst, src, n)                                                                          \
+    memcpy(save ? s->dst : s->src, save ? s->src : s->dst, (n) * sizeof *s->src)
+    SNAP(R_s, R, 9 * nb);
+    SNAP(p_s, p, 3 * nb);
+    SNAP(q_s, q, 4 * nb);
+    SNAP(err_s, err, nb);
+    SNAP(st_s, st, nb);
+    SNAP(used_s, used, nb);
+    SNAP(hist_s, hist, nb);
+#undef SNAP
+}
+
+/* The marker positions of this frame from the skid laws at the joint angles
+ * of poses (the previous frame's, or this frame's first pass). */
+static void skid_update(solver *s, const solver_pose *poses)
+{
+    solver_skid_positions(s->skid, poses, s->mpos);
+    for (size_t i = 0; i < s->nb; i++)
+        roll_rest_update(s, i);
+}
+
+static void solve_local(solver *s, const double *xyz, double t_s, solver_pose *poses, double *gaps)
+{
+    s->xyz = xyz;
+    if (s->skid && s->skid_passes == 2)
+        snapshot(s, true);
+    for (size_t i = 0; i < s->nb; i++)
+        solve_bone(s, i, xyz, t_s);
+    if (s->skid && s->skid_passes == 2) {
+        /* Again from the same starting state, the laws now at the angles
+         * of this frame's first solution. */
+        write_poses(s, poses, NULL);
+        skid_update(s, poses);
+        snapshot(s, false);
+        for (size_t i = 0; i < s->nb; i++)
+            solve_bone(s, i, xyz, t_s);
+    }
+    write_poses(s, poses, gaps);
     s->xyz = NULL;
-    return SOLVER_OK;
+}
+
+int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, double *gaps)
+{
+    if (!s || !xyz || !poses)
+        return SOLVER_EINVAL;
+    /* Time going backwards (or not moving) starts a new stream. */
+    if (s->have_t && !(t_s > s->last_t))
+        solver_reset(s);
+    s->have_t = true;
+    s->last_t = t_s;
+
+    if (s->skid)
+        skid_update(s, s->prev);
+    int rc = SOLVER_OK;
+    if (s->glob) {
+        if (s->skid)
+            for (size_t k = 0; k < s->nm; k++)
+                vm_copy(s->gmarkers[k].pos, s->mpos + 3 * k);
+        rc = solver_global_solve(s->glob, xyz, t_s, poses, gaps, NULL);
+    } else
+        solve_local(s, xyz, t_s, poses, gaps);
+    if (s->skid && rc == SOLVER_OK)
+        memcpy(s->prev, poses, s->nb * sizeof *poses);
+    return rc;
 }

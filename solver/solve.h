@@ -1,6 +1,8 @@
-/* solve.h - per-frame bone solver ("local" mode of the method).
+/* solve.h - per-frame bone solver: the subject's configured mode ("local",
+ * the method's per-bone fits described here, or "global", global.h) behind
+ * one interface, with skin-skid laws (skid.h) in both.
  *
- * Each frame, for every bone in parents-first order:
+ * Local mode. Each frame, for every bone in parents-first order:
  *   - three or more visible, non-collinear own markers: weighted least-squares
  *     rigid fit (Soderkvist-Wedin, SVD via LAPACKE, reflection-safe);
  *   - fewer: the parent's joint centre is added as an anchor point and the
@@ -16,7 +18,7 @@
  *     pose), by the rules above otherwise.
  *
  * Pure library: no I/O, no threads, no globals. All memory is allocated by
- * solver_new(); solver_solve() allocates nothing (LAPACKE _work calls with
+ * solver_new(); solver_solve() allocates nothing in either mode (LAPACKE _work calls with
  * preallocated work arrays).
  */
 #ifndef BONECAP_SOLVER_SOLVE_H
@@ -44,12 +46,44 @@ typedef struct solver_pose {
 
 typedef struct solver solver;
 
-/* subject is borrowed and must outlive the solver. On success *out is new
- * (free with solver_free). Returns SOLVER_EINVAL (inconsistent subject),
- * SOLVER_ESCHEMA (a bone's twist model does not parse or names a marker the
- * subject lacks; solver_twist_model_parse tells where) or SOLVER_ENOMEM. */
+/* subject is borrowed and must outlive the solver. The solver runs the
+ * subject's mode: "local" (the rules above) or "global" (a solver_global
+ * inside, global.h, default options: solver_solve and solver_reset forward
+ * to it, joint gaps 0 by construction). In both modes, when the subject's
+ * bones carry skin-skid laws (models.skid, skid.h), each frame the markers'
+ * bone-local positions are the laws evaluated at the joint angles of the
+ * previous frame's solution (rest angles after a reset) instead of the
+ * static ones. On success *out is new (free with solver_free). Returns
+ * SOLVER_EINVAL (inconsistent subject, or a mode other than "local" /
+ * "global"; for the global mode also a bad joint model), SOLVER_ESCHEMA (a
+ * bone's twist model does not parse or names a marker the subject lacks;
+ * solver_twist_model_parse tells where; or a skid law is malformed,
+ * solver_skid_new tells where), SOLVER_EPARSE (a bone's models_json is not
+ * JSON) or SOLVER_ENOMEM. */
 int solver_new(const solver_subject *subject, solver **out);
 void solver_free(solver *s); /* accepts NULL */
+
+/* Overrides for tests and benchmarks (solver_new uses the defaults). */
+typedef struct solver_opts {
+    const char *mode; /* "local" or "global"; NULL (default): the subject's */
+    int skid;         /* 0: ignore skid laws; -1 (default) or 1: use them when present */
+    int skid_passes;  /* 1 (default): laws at the previous frame's angles; 2: then the
+                         frame is solved again from the same state with the laws at the
+                         first solution's angles (local mode only; about twice the cost) */
+} solver_opts;
+
+/* Fills the defaults above. */
+void solver_opts_init(solver_opts *o);
+
+/* solver_new with overrides; o is read during the call only (NULL: defaults).
+ * Returns what solver_new returns, and SOLVER_EINVAL for a bad option. */
+int solver_new_opts(const solver_subject *subject, const solver_opts *o, solver **out);
+
+/* "local" or "global": the mode the solver runs. */
+const char *solver_mode(const solver *s);
+
+/* Markers whose bone-local position follows a skid law (0: static model). */
+size_t solver_skid_markers(const solver *s);
 
 /* Forgets history (prediction), e.g. when a stream restarts. */
 void solver_reset(solver *s);
