@@ -39,7 +39,7 @@ LIB_CLIENTS := $(B)/libbonecap_clients.a
 LIB_SERVER  := $(B)/libbonecap_server.a
 LIBS        := $(LIB_SERVER) $(LIB_CLIENTS) $(LIB_SOLVER) $(LIB_PROTO)
 
-.PHONY: all test bench bench-peer run fuzz clean deps check-data asan tsan soak format format-check
+.PHONY: all test bench bench-peer bench-accuracy run fuzz clean deps check-data asan tsan soak format format-check
 all: $(B)/bonecap $(LIB_PROTO) $(LIB_SOLVER) $(if $(wildcard server/main.c),$(B)/bonecapd)
 
 deps:
@@ -114,6 +114,13 @@ bench-peer: deps all $(PEER_BIN)
 	$(B)/bonecap synth --model configs/models/pig_fullbody.json --motion walk --seconds 10 \
 	    --rate 100 --noise-mm 0.5 --seed 5 --quiet -o $(PEER_OUT)/synth; \
 	$(PEER_BIN) $$runs synth_walk configs/models/pig_fullbody.json $(PEER_OUT)/synth/walk.c3d
+
+# Accuracy of the solver modes on synthetic sessions with ground truth and on
+# the real Plug-in Gait recordings (docs/accuracy.md). The global+skid mode is
+# compiled in when solver/solve.h has solver_new_opts.
+$(B)/bench/bench_accuracy.o: CPPFLAGS += $(if $(shell grep -l "solver_new_opts" solver/solve.h 2>/dev/null),-DBENCH_HAVE_SOLVER_OPTS)
+bench-accuracy: all $(B)/bench/bench_accuracy
+	@$(B)/bench/bench_accuracy
 
 run: deps
 	@$(MAKE) --no-print-directory all

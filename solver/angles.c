@@ -41,15 +41,18 @@ void solver_angles_yxz(const double R[9], double abc[3])
     }
 }
 
-void solver_angles_pig_axes(const double q[4], double A[9])
+void solver_angles_pig_axes(const double q[4], bool arm, double A[9])
 {
-    double M[9], x[3], y[3], z[3], ny[3];
+    double M[9], x[3], y[3], z[3];
     vm_quat_to_mat(M, q);
     vm_mat_col(x, M, 0);
     vm_mat_col(y, M, 1);
     vm_mat_col(z, M, 2);
-    vm_scale(ny, z, -1);
-    vm_mat_from_axes(A, x, ny, y);
+    if (arm)
+        vm_scale(x, x, -1);
+    else
+        vm_scale(z, z, -1);
+    vm_mat_from_axes(A, x, z, y);
 }
 
 static int orthonormal(const double A[9])
@@ -115,8 +118,9 @@ int solver_angles_bones(solver_angle_joint j, int side, const double qp[4], cons
     if (!qp || !qd)
         return SOLVER_EINVAL;
     double Ap[9], Ad[9];
-    solver_angles_pig_axes(qp, Ap);
-    solver_angles_pig_axes(qd, Ad);
+    bool arm = j == SOLVER_ANGLE_ELBOW;
+    solver_angles_pig_axes(qp, arm, Ap);
+    solver_angles_pig_axes(qd, arm, Ad);
     return solver_angles_pig(j, side, Ap, Ad, deg);
 }
 

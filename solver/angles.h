@@ -16,12 +16,17 @@
  *   elbow  x =  a  flexion + (y, z as the knee; Plug-in Gait's forearm frame
  *          makes them 0, only x is compared)
  * A bone's frame (subject.h: x anterior, y proximal, z right) maps to the
- * Plug-in Gait axes as X = x, Y = -z, Z = y.
+ * Plug-in Gait axes as X = x, Y = -z, Z = y, except the humerus and forearm:
+ * Plug-in Gait turns their axes half a turn about the long axis (X
+ * posterior, Y to the right: checked on Vicon's LHU/LRA/RHU/RRA), so there
+ * X = -x, Y = z, Z = y.
  *
  * Pure: no I/O, no globals, no allocation.
  */
 #ifndef BONECAP_SOLVER_ANGLES_H
 #define BONECAP_SOLVER_ANGLES_H
+
+#include <stdbool.h>
 
 #include "subject.h"
 
@@ -41,8 +46,8 @@ const char *solver_angle_joint_name(solver_angle_joint j);
 void solver_angles_yxz(const double R[9], double abc[3]);
 
 /* Plug-in Gait axes (columns X, Y, Z, world) of a bone with orientation q
- * (local -> world, subject.h frame). */
-void solver_angles_pig_axes(const double q[4], double A[9]);
+ * (local -> world, subject.h frame); arm: the humerus/forearm mapping. */
+void solver_angles_pig_axes(const double q[4], bool arm, double A[9]);
 
 /* Angles (degrees, components as above) of joint j on side s (-1 left,
  * +1 right) from the proximal and distal segments' Plug-in Gait axes Ap, Ad
@@ -52,7 +57,8 @@ void solver_angles_pig_axes(const double q[4], double A[9]);
 int solver_angles_pig(solver_angle_joint j, int side, const double Ap[9], const double Ad[9],
                       double deg[3]);
 
-/* The same from the two bones' orientations qp, qd (subject.h frames). */
+/* The same from the two bones' orientations qp, qd (subject.h frames; the
+ * elbow's with the arm mapping). */
 int solver_angles_bones(solver_angle_joint j, int side, const double qp[4], const double qd[4],
                         double deg[3]);
 

@@ -76,8 +76,10 @@ static void test_pure_flexion_has_plug_in_gait_signs(void **state)
         assert_near(d[0], 60.0, 1e-9);
         assert_near(d[1], 0.0, 1e-9);
         assert_near(d[2], 0.0, 1e-9);
+        /* elbow: the forearm swings forward, +z, flexion + (the arm's axes
+         * are turned half a turn, so the sign differs from the knee's) */
         angles_of(SOLVER_ANGLE_ELBOW, side, 90 * DEG, 0, 0, d);
-        assert_near(d[0], -90.0, 1e-9);
+        assert_near(d[0], 90.0, 1e-9);
         angles_of(SOLVER_ANGLE_KNEE, side, 10 * DEG, 0, 0, d);
         assert_near(d[0], -10.0, 1e-9); /* hyperextension */
     }
