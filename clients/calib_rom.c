@@ -36,6 +36,7 @@
 typedef struct rom_opts {
     const char *trial, *subject, *out, *joints;
     long frames[2];
+    double min_rom2_deg;
     bool skid, quiet;
 } rom_opts;
 
@@ -57,6 +58,7 @@ static int parse_args(int argc, char **argv, rom_opts *o)
     memset(o, 0, sizeof *o);
     o->frames[0] = -(1L << 40);
     o->frames[1] = 1L << 40;
+    o->min_rom2_deg = SOLVER_FUNC_MIN_ROM2_DEG;
     const cli_opt opts[] = {
         {"--subject", "FILE", CLI_STRING, &o->subject, .help = "the subject to refine"},
         {"--joints", "LIST", CLI_STRING, &o->joints,
@@ -65,6 +67,10 @@ static int parse_args(int argc, char **argv, rom_opts *o)
                  "subject has bones and markers for)"},
         {"--frames", "A:B", CLI_FRAMES, o->frames, .help = "file frame numbers (default all)"},
         {"--skid", NULL, CLI_FLAG, &o->skid, .help = "also fit the skin-skid laws"},
+        {"--min-rom2-deg", "DEG", CLI_DOUBLE, &o->min_rom2_deg, .lo = 0, .hi = 180,
+         .bad = "--min-rom2-deg: expected degrees in [0, 180], got '%s'",
+         .help = "SCoRE: motion about a second axis needed (default 30;\n"
+                 "lower only to see what a one-axis trial gives)"},
         {"--quiet", NULL, CLI_FLAG, &o->quiet, .help = "no report on stderr"},
         {"-o", "FILE", CLI_STRING, &o->out, .help = "subject JSON to write"},
     };
@@ -236,6 +242,8 @@ static int record(solver_bone *bn, const char *method, const char *trial,
                           r->rom_deg, "cond", r->cond, "moved_mm", moved_mm);
     if (f && isfinite(turned_deg))
         json_object_set_new(f, "axis_change_deg", json_real(turned_deg));
+    if (f && isfinite(r->rom2_deg))
+        json_object_set_new(f, "rom2_deg", json_real(r->rom2_deg));
     if (!f || json_object_set_new(models, "functional", f) != 0) {
         json_decref(models);
         return -1;
@@ -272,11 +280,14 @@ static int do_joint(solver_subject *s, const rom_joint *j, const solver_pose *po
     int fr;
     double ref[3];
     vm_copy(ref, s->bones[b].joint_in_parent);
+    solver_func_limits lim;
+    solver_func_limits_init(&lim);
+    lim.min_rom2_deg = o->min_rom2_deg;
     if (mk >= 3) {
         bone_poses(s, poses, n, b, true, Rc, tc);
         method = j->hinge ? "sara" : "score";
         fr = j->hinge ? solver_sara(Rp, tp, Rc, tc, n, ref, &r, &err)
-                      : solver_score(Rp, tp, Rc, tc, n, &r, &err);
+                      : solver_score_limits(Rp, tp, Rc, tc, n, &lim, &r, &err);
     } else if (mk >= 1) {
         size_t k = 0;
         for (size_t m = 0; m < nm; m++) {
@@ -329,9 +340,12 @@ static int do_joint(solver_subject *s, const rom_joint *j, const solver_pose *po
     if (!o->quiet)
         fprintf(stderr,
                 "%-10s %-6s %5zu frames  rms %6.2f mm  rom %6.1f deg  cond %5.1f  centre moved "
-                "%6.1f mm%s",
-                j->name, method, r.nframes, r.rms_mm, r.rom_deg, r.cond, moved,
-                j->hinge ? "" : "\n");
+                "%6.1f mm",
+                j->name, method, r.nframes, r.rms_mm, r.rom_deg, r.cond, moved);
+    if (!o->quiet && isfinite(r.rom2_deg))
+        fprintf(stderr, "  second axis %.1f deg", r.rom2_deg);
+    if (!j->hinge && !o->quiet)
+        fputc('\n', stderr);
     if (j->hinge && !o->quiet)
         fprintf(stderr, "  axis [%.3f %.3f %.3f] %.1f deg from the previous\n", ac[0], ac[1], ac[2],
                 turned);

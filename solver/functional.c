@@ -42,17 +42,6 @@ static bool finite_n(const double *v, size_t n)
 
 static bool pose_ok(const double *R, const double *t) { return finite_n(R, 9) && finite_n(t, 3); }
 
-/* Angle (rad) of the rotation R (row-major). */
-static double rot_angle(const double R[9])
-{
-    double c = 0.5 * (R[0] + R[4] + R[8] - 1);
-    if (c > 1)
-        c = 1;
-    if (c < -1)
-        c = -1;
-    return acos(c);
-}
-
 /* Q = Rp^T Rc: the child's rotation in the parent frame. */
 static void rel_rot(double Q[9], const double *Rp, const double *Rc) { vm_mat_tmul(Q, Rp, Rc); }
 
@@ -170,38 +159,115 @@ static size_t first_ok(const double *Rp, const double *tp, const double *Rc, con
     return n;
 }
 
+void solver_func_limits_init(solver_func_limits *lim)
+{
+    lim->min_rom_deg = SOLVER_FUNC_MIN_ROM_DEG;
+    lim->min_rom2_deg = SOLVER_FUNC_MIN_ROM2_DEG;
+    lim->max_cond = SOLVER_FUNC_MAX_COND;
+}
+
+static int sym3_eig(const double S[9], double w[3], double V[9]);
+
+/* Rotation vector (rad) of the rotation D (row-major). */
+static void rot_vector(double v[3], const double D[9])
+{
+    double q[4];
+    vm_mat_to_quat(q, D);
+    double sg = q[3] < 0 ? -1 : 1;
+    double s = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]);
+    double a = 2 * atan2(s, sg * q[3]);
+    double k = s > 1e-12 ? sg * a / s : 2;
+    vm_set(v, k * q[0], k * q[1], k * q[2]);
+}
+
+/* The largest angle of a frame's relative rotation from the first usable
+ * frame's (*rom, rad), and the range of the rotation vectors (from that
+ * frame) along their second principal direction (*rom2, rad). Motion about
+ * one axis only has *rom2 near 0: the centre's position along that axis is
+ * then set by skin motion and noise, not by the joint. */
+static int score_rom(const double *Rp, const double *tp, const double *Rc, const double *tc,
+                     size_t n, double *rom, double *rom2)
+{
+    size_t i0 = first_ok(Rp, tp, Rc, tc, n), used = 0;
+    double Q0[9], mean[3] = {0, 0, 0}, S[9] = {0}, e2[3] = {0, 0, 0};
+    double lo = INFINITY, hi = -INFINITY, amax = 0;
+    rel_rot(Q0, Rp + 9 * i0, Rc + 9 * i0);
+    for (int pass = 0; pass < 3; pass++) {
+        for (size_t i = i0; i < n; i++) {
+            if (!pose_ok(Rp + 9 * i, tp + 3 * i) || !pose_ok(Rc + 9 * i, tc + 3 * i))
+                continue;
+            double Q[9], D[9], v[3];
+            rel_rot(Q, Rp + 9 * i, Rc + 9 * i);
+            vm_mat_tmul(D, Q0, Q);
+            rot_vector(v, D);
+            if (pass == 0) {
+                if (vm_norm(v) > amax)
+                    amax = vm_norm(v);
+                vm_add(mean, mean, v);
+                used++;
+            } else if (pass == 1) {
+                vm_sub(v, v, mean);
+                for (int r = 0; r < 3; r++)
+                    for (int c = 0; c < 3; c++)
+                        S[3 * r + c] += v[r] * v[c];
+            } else {
+                double d = vm_dot(v, e2);
+                lo = d < lo ? d : lo;
+                hi = d > hi ? d : hi;
+            }
+        }
+        if (pass == 0)
+            vm_scale(mean, mean, used ? 1.0 / (double)used : 0);
+        if (pass == 1) {
+            double w[3], V[9];
+            int rc = sym3_eig(S, w, V);
+            if (rc != 0)
+                return rc;
+            vm_set(e2, V[1], V[4], V[7]); /* w ascending: column 1 is the middle one */
+        }
+    }
+    *rom = amax;
+    *rom2 = hi >= lo ? hi - lo : 0;
+    return 0;
+}
+
 int solver_score(const double *Rp, const double *tp, const double *Rc, const double *tc, size_t n,
                  solver_func_result *out, solver_error *err)
 {
-    if (!Rp || !tp || !Rc || !tc || !out)
+    solver_func_limits lim;
+    solver_func_limits_init(&lim);
+    return solver_score_limits(Rp, tp, Rc, tc, n, &lim, out, err);
+}
+
+int solver_score_limits(const double *Rp, const double *tp, const double *Rc, const double *tc,
+                        size_t n, const solver_func_limits *lim, solver_func_result *out,
+                        solver_error *err)
+{
+    if (!Rp || !tp || !Rc || !tc || !lim || !out)
         return fail_with(err, SOLVER_EINVAL, "NULL argument");
     pose_sys ps;
     int rc = pose_sys_build(Rp, tp, Rc, tc, n, &ps, err);
     if (rc != 0)
         return rc;
-    size_t i0 = first_ok(Rp, tp, Rc, tc, n);
-    double Q0[9], rom = 0;
-    rel_rot(Q0, Rp + 9 * i0, Rc + 9 * i0);
-    for (size_t i = i0; i < n; i++) {
-        if (!pose_ok(Rp + 9 * i, tp + 3 * i) || !pose_ok(Rc + 9 * i, tc + 3 * i))
-            continue;
-        double Q[9], D[9];
-        rel_rot(Q, Rp + 9 * i, Rc + 9 * i);
-        vm_mat_tmul(D, Q0, Q);
-        double a = rot_angle(D);
-        if (a > rom)
-            rom = a;
-    }
+    double rom, rom2;
+    rc = score_rom(Rp, tp, Rc, tc, n, &rom, &rom2);
+    if (rc != 0)
+        return fail_with(err, rc, "eigen-decomposition of the rotations failed");
     double cond = ps.s[5] > 0 ? ps.s[0] / ps.s[5] : INFINITY;
-    if (rom < SOLVER_FUNC_MIN_ROM_DEG * DEG)
+    if (rom < lim->min_rom_deg * DEG)
         return fail_with(err, SOLVER_ESINGULAR,
                          "range of motion %.1f deg over %zu frames, need %.0f deg", rom / DEG, ps.n,
-                         SOLVER_FUNC_MIN_ROM_DEG);
-    if (!(cond <= SOLVER_FUNC_MAX_COND))
+                         lim->min_rom_deg);
+    if (!(cond <= lim->max_cond))
         return fail_with(err, SOLVER_ESINGULAR,
                          "condition number %.3g over %.0f (%.1f deg of motion, about one axis "
                          "only? a hinge needs SARA)",
-                         cond, SOLVER_FUNC_MAX_COND, rom / DEG);
+                         cond, lim->max_cond, rom / DEG);
+    if (rom2 < lim->min_rom2_deg * DEG)
+        return fail_with(err, SOLVER_ESINGULAR,
+                         "motion mostly about one axis: %.1f deg in all, %.1f deg about a second "
+                         "axis, need %.0f deg (add abduction and circumduction)",
+                         rom / DEG, rom2 / DEG, lim->min_rom2_deg);
     double x[6];
     pose_sys_solve(&ps, 6, x);
     solver_func_result r;
@@ -211,6 +277,7 @@ int solver_score(const double *Rp, const double *tp, const double *Rc, const dou
     vm_copy(r.axis_child, r.axis_parent);
     r.rms_mm = pose_rms(Rp, tp, Rc, tc, n, r.c_parent, r.c_child);
     r.rom_deg = rom / DEG;
+    r.rom2_deg = rom2 / DEG;
     r.cond = cond;
     r.nframes = ps.n;
     *out = r;
@@ -284,6 +351,7 @@ int solver_sara(const double *Rp, const double *tp, const double *Rc, const doub
     vm_copy(r.axis_child, ac);
     r.rms_mm = pose_rms(Rp, tp, Rc, tc, n, r.c_parent, r.c_child);
     r.rom_deg = rom / DEG;
+    r.rom2_deg = NAN;
     r.cond = cond;
     r.nframes = ps.n;
     *out = r;
@@ -480,6 +548,7 @@ int solver_sphere_centre(const double *Rp, const double *tp, const double *xyz, 
     vm_copy(res.axis_child, res.c_child);
     res.rms_mm = cntr ? sqrt(sum / (double)cntr) : NAN;
     res.rom_deg = rom / DEG;
+    res.rom2_deg = NAN;
     res.cond = cond;
     res.nframes = used;
     *out = res;
@@ -657,6 +726,7 @@ int solver_circle_axis(const double *Rp, const double *tp, const double *xyz, si
     vm_copy(res.axis_child, res.c_child);
     res.rms_mm = rms;
     res.rom_deg = rom / DEG;
+    res.rom2_deg = NAN;
     res.cond = cond;
     res.nframes = used;
     *out = res;

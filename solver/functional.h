@@ -41,6 +41,7 @@
 #define SOLVER_FUNC_MIN_ROM_DEG 15.0
 #define SOLVER_FUNC_MAX_COND 50.0
 #define SOLVER_FUNC_MAX_CIRCLE_RMS_MM 10.0
+#define SOLVER_FUNC_MIN_ROM2_DEG 30.0
 
 typedef struct solver_func_result {
     double c_parent[3];    /* centre (ball) or point on the axis (hinge), parent frame mm */
@@ -49,6 +50,7 @@ typedef struct solver_func_result {
     double axis_child[3];  /* hinge: unit axis, child frame; NaN unless solver_sara */
     double rms_mm;         /* RMS residual of the fit (see each function) */
     double rom_deg;        /* range of motion seen (see each function) */
+    double rom2_deg;       /* SCoRE: motion about a second axis (see there); NaN otherwise */
     double cond;           /* condition number of what determined the result */
     size_t nframes;        /* frames used */
 } solver_func_result;
@@ -57,10 +59,32 @@ typedef struct solver_func_result {
  * distance between the centre as placed by the parent and by the child;
  * rom_deg: the largest angle of a frame's relative rotation from the first
  * frame's; cond: ratio of the largest to the smallest singular value of the
- * 3n x 6 system (huge for motion about one axis only: use solver_sara).
+ * 3n x 6 system (huge for motion about one axis only: use solver_sara);
+ * rom2_deg: the range of the frames' rotation vectors (from the first
+ * frame's relative rotation) along their second principal direction. A
+ * fit with rom2_deg under SOLVER_FUNC_MIN_ROM2_DEG is refused: with motion
+ * about one axis (gait: mostly flexion) the centre's position along that
+ * axis is set by skin motion, not by the joint (FunctionalWalk.c3d: 55 mm).
  * Returns 0, SOLVER_EINVAL (NULL arguments), SOLVER_ESINGULAR, SOLVER_ENOMEM. */
 int solver_score(const double *Rp, const double *tp, const double *Rc, const double *tc, size_t n,
                  solver_func_result *out, solver_error *err);
+
+/* The refusal limits of solver_score_limits. */
+typedef struct solver_func_limits {
+    double min_rom_deg;  /* SOLVER_FUNC_MIN_ROM_DEG */
+    double min_rom2_deg; /* SOLVER_FUNC_MIN_ROM2_DEG */
+    double max_cond;     /* SOLVER_FUNC_MAX_COND */
+} solver_func_limits;
+
+/* Fills lim with the defaults above. */
+void solver_func_limits_init(solver_func_limits *lim);
+
+/* solver_score with the given limits (lim borrowed); solver_score is this
+ * with solver_func_limits_init's. Lowering min_rom2_deg shows what a trial
+ * about one axis would give (tests, comparisons); it is not a calibration. */
+int solver_score_limits(const double *Rp, const double *tp, const double *Rc, const double *tc,
+                        size_t n, const solver_func_limits *lim, solver_func_result *out,
+                        solver_error *err);
 
 /* SARA. As solver_score; ref (parent frame, may be NULL: the minimum-norm
  * point) picks the point of the axis reported (the one nearest ref). The

@@ -199,6 +199,8 @@ static void print_res(const char *what, const solver_func_result *r, double err_
     print_message("%s: %.2f mm from truth, axis %.2f deg, rms %.2f mm, rom %.1f deg, cond %.3g, "
                   "%zu frames\n",
                   what, err_mm, err_deg, r->rms_mm, r->rom_deg, r->cond, r->nframes);
+    if (isfinite(r->rom2_deg))
+        print_message("  motion about a second axis %.1f deg\n", r->rom2_deg);
 }
 
 /* ------------------------------------------------------------- SCoRE --- */
