@@ -194,7 +194,9 @@ typedef struct bone_def {
 /* Joint models of the built-in model (subject.h solver_joint; bone-local
  * axes x anterior, y proximal, z right, so flexion is about z on both
  * sides; ranges generous but anatomical, ab/adduction and axial rotation
- * symmetric because their sign flips with the side). */
+ * symmetric because their sign flips with the side). They are relative to
+ * the static pose the subject is calibrated in (elbows often flexed 20-30
+ * degrees there, knees a little), hence the margins past full extension. */
 enum {
     J_FREE,
     J_HIP,
@@ -219,11 +221,11 @@ typedef struct joint_def {
 static const joint_def pig_joints[] = {
     [J_FREE] = {SOLVER_JOINT_FREE, {{0, 0, 1}, {1, 0, 0}}, 0, {{0}}},
     /* hip: ab/adduction, axial rotation, flexion (+) / extension */
-    [J_HIP] = {SOLVER_JOINT_BALL, {{0, 0, 1}, {1, 0, 0}}, 3, {{-60, 60}, {-70, 70}, {-50, 140}}},
+    [J_HIP] = {SOLVER_JOINT_BALL, {{0, 0, 1}, {1, 0, 0}}, 3, {{-80, 80}, {-90, 90}, {-70, 150}}},
     /* knee: flexion is negative about z (the shank swings back) */
-    [J_KNEE] = {SOLVER_JOINT_HINGE, {{0, 0, 1}, {1, 0, 0}}, 1, {{-160, 15}}},
+    [J_KNEE] = {SOLVER_JOINT_HINGE, {{0, 0, 1}, {1, 0, 0}}, 1, {{-170, 40}}},
     /* ankle: dorsi/plantar flexion about z, then inversion/eversion about x */
-    [J_ANKLE] = {SOLVER_JOINT_UNIVERSAL, {{0, 0, 1}, {1, 0, 0}}, 2, {{-70, 60}, {-50, 50}}},
+    [J_ANKLE] = {SOLVER_JOINT_UNIVERSAL, {{0, 0, 1}, {1, 0, 0}}, 2, {{-80, 80}, {-60, 60}}},
     [J_TOES] = {SOLVER_JOINT_FIXED, {{0, 0, 1}, {1, 0, 0}}, 0, {{0}}},
     /* torso on the pelvis: side bending, axial twist, flexion (-) */
     [J_TRUNK] = {SOLVER_JOINT_BALL, {{0, 0, 1}, {1, 0, 0}}, 3, {{-50, 50}, {-60, 60}, {-100, 60}}},
@@ -233,12 +235,12 @@ static const joint_def pig_joints[] = {
                     3,
                     {{-160, 160}, {-120, 120}, {-100, 180}}},
     /* elbow: flexion is positive about z */
-    [J_ELBOW] = {SOLVER_JOINT_HINGE, {{0, 0, 1}, {1, 0, 0}}, 1, {{-15, 160}}},
+    [J_ELBOW] = {SOLVER_JOINT_HINGE, {{0, 0, 1}, {1, 0, 0}}, 1, {{-60, 170}}},
     /* radius on the ulna: pronation/supination about the forearm's long
      * axis (the axis itself is set per subject, see radius_axis) */
-    [J_RADIUS] = {SOLVER_JOINT_HINGE, {{0, 1, 0}, {1, 0, 0}}, 1, {{-100, 100}}},
+    [J_RADIUS] = {SOLVER_JOINT_HINGE, {{0, 1, 0}, {1, 0, 0}}, 1, {{-120, 120}}},
     /* wrist: flexion/extension about z, then radial/ulnar deviation about x */
-    [J_WRIST] = {SOLVER_JOINT_UNIVERSAL, {{0, 0, 1}, {1, 0, 0}}, 2, {{-90, 90}, {-45, 45}}},
+    [J_WRIST] = {SOLVER_JOINT_UNIVERSAL, {{0, 0, 1}, {1, 0, 0}}, 2, {{-100, 100}, {-60, 60}}},
 };
 
 static const bone_def pig_bones[] = {

@@ -60,6 +60,9 @@
  * skeleton, not the label, is wrong, and the flat tail of the Cauchy loss
  * would pull the skeleton back too slowly. */
 #define GLOBAL_READMIT 3
+/* An accepted step that lowers the cost by less than this fraction ends the
+ * frame's iterations. */
+#define GLOBAL_REL_GAIN 1e-6
 /* Largest rotation (rad) of any coordinate in one step. */
 #define GLOBAL_MAX_ROT_STEP 0.2
 /* Rejected steps in a row before an iteration gives up. */
@@ -87,6 +90,7 @@ typedef struct ghist {
 
 struct solver_global {
     const solver_subject *subj; /* borrowed */
+    const double *mpos;         /* [nm][3] bone-local marker positions, borrowed */
     solver_global_opts o;
     size_t nb, nm, nc;
     gbone *gb;
@@ -97,6 +101,9 @@ struct solver_global {
     int maxch;
     int *cbone; /* [nc] bone of coordinate k */
     int *depth; /* [nb] 0 for the root, parent's + 1 */
+    /* Per coordinate i: the coordinates before it on its bone's path (anc)
+     * and those after it whose path holds it (desc), ascending. */
+    int *ancstart, *anccount, *anc, *descstart, *desccount, *desc;
     int maxdepth;
     int stage; /* coordinates of bones deeper than this are held (cold start) */
 
@@ -159,6 +166,12 @@ void solver_global_free(solver_global *g)
     free(g->chidx);
     free(g->cbone);
     free(g->depth);
+    free(g->ancstart);
+    free(g->anccount);
+    free(g->anc);
+    free(g->descstart);
+    free(g->desccount);
+    free(g->desc);
     free(g->jq);
     free(g->jq_s);
     free(g->ang);
@@ -189,6 +202,18 @@ void solver_global_free(solver_global *g)
     free(g->pb);
     free(g->pw);
     free(g);
+}
+
+/* Bone-local position of marker m this frame. */
+static const double *mpos_of(const solver_global *g, size_t m)
+{
+    return g->mpos ? g->mpos + 3 * m : g->subj->markers[m].pos;
+}
+
+void solver_global_set_marker_positions(solver_global *g, const double *mpos)
+{
+    if (g)
+        g->mpos = mpos;
 }
 
 static double clampd(double x, double lo, double hi) { return x < lo ? lo : x > hi ? hi : x; }
@@ -365,7 +390,7 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
         size_t m = (size_t)g->vis[v];
         const solver_marker *mk = &s->markers[m];
         double x[3], *r = g->res + 3 * m;
-        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mk->pos);
+        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mpos_of(g, m));
         vm_add(x, x, g->p + 3 * (size_t)mk->bone);
         vm_sub(r, x, xyz + 3 * m);
     }
@@ -434,7 +459,7 @@ static void normal_equations(solver_global *g)
         int n = g->chcount[b];
         double x[3], w = mk->weight * g->wr[m];
         const double *r = g->res + 3 * m;
-        vm_mat_mulv(x, g->R + 9 * b, mk->pos);
+        vm_mat_mulv(x, g->R + 9 * b, mpos_of(g, m));
         vm_add(x, x, g->p + 3 * b);
         for (int i = 0; i < n; i++) {
             int k = ch[i];
@@ -456,8 +481,15 @@ static void normal_equations(solver_global *g)
     }
 }
 
-/* Solves (H + lambda diag H + eps I) d = -g by Cholesky (lower, in A).
- * Returns false when the matrix is not positive definite. */
+/* Solves (H + lambda diag H + eps I) d = -g with the factorisation
+ * H = M^T M, M lower triangular, computed from the last coordinate up. With
+ * coordinates numbered parents first, H_ij is non-zero only when one
+ * coordinate's bone is an ancestor of (or is) the other's, and eliminating
+ * leaves first creates no fill-in: M_ij (j < i) is non-zero only for j on
+ * i's path (anc lists) and the sums run over i's descendants (desc lists),
+ * a few hundred products instead of the dense n^3/6. Held coordinates (a
+ * cold start stage) get identity rows. Returns false when the matrix is not
+ * positive definite. */
 static bool solve_step(solver_global *g, double lambda)
 {
     size_t n = g->nc;
@@ -466,45 +498,47 @@ static bool solve_step(solver_global *g, double lambda)
         if (g->H[i * n + i] > dmax)
             dmax = g->H[i * n + i];
     double eps = 1e-9 * dmax + 1e-12;
-    for (size_t i = 0; i < n; i++) {
-        bool held = g->depth[g->cbone[i]] > g->stage;
-        for (size_t j = 0; j < i; j++)
-            g->A[i * n + j] = held || g->depth[g->cbone[j]] > g->stage ? 0.0 : g->H[i * n + j];
-        g->A[i * n + i] = held ? 1.0 : g->H[i * n + i] * (1 + lambda) + eps;
-    }
-    for (size_t j = 0; j < n; j++) {
-        double *Aj = g->A + j * n;
-        double dj = Aj[j];
-        for (size_t k = 0; k < j; k++)
-            dj -= Aj[k] * Aj[k];
-        if (!(dj > 0))
+    double *M = g->A;
+    for (size_t ii = n; ii-- > 0;) {
+        bool held = g->depth[g->cbone[ii]] > g->stage;
+        const int *an = g->anc + g->ancstart[ii], *de = g->desc + g->descstart[ii];
+        int na = g->anccount[ii], nd = g->desccount[ii];
+        double dii = held ? 1.0 : g->H[ii * n + ii] * (1 + lambda) + eps;
+        for (int r = 0; r < nd; r++) {
+            double m = M[(size_t)de[r] * n + ii];
+            dii -= m * m;
+        }
+        if (!(dii > 0))
             return false;
-        dj = sqrt(dj);
-        Aj[j] = dj;
-        for (size_t i = j + 1; i < n; i++) {
-            double *Ai = g->A + i * n;
-            double sum = Ai[j];
-            for (size_t k = 0; k < j; k++)
-                sum -= Ai[k] * Aj[k];
-            Ai[j] = sum / dj;
+        dii = sqrt(dii);
+        M[ii * n + ii] = dii;
+        for (int a = 0; a < na; a++) {
+            size_t j = (size_t)an[a];
+            double h = held || g->depth[g->cbone[j]] > g->stage ? 0.0 : g->H[ii * n + j];
+            for (int r = 0; r < nd; r++)
+                h -= M[(size_t)de[r] * n + ii] * M[(size_t)de[r] * n + j];
+            M[ii * n + j] = h / dii;
         }
     }
-    /* L y = -g, then L^T d = y. */
-    for (size_t i = 0; i < n; i++) {
-        const double *Ai = g->A + i * n;
-        double sum = g->depth[g->cbone[i]] > g->stage ? 0.0 : -g->gv[i];
-        for (size_t k = 0; k < i; k++)
-            sum -= Ai[k] * g->d[k];
-        g->d[i] = sum / Ai[i];
+    /* M^T y = -g (from the last), then M d = y (from the first). */
+    for (size_t ii = n; ii-- > 0;) {
+        const int *de = g->desc + g->descstart[ii];
+        double sum = g->depth[g->cbone[ii]] > g->stage ? 0.0 : -g->gv[ii];
+        for (int r = 0; r < g->desccount[ii]; r++)
+            sum -= M[(size_t)de[r] * n + ii] * g->d[de[r]];
+        g->d[ii] = sum / M[ii * n + ii];
     }
-    for (size_t i = n; i-- > 0;) {
-        double sum = g->d[i];
-        for (size_t k = i + 1; k < n; k++)
-            sum -= g->A[k * n + i] * g->d[k];
-        g->d[i] = sum / g->A[i * n + i];
+    for (size_t ii = 0; ii < n; ii++) {
+        const int *an = g->anc + g->ancstart[ii];
+        double sum = g->d[ii];
+        for (int a = 0; a < g->anccount[ii]; a++)
+            sum -= M[ii * n + (size_t)an[a]] * g->d[an[a]];
+        g->d[ii] = sum / M[ii * n + ii];
     }
     return true;
 }
+
+static int build_lists(solver_global *g);
 
 static void save_state(solver_global *g)
 {
@@ -588,7 +622,7 @@ static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut
         normal_equations(g);
         save_state(g);
         bool accepted = false;
-        double step = 0;
+        double step = 0, gain = 0;
         for (int tries = 0; tries < GLOBAL_MAX_REJECT && !accepted; tries++) {
             if (!solve_step(g, lambda)) {
                 lambda = fmin(lambda * 10 + 1e-6, GLOBAL_LAMBDA_MAX);
@@ -598,6 +632,7 @@ static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut
             fk(g);
             double nc = residuals(g, xyz, cw, false, cut);
             if (nc <= cost) {
+                gain = cost - nc;
                 cost = nc;
                 accepted = true;
                 lambda = fmax(lambda * 0.3, GLOBAL_LAMBDA_MIN);
@@ -612,7 +647,9 @@ static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut
             it++;
             break;
         }
-        if (step < g->o.tol) {
+        /* Converged: the step is below tol, or the cost no longer falls
+         * measurably (re-weighting converges only linearly). */
+        if (step < g->o.tol || gain <= GLOBAL_REL_GAIN * cost) {
             it++;
             break;
         }
@@ -826,6 +863,8 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
         for (int k = 0; k < g->gb[i].nc; k++)
             g->cbone[g->gb[i].c0 + k] = (int)i;
     }
+    if (build_lists(g) != 0)
+        goto fail;
 
     solver_global_reset(g);
     *out = g;
@@ -833,6 +872,47 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
 fail:
     solver_global_free(g);
     return rc;
+}
+
+/* The anc and desc lists of solve_step from the paths (chidx). */
+static int build_lists(solver_global *g)
+{
+    size_t nc = g->nc, tot = 0;
+    g->ancstart = calloc(nc ? nc : 1, sizeof *g->ancstart);
+    g->anccount = calloc(nc ? nc : 1, sizeof *g->anccount);
+    g->descstart = calloc(nc ? nc : 1, sizeof *g->descstart);
+    g->desccount = calloc(nc ? nc : 1, sizeof *g->desccount);
+    if (!g->ancstart || !g->anccount || !g->descstart || !g->desccount)
+        return SOLVER_ENOMEM;
+    for (size_t i = 0; i < nc; i++) {
+        int b = g->cbone[i];
+        const int *ch = g->chidx + g->chstart[b];
+        for (int k = 0; k < g->chcount[b] && ch[k] < (int)i; k++) {
+            g->anccount[i]++;
+            g->desccount[ch[k]]++;
+        }
+        tot += (size_t)g->anccount[i];
+    }
+    g->anc = calloc(tot ? tot : 1, sizeof *g->anc);
+    g->desc = calloc(tot ? tot : 1, sizeof *g->desc);
+    if (!g->anc || !g->desc)
+        return SOLVER_ENOMEM;
+    for (size_t i = 0, a = 0, d = 0; i < nc; i++) {
+        g->ancstart[i] = (int)a;
+        g->descstart[i] = (int)d;
+        a += (size_t)g->anccount[i];
+        d += (size_t)g->desccount[i];
+        g->desccount[i] = 0;
+    }
+    for (size_t i = 0; i < nc; i++) {
+        int b = g->cbone[i];
+        const int *ch = g->chidx + g->chstart[b];
+        for (int k = 0; k < g->anccount[i]; k++) {
+            g->anc[g->ancstart[i] + k] = ch[k];
+            g->desc[g->descstart[ch[k]] + g->desccount[ch[k]]++] = (int)i;
+        }
+    }
+    return 0;
 }
 
 /* First frame (or after the root was lost): rest pose, the root placed by a
@@ -855,7 +935,7 @@ static void cold_start(solver_global *g, const double *xyz)
         size_t m = (size_t)g->vis[v];
         if (s->markers[m].bone != 0)
             continue;
-        vm_copy(g->pa + 3 * n, s->markers[m].pos);
+        vm_copy(g->pa + 3 * n, mpos_of(g, m));
         vm_copy(g->pb + 3 * n, xyz + 3 * m);
         g->pw[n] = s->markers[m].weight;
         n++;
@@ -874,7 +954,7 @@ static void cold_start(solver_global *g, const double *xyz)
         size_t m = (size_t)g->vis[v];
         const solver_marker *mk = &s->markers[m];
         double x[3];
-        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mk->pos);
+        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mpos_of(g, m));
         vm_add(x, x, g->p + 3 * (size_t)mk->bone);
         vm_add(cm, cm, x);
         vm_add(cx, cx, xyz + 3 * m);

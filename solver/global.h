@@ -63,6 +63,12 @@ void solver_global_reset(solver_global *g);
 int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_pose *poses,
                         double *gaps, solver_global_stats *st);
 
+/* Bone-local marker positions to fit instead of the subject's (e.g. skin-skid
+ * compensated positions a caller updates between frames): mpos
+ * [nmarkers][3] mm is borrowed, read at every solver_global_solve(), and
+ * must outlive the solver or be replaced; NULL returns to the subject's. */
+void solver_global_set_marker_positions(solver_global *g, const double *mpos);
+
 /* Number of joint coordinates (the sum over bones of solver_joint_ncoords). */
 size_t solver_global_ncoords(const solver_global *g);
 

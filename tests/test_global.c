@@ -491,6 +491,166 @@ static void test_skid_global_is_no_worse_than_local(void **state)
     solver_subject_free(s);
 }
 
+/* ------------------------------------------------------- real data --- */
+
+static proto_trial *load_trial(const char *rel)
+{
+    char path[1024];
+    td_path(path, sizeof path, rel);
+    size_t n;
+    char *buf = tu_slurp(NULL, path, &n);
+    proto_trial *t = NULL;
+    proto_error err;
+    memset(&err, 0, sizeof err);
+    int rc = proto_c3d_read((const uint8_t *)buf, n, 0, &t, &err);
+    free(buf);
+    if (rc)
+        fail_msg("%s: byte %ld: %s", path, err.offset, err.msg);
+    return t;
+}
+
+/* A subject calibrated from a static trial on the shipped model (as
+ * `bonecap calibrate static --model` does, all frames). */
+static solver_subject *calibrate(const char *rel, double diameter)
+{
+    solver_subject *model = load_model();
+    proto_trial *t = load_trial(rel);
+    cli_static_input si;
+    assert_int_equal(cli_static_input_init(&si, t, 0, t->nframes - 1, NULL, false), 0);
+    si.in.model = model;
+    if (diameter > 0)
+        si.in.marker_diameter = diameter;
+    solver_subject *s = NULL;
+    solver_error err;
+    memset(&err, 0, sizeof err);
+    int rc = calib_static(&si.in, &s, NULL, &err);
+    if (rc)
+        fail_msg("calib_static %s: %s: %s", rel, err.path, err.msg);
+    cli_static_input_fini(&si);
+    proto_trial_free(t);
+    solver_subject_free(model);
+    return s;
+}
+
+#define NJ 12
+static const char *const jbone[NJ] = {"femur_l", "femur_r", "tibia_l",   "tibia_r",
+                                      "talus_l", "talus_r", "humerus_l", "humerus_r",
+                                      "ulna_l",  "ulna_r",  "hand_l",    "hand_r"};
+static const char *const jvicon[NJ] = {"LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO",
+                                       "LCLO", "RCLO", "LHUO", "RHUO", "LRAO", "RRAO"};
+
+typedef struct real_result {
+    double mean[2][NJ]; /* [local, global] mean |joint centre - Vicon| mm */
+    long n[2][NJ];
+    double resid[2]; /* mean per-frame RMS marker residual, mm */
+    double us;       /* global, per frame */
+} real_result;
+
+static void solve_real(const solver_subject *s, const proto_trial *t, real_result *r)
+{
+    memset(r, 0, sizeof *r);
+    solver *lv = NULL;
+    solver_global *g = NULL;
+    assert_int_equal(solver_new(s, &lv), 0);
+    assert_int_equal(solver_global_new(s, NULL, &g), 0);
+    long map[NM_MAX], vi[NJ];
+    int bi[NJ];
+    assert_true(s->nmarkers <= NM_MAX && s->nbones <= NB_MAX);
+    for (size_t m = 0; m < s->nmarkers; m++)
+        map[m] = proto_trial_point_find(t, NULL, s->markers[m].name);
+    for (int k = 0; k < NJ; k++) {
+        bi[k] = solver_subject_bone_find(s, jbone[k]);
+        vi[k] = proto_trial_point_find(t, NULL, jvicon[k]);
+    }
+    double xyz[3 * NM_MAX], sum[2][NJ] = {{0}};
+    solver_pose P[2][NB_MAX];
+    int64_t ns = 0;
+    for (size_t f = 0; f < t->nframes; f++) {
+        for (size_t m = 0; m < s->nmarkers; m++) {
+            const float *x = map[m] >= 0 ? proto_trial_xyz(t, f, (size_t)map[m]) : NULL;
+            for (int k = 0; k < 3; k++)
+                xyz[3 * m + k] = x ? x[k] : NAN;
+        }
+        double ts = (double)f / t->rate;
+        assert_int_equal(solver_solve(lv, xyz, ts, P[0], NULL), 0);
+        solver_global_stats st;
+        int64_t t0 = tu_mono_ns();
+        assert_int_equal(solver_global_solve(g, xyz, ts, P[1], NULL, &st), 0);
+        ns += tu_mono_ns() - t0;
+        r->resid[1] += st.rms_mm;
+        double ls = 0;
+        size_t lc = 0;
+        for (size_t b = 0; b < s->nbones; b++) {
+            ls += P[0][b].err_mm * P[0][b].err_mm * P[0][b].markers;
+            lc += (size_t)P[0][b].markers;
+        }
+        r->resid[0] += lc ? sqrt(ls / (double)lc) : 0;
+        for (int mode = 0; mode < 2; mode++)
+            for (int k = 0; k < NJ; k++) {
+                if (bi[k] < 0 || vi[k] < 0)
+                    continue;
+                const float *v = proto_trial_xyz(t, f, (size_t)vi[k]);
+                if (!isfinite(v[0]) || P[mode][bi[k]].state != SOLVER_TRACKED)
+                    continue;
+                double vd[3] = {v[0], v[1], v[2]};
+                sum[mode][k] += vm_dist(P[mode][bi[k]].p, vd);
+                r->n[mode][k]++;
+            }
+    }
+    for (int mode = 0; mode < 2; mode++) {
+        r->resid[mode] /= (double)t->nframes;
+        for (int k = 0; k < NJ; k++)
+            r->mean[mode][k] = r->n[mode][k] ? sum[mode][k] / (double)r->n[mode][k] : NAN;
+    }
+    r->us = 1e-3 * (double)ns / (double)t->nframes;
+    solver_global_free(g);
+    solver_free(lv);
+}
+
+static void print_real(const char *what, const real_result *r)
+{
+    print_message("  %s: marker RMS residual local %.2f mm, global %.2f mm; global %.1f us/frame\n",
+                  what, r->resid[0], r->resid[1], r->us);
+    for (int k = 0; k < NJ; k++)
+        if (r->n[0][k] || r->n[1][k])
+            print_message("    %-10s %s  local %6.2f mm  global %6.2f mm  (%ld frames)\n", jbone[k],
+                          jvicon[k], r->mean[0][k], r->mean[1][k], r->n[1][k]);
+}
+
+static void test_real_recordings_joint_centres_against_vicon(void **state)
+{
+    (void)state;
+    TD_REQUIRE();
+    static const struct {
+        const char *cal, *dyn;
+        double diameter, lim_lower, lim_resid;
+    } cases[] = {
+        /* measured: lower body 29-52 mm, residual 34 mm */
+        {"c3d/pyCGM/Static_trial.c3d", "c3d/pyCGM/Movement_trial.c3d", 0, 60, 40},
+        /* measured: lower body 3.7-9.5 mm, residual 17.5 mm */
+        {"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d",
+         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 16, 12, 22},
+    };
+    for (size_t i = 0; i < sizeof cases / sizeof *cases; i++) {
+        solver_subject *s = calibrate(cases[i].cal, cases[i].diameter);
+        proto_trial *t = load_trial(cases[i].dyn);
+        real_result r;
+        solve_real(s, t, &r);
+        print_real(cases[i].dyn, &r);
+        /* Regression guards at what the global mode reaches today (it is
+         * worse than the local mode on these recordings: the joint chain
+         * cannot follow the wands' soft-tissue motion and the shoulder is
+         * fixed on the thorax, where the local rules slide it with SHO). */
+        for (int k = 0; k < 6; k++) {
+            assert_true(r.n[1][k] > (long)t->nframes / 2);
+            assert_true(r.mean[1][k] <= cases[i].lim_lower);
+        }
+        assert_true(r.resid[1] < cases[i].lim_resid);
+        proto_trial_free(t);
+        solver_subject_free(s);
+    }
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -499,6 +659,7 @@ int main(void)
         cmocka_unit_test(test_synthetic_sessions_with_noise_match_truth),
         cmocka_unit_test(test_occlusion_and_mislabelled_markers_do_not_drag_limbs),
         cmocka_unit_test(test_skid_global_is_no_worse_than_local),
+        cmocka_unit_test(test_real_recordings_joint_centres_against_vicon),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
