@@ -270,7 +270,7 @@ static int new_modes(solver *s, const solver_opts *o, int global)
     if (o->skid != 0) {
         int r = solver_skid_new(subject, &s->skid, NULL);
         if (r < 0)
-            return r;
+            return r == SOLVER_ENOMEM ? r : SOLVER_ESCHEMA;
         if (solver_skid_count(s->skid) == 0) {
             solver_skid_free(s->skid);
             s->skid = NULL;

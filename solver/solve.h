@@ -57,9 +57,9 @@ typedef struct solver solver;
  * SOLVER_EINVAL (inconsistent subject, or a mode other than "local" /
  * "global"; for the global mode also a bad joint model), SOLVER_ESCHEMA (a
  * bone's twist model does not parse or names a marker the subject lacks;
- * solver_twist_model_parse tells where; or a skid law is malformed,
- * solver_skid_new tells where), SOLVER_EPARSE (a bone's models_json is not
- * JSON) or SOLVER_ENOMEM. */
+ * solver_twist_model_parse tells where; or a skid law is malformed or a
+ * bone's models_json is not JSON, solver_skid_new tells where) or
+ * SOLVER_ENOMEM. */
 int solver_new(const solver_subject *subject, solver **out);
 void solver_free(solver *s); /* accepts NULL */
 
