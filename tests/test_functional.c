@@ -10,6 +10,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
 #include <cmocka.h>
 
@@ -20,7 +21,9 @@
 #include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/synth.h"
+#include "protocol/trial.h"
 #include "solver/vecmath.h"
+#include "tests/testdata.h"
 #include "tests/testutil.h"
 
 #define GENERIC_MODEL "configs/models/pig_fullbody.json"
@@ -630,8 +633,295 @@ static void test_skid_new_rejects_bad_laws_and_ignores_name_lists(void **st)
     solver_subject_free(s);
 }
 
-int main(void)
+/* ------------------------------------------ the command, real and synthetic --- */
+
+static const char *bonecap_bin;
+#define CLI_DIR "/tmp/bonecap_test_functional"
+
+static void cli_dir_fresh(void)
 {
+    tu_remove_tree(CLI_DIR);
+    assert_int_equal(system("mkdir -p " CLI_DIR), 0);
+}
+
+/* Runs "bonecap ARGS" in CLI_DIR (stdout/stderr in CLI_DIR/out, err) and
+ * fails with its stderr unless it exits with want. */
+static void run_expect(int want, const char *fmt, ...)
+{
+    char args[1024], cmd[1800];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(args, sizeof args, fmt, ap);
+    va_end(ap);
+    snprintf(cmd, sizeof cmd, "%s %s", bonecap_bin, args);
+    int rc = tu_run(cmd, CLI_DIR);
+    if (rc != want) {
+        char *e = tu_slurp(CLI_DIR, "err", NULL);
+        fail_msg("%s: exit %d, want %d:\n%s", cmd, rc, want, e);
+    }
+}
+
+static solver_subject *load_subject_file(const char *path)
+{
+    size_t len;
+    char *txt = tu_slurp(NULL, path, &len);
+    solver_subject *s = NULL;
+    solver_error err;
+    int rc = solver_subject_parse(txt, len, path, &s, &err);
+    free(txt);
+    if (rc != 0)
+        fail_msg("%s: %s: %s", path, err.path, err.msg);
+    return s;
+}
+
+static proto_trial *load_trial_file(const char *path)
+{
+    size_t len;
+    char *buf = tu_slurp(NULL, path, &len);
+    proto_trial *t = NULL;
+    proto_error pe;
+    int rc = proto_trial_read((const uint8_t *)buf, len, 0, &t, &pe);
+    free(buf);
+    if (rc != 0)
+        fail_msg("%s: cannot read (%d)", path, rc);
+    return t;
+}
+
+static const double *jip(const solver_subject *s, const char *bone)
+{
+    int b = solver_subject_bone_find(s, bone);
+    assert_true(b > 0);
+    return s->bones[b].joint_in_parent;
+}
+
+/* Mean over the trial of the stored point `label` in the pelvis frame of
+ * subject s, the pelvis posed frame by frame by the local solver; the SD of
+ * its distance from that mean in *sd_mm. */
+static void pelvis_mean(const solver_subject *s, const proto_trial *t, const char *label,
+                        double mean[3], double *sd_mm)
+{
+    long pt = proto_trial_point_find(t, NULL, label);
+    if (pt < 0)
+        fail_msg("%s not in the trial", label);
+    size_t nm = s->nmarkers, k = 0;
+    double *xyz = malloc(nm * 3 * sizeof *xyz);
+    double *loc = malloc(t->nframes * 3 * sizeof *loc);
+    solver_pose *poses = malloc(s->nbones * sizeof *poses);
+    long *map = malloc(nm * sizeof *map);
+    assert_true(xyz && loc && poses && map);
+    for (size_t m = 0; m < nm; m++)
+        map[m] = proto_trial_point_find(t, NULL, s->markers[m].name);
+    solver *sv = NULL;
+    assert_int_equal(solver_new(s, &sv), 0);
+    int pel = solver_subject_bone_find(s, "pelvis");
+    double sum[3] = {0, 0, 0};
+    for (size_t i = 0; i < t->nframes; i++) {
+        for (size_t m = 0; m < nm; m++) {
+            const float *f = map[m] < 0 ? NULL : proto_trial_xyz(t, i, (size_t)map[m]);
+            vm_set(xyz + 3 * m, f ? f[0] : NAN, f ? f[1] : NAN, f ? f[2] : NAN);
+        }
+        solver_solve(sv, xyz, (double)i / t->rate, poses, NULL);
+        const float *f = proto_trial_xyz(t, i, (size_t)pt);
+        if (poses[pel].state != SOLVER_TRACKED || !isfinite(f[0]))
+            continue;
+        double w[3] = {f[0], f[1], f[2]}, d[3], qc[4];
+        vm_sub(d, w, poses[pel].p);
+        vm_quat_conj(qc, poses[pel].q);
+        vm_quat_rotate(loc + 3 * k, qc, d);
+        vm_add(sum, sum, loc + 3 * k);
+        k++;
+    }
+    assert_true(k >= t->nframes / 2);
+    vm_scale(mean, sum, 1.0 / (double)k);
+    double ss = 0;
+    for (size_t i = 0; i < k; i++)
+        ss += pow(vm_dist(loc + 3 * i, mean), 2);
+    *sd_mm = sqrt(ss / (double)k);
+    solver_free(sv);
+    free(map);
+    free(poses);
+    free(loc);
+    free(xyz);
+}
+
+/* BTKData FunctionalWalk.c3d: a subject calibrated from FunctionalStatic.c3d
+ * (whose thigh and shank clusters join the femurs and tibias), then
+ * calibrate rom on the walk. The walk's hip motion is mostly flexion, so
+ * SCoRE refuses both hips; forced, it lands 55-60 mm from Vicon's own SCoRE
+ * centres (RightHipCenterScore ...) along the flexion axis. The static
+ * trial has no motion at all and is refused joint by joint. */
+static void test_real_functional_walk_hips_refused_and_compared(void **state)
+{
+    (void)state;
+    TD_REQUIRE();
+    char st[1024], wk[1024];
+    td_path(st, sizeof st, "c3d/BTKData/FunctionalStatic.c3d");
+    td_path(wk, sizeof wk, "c3d/BTKData/FunctionalWalk.c3d");
+    cli_dir_fresh();
+    run_expect(0, "calibrate static %s --quiet -o " CLI_DIR "/fs.json", st);
+    /* the static trial: no motion, every joint refused, exit 1 */
+    run_expect(1, "calibrate rom %s --subject " CLI_DIR "/fs.json -o " CLI_DIR "/x.json", st);
+    tu_assert_file_has(CLI_DIR, "err", "hip_l (femur_l, score): refused: range of motion 0.");
+    tu_assert_file_has(CLI_DIR, "err", "knee_r (tibia_r, sara): refused: rotation about the axis");
+    tu_assert_file_has(CLI_DIR, "err", "no joint could be calibrated");
+    assert_int_equal(access(CLI_DIR "/x.json", F_OK), -1);
+    /* the walk: hips refused for one-axis motion, knees by SARA */
+    run_expect(0, "calibrate rom %s --subject " CLI_DIR "/fs.json -o " CLI_DIR "/fw.json", wk);
+    tu_assert_file_has(CLI_DIR, "err",
+                       "hip_l (femur_l, score): refused: motion mostly about one axis");
+    tu_assert_file_has(CLI_DIR, "err",
+                       "hip_r (femur_r, score): refused: motion mostly about one axis");
+    tu_assert_file_has(CLI_DIR, "err", "2 joint(s) calibrated, 2 refused");
+    /* forced */
+    run_expect(0,
+               "calibrate rom %s --subject " CLI_DIR "/fs.json --joints hip_l,hip_r "
+               "--min-rom2-deg 0 -o " CLI_DIR "/forced.json",
+               wk);
+    solver_subject *reg = load_subject_file(CLI_DIR "/fs.json");
+    solver_subject *fw = load_subject_file(CLI_DIR "/fw.json");
+    solver_subject *fo = load_subject_file(CLI_DIR "/forced.json");
+    proto_trial *t = load_trial_file(wk);
+    static const char *const side[2] = {"femur_l", "femur_r"};
+    static const char *const vic[2][3] = {
+        {"LeftHipCenterScore", "LeftHipCenterGamage", "LeftHipCenterNM"},
+        {"RightHipCenterScore", "RightHipCenterGamage", "RightHipCenterNM"}};
+    double d_reg[2], d_forced[2];
+    for (int k = 0; k < 2; k++) {
+        /* refused: the hip is the regression one, unchanged */
+        assert_true(vm_dist(jip(fw, side[k]), jip(reg, side[k])) < 1e-6);
+        double v[3][3], sd[3];
+        for (int m = 0; m < 3; m++)
+            pelvis_mean(reg, t, vic[k][m], v[m], &sd[m]);
+        d_reg[k] = vm_dist(jip(reg, side[k]), v[0]);
+        d_forced[k] = vm_dist(jip(fo, side[k]), v[0]);
+        print_message("%s: Vicon Score (sd %.1f mm) to regression %.1f mm, to our forced SCoRE "
+                      "%.1f mm; Gamage %.1f, NM %.1f mm from Vicon Score\n",
+                      side[k], sd[0], d_reg[k], d_forced[k], vm_dist(v[1], v[0]),
+                      vm_dist(v[2], v[0]));
+        /* Vicon's own methods agree within 17 mm of each other */
+        assert_true(vm_dist(v[1], v[0]) < 17 && vm_dist(v[2], v[0]) < 17);
+        /* forced SCoRE from gait is far off: the reason for the refusal */
+        assert_true(d_forced[k] > 40 && d_forced[k] < 80);
+        assert_true(d_forced[k] > d_reg[k] + 20);
+    }
+    assert_true(d_reg[0] < 35 && d_reg[1] < 8);
+    proto_trial_free(t);
+    solver_subject_free(fo);
+    solver_subject_free(fw);
+    solver_subject_free(reg);
+    tu_remove_tree(CLI_DIR);
+}
+
+/* The generic model with bone b's origin moved by d (world mm, rest pose),
+ * its markers and distal point re-expressed so that they stay put: a
+ * subject whose joint centre is wrong by |d|. Written to path. */
+static void write_shifted_model(const char *path, const char *const *bones, const double (*d)[3],
+                                size_t nb)
+{
+    size_t len;
+    char *txt = tu_slurp(NULL, GENERIC_MODEL, &len);
+    json_error_t je;
+    json_t *root = json_loadb(txt, len, 0, &je);
+    free(txt);
+    assert_non_null(root);
+    solver_subject *s = load_model(false);
+    for (size_t k = 0; k < nb; k++) {
+        int b = solver_subject_bone_find(s, bones[k]);
+        assert_true(b > 0);
+        double qc[4], dl[3];
+        vm_quat_conj(qc, s->bones[b].rest_q);
+        vm_quat_rotate(dl, qc, d[k]);
+        json_t *bj = json_array_get(json_object_get(root, "bones"), (size_t)b);
+        assert_string_equal(json_string_value(json_object_get(bj, "name")), bones[k]);
+        json_t *rp = json_object_get(json_object_get(bj, "rest"), "p");
+        json_t *dist = json_object_get(bj, "distal");
+        assert_true(json_is_array(rp) && json_is_array(dist));
+        json_t *prox = json_object_get(bj, "proximal");
+        double len2 = 0;
+        for (size_t c = 0; c < 3; c++) {
+            double nd = s->bones[b].distal[c] - dl[c];
+            double pr = prox ? json_number_value(json_array_get(prox, c)) : 0;
+            json_array_set_new(rp, c, json_real(s->bones[b].rest_p[c] + d[k][c]));
+            json_array_set_new(dist, c, json_real(nd));
+            len2 += (nd - pr) * (nd - pr);
+        }
+        json_object_set_new(bj, "length", json_real(sqrt(len2)));
+        size_t i;
+        json_t *mk;
+        json_array_foreach(json_object_get(root, "markers"), i, mk)
+        {
+            if (strcmp(json_string_value(json_object_get(mk, "bone")), bones[k]))
+                continue;
+            json_t *pos = json_object_get(mk, "pos");
+            for (size_t c = 0; c < 3; c++)
+                json_array_set_new(pos, c,
+                                   json_real(json_number_value(json_array_get(pos, c)) - dl[c]));
+        }
+    }
+    solver_subject_free(s);
+    assert_int_equal(json_dump_file(root, path, JSON_INDENT(1)), 0);
+    json_decref(root);
+}
+
+/* bonecap calibrate rom through the binary on a synthetic rom session of
+ * the generic model, with a subject whose left hip and right shoulder are
+ * 20 mm off: exit 0, the subject written loads, those centres come back to
+ * the truth, the rest stay; misuse exits 2, a trial without motion 1. */
+static void test_cli_calibrate_rom_moves_joints_to_truth(void **state)
+{
+    (void)state;
+    cli_dir_fresh();
+    run_expect(0, "synth --model " GENERIC_MODEL " --motion rom --seconds 12 --rate 50 "
+                  "--noise-mm 0.5 --seed 7 --quiet -o " CLI_DIR "/syn");
+    static const char *const moved[2] = {"femur_l", "humerus_r"};
+    static const double d[2][3] = {{12, -10, 13}, {-8, 15, 11}};
+    write_shifted_model(CLI_DIR "/off.json", moved, d, 2);
+    solver_subject *truth = load_model(false);
+    solver_subject *off = load_subject_file(CLI_DIR "/off.json");
+    for (int k = 0; k < 2; k++)
+        assert_true(fabs(vm_dist(jip(off, moved[k]), jip(truth, moved[k])) - 20.0) < 0.5);
+    run_expect(0, "calibrate rom " CLI_DIR "/syn/rom.c3d --subject " CLI_DIR "/off.json -o " CLI_DIR
+                  "/out.json");
+    tu_assert_file_has(CLI_DIR, "err", "8 joint(s) calibrated, 0 refused");
+    tu_assert_file_has(CLI_DIR, "err", "hip_l      sphere");
+    solver_subject *out = load_subject_file(CLI_DIR "/out.json");
+    static const char *const all[] = {"femur_l", "femur_r", "humerus_l", "humerus_r",
+                                      "tibia_l", "tibia_r", "ulna_l",    "ulna_r"};
+    for (size_t k = 0; k < sizeof all / sizeof all[0]; k++) {
+        double e_in = vm_dist(jip(off, all[k]), jip(truth, all[k]));
+        double e_out = vm_dist(jip(out, all[k]), jip(truth, all[k]));
+        print_message("%-10s %5.1f mm from truth -> %5.2f mm\n", all[k], e_in, e_out);
+        assert_true(e_out < 2.0);
+        int b = solver_subject_bone_find(out, all[k]);
+        assert_non_null(strstr(out->bones[b].models_json, "\"functional\""));
+    }
+    /* misuse: exit 2 and the reason */
+    run_expect(2, "calibrate rom " CLI_DIR "/syn/rom.c3d -o " CLI_DIR "/x.json");
+    tu_assert_file_has(CLI_DIR, "err", "a trial, --subject FILE and -o FILE are required");
+    run_expect(2, "calibrate rom " CLI_DIR "/syn/rom.c3d --subject " CLI_DIR
+                  "/off.json --joints hip_l,ankle_l -o " CLI_DIR "/x.json");
+    tu_assert_file_has(CLI_DIR, "err", "--joints: unknown joint 'ankle_l'");
+    run_expect(2, "calibrate rom " CLI_DIR "/syn/rom.c3d --subject " CLI_DIR
+                  "/off.json --min-rom2-deg -3 -o " CLI_DIR "/x.json");
+    /* no motion: the first 0.3 s, refused joint by joint, exit 1 */
+    run_expect(1, "calibrate rom " CLI_DIR "/syn/rom.c3d --frames 1:15 --joints hip_l,knee_l "
+                  "--subject " CLI_DIR "/off.json -o " CLI_DIR "/x.json");
+    tu_assert_file_has(CLI_DIR, "err", "hip_l (femur_l, sphere): refused:");
+    tu_assert_file_has(CLI_DIR, "err", "knee_l (tibia_l, circle): refused:");
+    tu_assert_file_has(CLI_DIR, "err", "no joint could be calibrated");
+    assert_int_equal(access(CLI_DIR "/x.json", F_OK), -1);
+    solver_subject_free(out);
+    solver_subject_free(off);
+    solver_subject_free(truth);
+    tu_remove_tree(CLI_DIR);
+}
+
+int main(int argc, char **argv)
+{
+    (void)argc;
+    static char bin[1024];
+    tu_find_binary(bin, sizeof bin, argv[0], "bonecap");
+    bonecap_bin = bin;
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_score_finds_the_hip_centre),
         cmocka_unit_test(test_score_finds_the_hip_centre_under_skid),
@@ -645,6 +935,8 @@ int main(void)
         cmocka_unit_test(test_skid_laws_fitted_on_true_poses_predict_held_out_skid),
         cmocka_unit_test(test_skid_positions_reduce_the_bone_error_of_a_rigid_fit),
         cmocka_unit_test(test_skid_new_rejects_bad_laws_and_ignores_name_lists),
+        cmocka_unit_test(test_real_functional_walk_hips_refused_and_compared),
+        cmocka_unit_test(test_cli_calibrate_rom_moves_joints_to_truth),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
