@@ -6,8 +6,13 @@
  *               name onto the subject; skipped with a message when absent;
  *   synth_walk  a synthetic walk (solver/synth.h) with 0.5 mm noise;
  *   synth_hard  the same walk with 5 mm skid and 5 % occlusion in runs,
- *               which exercises the anchored and predicted paths.
- * The subject is BONECAP_MODEL or configs/models/pig_fullbody.json.
+ *               which exercises the anchored and predicted paths;
+ *   synth_skid  the walk with 12 mm skid and 5 % occlusion, solved by a
+ *               copy of the subject with skin-skid laws fitted on a
+ *               synthetic range of motion of the same skin, with and
+ *               without the laws (solver_opts.skid).
+ * The subject is BONECAP_MODEL or configs/models/pig_fullbody.json. Every
+ * input runs in the local and in the global mode (solver_opts.mode).
  *
  * Each solver_solve() call is timed with clock_gettime(CLOCK_MONOTONIC).
  * Heap allocations are counted by interposing malloc, calloc, realloc,
@@ -34,6 +39,7 @@
 #include "clients/static_input.h"
 #include "protocol/trial.h"
 #include "solver/calib.h"
+#include "solver/skid.h"
 #include "solver/solve.h"
 #include "solver/subject.h"
 #include "solver/synth.h"
@@ -44,6 +50,8 @@
 #define DEFAULT_MODEL "configs/models/pig_fullbody.json"
 #define REAL_TRIAL "c3d/pyCGM/Movement_trial.c3d"
 #define STATIC_TRIAL "c3d/pyCGM/Static_trial.c3d"
+#define SYNTH_SEED 2024
+#define SKID_MM 12.0
 
 /* ------------------------------------------------ allocation counting --- */
 
@@ -331,7 +339,7 @@ static int make_synth(bench_input *in, const solver_subject *s, const char *name
     c.skid_mm = skid;
     c.occlude = occ;
     c.occlude_run = run;
-    c.seed = 2024;
+    c.seed = SYNTH_SEED;
     solver_synth *sy = NULL;
     if (solver_synth_new(s, &c, &sy) != 0)
         return -1;
@@ -358,16 +366,79 @@ static int make_synth(bench_input *in, const solver_subject *s, const char *name
     return 0;
 }
 
+/* A fresh copy of the model at path with skin-skid laws fitted
+ * (solver_skid_fit) on the truth poses and markers of a 20 s
+ * range-of-motion session with skid_mm skid and the synthetic walk's seed
+ * (the same skin). NULL (why says it) on failure. */
+static solver_subject *with_skid_laws(const char *path, double skid_mm, char *why, size_t whysize)
+{
+    solver_subject *s = load_subject(path);
+    if (!s) {
+        snprintf(why, whysize, "cannot load %s", path);
+        return NULL;
+    }
+    solver_synth_config c;
+    solver_synth_config_init(&c);
+    c.motion = SOLVER_SYNTH_ROM;
+    c.rate = 50;
+    c.noise_mm = 0.5;
+    c.skid_mm = skid_mm;
+    c.seed = SYNTH_SEED;
+    size_t n = 1000, nm = s->nmarkers, nb = s->nbones;
+    solver_synth *sy = NULL;
+    double *xyz = malloc(n * nm * 3 * sizeof *xyz);
+    solver_pose *truth = malloc(n * nb * sizeof *truth);
+    solver_skid *k = NULL;
+    solver_error err;
+    memset(&err, 0, sizeof err);
+    int rc = -1;
+    if (!xyz || !truth || solver_synth_new(s, &c, &sy) != 0) {
+        snprintf(why, whysize, "no memory for the fit session");
+        goto done;
+    }
+    for (size_t f = 0; f < n; f++)
+        solver_synth_next(sy, xyz + f * nm * 3, truth + f * nb);
+    solver_skid_fit_config cfg;
+    solver_skid_fit_config_init(&cfg);
+    if (solver_skid_fit(s, n, truth, xyz, &cfg, NULL, &err) != 0 ||
+        solver_skid_new(s, &k, &err) != 0) {
+        snprintf(why, whysize, "skid fit: %.80s: %.100s", err.path, err.msg);
+        goto done;
+    }
+    snprintf(why, whysize,
+             "generic model with skid laws for %zu markers, fitted on a %zu-frame synthetic "
+             "range of motion with %.0f mm skid (same skin)",
+             solver_skid_count(k), n, skid_mm);
+    rc = 0;
+done:
+    solver_skid_free(k);
+    solver_synth_free(sy);
+    free(truth);
+    free(xyz);
+    if (rc != 0) {
+        solver_subject_free(s);
+        return NULL;
+    }
+    return s;
+}
+
+typedef struct bench_case {
+    size_t in;      /* input index */
+    solver_opts o;  /* mode and skid */
+    char label[24]; /* BENCH name suffix: "", "_global", "_laws", "_global_static", ... */
+    bench_result r;
+} bench_case;
+
 /* ---------------------------------------------------------------- run --- */
 
-static int run(const bench_input *in, bench_result *r)
+static int run(const bench_input *in, const solver_opts *o, bench_result *r)
 {
     const solver_subject *s = in->subj;
     size_t nm = s->nmarkers, nb = s->nbones;
     size_t reps = (BENCH_MIN_FRAMES + in->nframes - 1) / in->nframes;
     size_t total = reps * in->nframes;
     solver *sv = NULL;
-    if (solver_new(s, &sv) != 0)
+    if (solver_new_opts(s, o, &sv) != 0)
         return -1;
     double *dt = malloc(total * sizeof *dt);
     solver_pose *poses = malloc(nb * sizeof *poses);
@@ -517,7 +588,7 @@ int main(void)
     else
         snprintf(synth_desc, sizeof synth_desc, "%s absent: the calibrated subject", model);
 
-    bench_input in[3];
+    bench_input in[4];
     memset(in, 0, sizeof in);
     size_t nin = 0;
     bool have_real = false;
@@ -537,9 +608,35 @@ int main(void)
         nin++;
     if (make_synth(&in[nin], subj, "synth_hard", 0.5, 5, 0.05, 5) == 0)
         nin++;
+    /* The same walk with 12 mm skid, for a copy of the subject carrying skid
+     * laws fitted on a range-of-motion session of the same skin. */
+    char skid_why[200] = "";
+    solver_subject *skidded = with_skid_laws(model, SKID_MM, skid_why, sizeof skid_why);
+    if (skidded && make_synth(&in[nin], skidded, "synth_skid", 0.5, SKID_MM, 0.05, 5) == 0)
+        nin++;
+    else
+        printf("synth_skid skipped: %s\n", skid_why[0] ? skid_why : "no input");
 
-    bench_result res[3];
-    memset(res, 0, sizeof res);
+    /* Every input in both modes; the skid input also without its laws. */
+    bench_case cs[12];
+    size_t nc = 0;
+    for (size_t i = 0; i < nin; i++)
+        for (int g = 0; g < 2; g++) {
+            bool skid = in[i].subj == skidded;
+            for (int laws = skid ? 0 : 1; laws <= 1; laws++) {
+                bench_case *c = &cs[nc++];
+                memset(c, 0, sizeof *c);
+                c->in = i;
+                solver_opts_init(&c->o);
+                c->o.mode = g ? "global" : "local";
+                c->o.skid = laws ? -1 : 0;
+                snprintf(c->label, sizeof c->label, "%s%s", g ? "_global" : "",
+                         !skid  ? ""
+                         : laws ? "_laws"
+                                : "_static");
+            }
+        }
+
     printf("solver benchmark: >= %d frames per input, one thread (%s)\n", BENCH_MIN_FRAMES,
            core_note);
     if (have_real)
@@ -547,43 +644,59 @@ int main(void)
                real_subj->nmarkers);
     printf("  subject for synth: %s (%zu bones, %zu markers)\n", synth_desc, subj->nbones,
            subj->nmarkers);
-    for (size_t i = 0; i < nin; i++) {
-        if (run(&in[i], &res[i]) != 0) {
-            fprintf(stderr, "bench_solver: %s: solver setup failed\n", in[i].name);
-            return 1;
-        }
+    if (skidded)
+        printf("  subject for synth_skid: %s\n", skid_why);
+    for (size_t i = 0; i < nin; i++)
         printf("  %-11s %s; %.1f%% samples visible\n", in[i].name, in[i].note,
                100.0 * (double)in[i].visible / (double)in[i].samples);
+    for (size_t k = 0; k < nc; k++) {
+        if (run(&in[cs[k].in], &cs[k].o, &cs[k].r) != 0) {
+            fprintf(stderr, "bench_solver: %s%s: solver setup failed\n", in[cs[k].in].name,
+                    cs[k].label);
+            return 1;
+        }
     }
-    printf("\n%-11s %8s %10s %10s %10s %10s %13s %9s %9s %9s\n", "input", "frames", "median_us",
-           "p99_us", "max_us", "mean_us", "allocs/frame", "tracked%", "rms_deg", "rms_mm");
-    for (size_t i = 0; i < nin; i++) {
-        const bench_result *r = &res[i];
-        printf("%-11s %8zu %10.2f %10.2f %10.2f %10.2f %13.3f %9.1f %9.3f %9.3f\n", in[i].name,
+    printf("\n%-11s %-6s %-6s %8s %10s %10s %10s %10s %13s %9s %9s %9s\n", "input", "mode", "skid",
+           "frames", "median_us", "p99_us", "max_us", "mean_us", "allocs/frame", "tracked%",
+           "rms_deg", "rms_mm");
+    for (size_t k = 0; k < nc; k++) {
+        const bench_result *r = &cs[k].r;
+        bool skid = in[cs[k].in].subj == skidded;
+        printf("%-11s %-6s %-6s %8zu %10.2f %10.2f %10.2f %10.2f %13.3f %9.1f %9.3f %9.3f\n",
+               in[cs[k].in].name, cs[k].o.mode,
+               !skid          ? "-"
+               : cs[k].o.skid ? "laws"
+                              : "static",
                r->frames, r->median_us, r->p99_us, r->max_us, r->mean_us, r->allocs_per_frame,
                100 * r->tracked_frac, r->rms_deg, r->rms_mm);
     }
     printf("(rms: worst per-bone RMS error against the synthetic ground truth, bones with "
            "markers)\n\n");
 
-    /* Headline figures: the real recording when present, else the clean walk. */
-    const bench_result *head = &res[0];
+    /* Headline figures: the real recording when present, else the clean
+     * walk; local mode first (cs[0]), global mode (cs[1]). */
     double worst_allocs = 0;
-    for (size_t i = 0; i < nin; i++)
-        worst_allocs = fmax(worst_allocs, res[i].allocs_per_frame);
+    for (size_t k = 0; k < nc; k++)
+        worst_allocs = fmax(worst_allocs, cs[k].r.allocs_per_frame);
+    const bench_result *head = &cs[0].r, *ghead = &cs[1].r;
     printf("BENCH solver_us_median %.2f us\n", head->median_us);
     printf("BENCH solver_us_p99 %.2f us\n", head->p99_us);
     printf("BENCH solver_us_max %.2f us\n", head->max_us);
+    printf("BENCH solver_global_us_median %.2f us\n", ghead->median_us);
+    printf("BENCH solver_global_us_p99 %.2f us\n", ghead->p99_us);
+    printf("BENCH solver_global_us_max %.2f us\n", ghead->max_us);
     printf("BENCH solver_allocs_per_frame %g allocs\n", worst_allocs);
-    for (size_t i = 0; i < nin; i++) {
-        const bench_result *r = &res[i];
-        printf("BENCH solver_%s_us_median %.2f us\n", in[i].name, r->median_us);
-        printf("BENCH solver_%s_us_p99 %.2f us\n", in[i].name, r->p99_us);
-        printf("BENCH solver_%s_us_max %.2f us\n", in[i].name, r->max_us);
-        printf("BENCH solver_%s_allocs_per_frame %g allocs\n", in[i].name, r->allocs_per_frame);
-        if (in[i].truth) {
-            printf("BENCH solver_%s_rms_deg %.3f deg\n", in[i].name, r->rms_deg);
-            printf("BENCH solver_%s_rms_mm %.3f mm\n", in[i].name, r->rms_mm);
+    for (size_t k = 0; k < nc; k++) {
+        const bench_result *r = &cs[k].r;
+        const bench_input *bi = &in[cs[k].in];
+        const char *l = cs[k].label;
+        printf("BENCH solver_%s%s_us_median %.2f us\n", bi->name, l, r->median_us);
+        printf("BENCH solver_%s%s_us_p99 %.2f us\n", bi->name, l, r->p99_us);
+        printf("BENCH solver_%s%s_us_max %.2f us\n", bi->name, l, r->max_us);
+        printf("BENCH solver_%s%s_allocs_per_frame %g allocs\n", bi->name, l, r->allocs_per_frame);
+        if (bi->truth) {
+            printf("BENCH solver_%s%s_rms_deg %.3f deg\n", bi->name, l, r->rms_deg);
+            printf("BENCH solver_%s%s_rms_mm %.3f mm\n", bi->name, l, r->rms_mm);
         }
     }
     if (!have_real)
@@ -593,6 +706,7 @@ int main(void)
         free(in[i].xyz);
         free(in[i].truth);
     }
+    solver_subject_free(skidded);
     solver_subject_free(calibrated);
     solver_subject_free(generic);
     return worst_allocs == 0 ? 0 : 1;
