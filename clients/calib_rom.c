@@ -2,7 +2,7 @@
  * range-of-motion trial (docs/functional.md).
  *
  *   bonecap calibrate rom ROM.c3d --subject S.json [--joints hip_l,knee_l,...]
- *                         [--frames A:B] [--skid] -o S.json
+ *                         [--frames A:B] [--skid] [--min-rom2-deg DEG] -o S.json
  *
  * Two passes over the trial with the local solver. Ball joints first (hips,
  * shoulders): the parent posed by the solver, the child by its own rigid
