@@ -4,7 +4,9 @@
  * The benchmark starts build/bonecapd as a child process on free loopback
  * ports with a generated configuration. Its subjects are copies of
  * configs/models/pig_fullbody.json (BONECAP_MODEL) renamed S00, S01, ...,
- * written into a temporary directory. Then, in this process:
+ * written into a temporary directory, in the model's solver mode or the one
+ * BONECAP_E2E_MODE names ("local" or "global"; the daemon runs each
+ * subject's mode through solver_new). Then, in this process:
  *   - a sender thread paced to absolute deadlines (clock_nanosleep
  *     TIMER_ABSTIME on CLOCK_MONOTONIC) at 250 Hz sends ingest datagrams
  *     (docs/protocol.md): a description every second and one frame per
@@ -354,8 +356,8 @@ static int health_frames_get(int port, health_frames *out)
 }
 
 /* Writes nsubjects renamed copies of the model (once, for the largest
- * count) into dir/S00.json ... */
-static int write_subjects(const char *dir, const char *model, int n)
+ * count) into dir/S00.json ..., with "mode" replaced when mode is set. */
+static int write_subjects(const char *dir, const char *model, int n, const char *mode)
 {
     json_error_t e;
     json_t *root = json_load_file(model, 0, &e);
@@ -363,6 +365,8 @@ static int write_subjects(const char *dir, const char *model, int n)
         fprintf(stderr, "bench_e2e: %s: %s\n", model, e.text);
         return -1;
     }
+    if (mode)
+        json_object_set_new(root, "mode", json_string(mode));
     for (int i = 0; i < n; i++) {
         char name[16], path[256];
         snprintf(name, sizeof name, "S%02d", i);
@@ -1347,13 +1351,26 @@ int main(void)
     if (wq)
         snprintf(ws_target, sizeof ws_target, "/stream?%s", wq);
 
+    /* BONECAP_E2E_MODE: the subjects' solver mode ("local" or "global";
+     * default the model's own); the BENCH names of a global run end in
+     * "_global". */
+    const char *mode = getenv("BONECAP_E2E_MODE");
+    if (mode && !*mode)
+        mode = NULL;
+    if (mode && strcmp(mode, "local") != 0 && strcmp(mode, "global") != 0) {
+        fprintf(stderr, "bench_e2e: BONECAP_E2E_MODE must be local or global, not %s\n", mode);
+        return 1;
+    }
     solver_subject *model = load_model(model_path);
     if (!model) {
         fprintf(stderr, "bench_e2e: cannot load subject %s\n", model_path);
         return 1;
     }
+    if (mode)
+        snprintf(model->mode, sizeof model->mode, "%s", mode);
+    const char *sfx = strcmp(model->mode, "global") == 0 ? "_global" : "";
     char dir[] = "/tmp/bonecap-bench-e2e-XXXXXX";
-    if (!mkdtemp(dir) || write_subjects(dir, model_path, MAX_SUBJECTS) != 0) {
+    if (!mkdtemp(dir) || write_subjects(dir, model_path, MAX_SUBJECTS, mode) != 0) {
         fprintf(stderr, "bench_e2e: cannot write subjects into a temporary directory\n");
         return 1;
     }
@@ -1368,10 +1385,10 @@ int main(void)
     getloadavg(la, 3);
     printf("bonecapd end-to-end benchmark: %ld CPUs, load average %.2f before start\n", ncpu,
            la[0]);
-    printf("phase 1: 4 subjects (%s, %zu markers, %zu bones), 250 Hz, %d WebSocket (%s) "
-           "+ %d UDP (format=binary&units=mm) subscribers, %.0f s warm-up, %.0f s window\n",
-           model->name, model->nmarkers, model->nbones, MAX_WS, ws_target, MAX_UDP, warm_s,
-           steady_s);
+    printf("phase 1: 4 subjects (%s, %zu markers, %zu bones, mode %s), 250 Hz, %d WebSocket "
+           "(%s) + %d UDP (format=binary&units=mm) subscribers, %.0f s warm-up, %.0f s window\n",
+           model->name, model->nmarkers, model->nbones, model->mode, MAX_WS, ws_target, MAX_UDP,
+           warm_s, steady_s);
 
     latency_result lr;
     if (phase_latency(dir, model, ac.ctr ? &ac : NULL, warm_s, steady_s, soak, &lr) != 0) {
@@ -1463,22 +1480,21 @@ int main(void)
     }
 
     printf("\n");
-    printf("BENCH e2e_us_p50 %.1f us\n", lr.p50);
-    printf("BENCH e2e_us_p99 %.1f us\n", lr.p99);
-    printf("BENCH e2e_us_max %.0f us\n", lr.max);
-    printf("BENCH e2e_ws_us_p99 %.1f us\n", lr.ws_p99);
-    printf("BENCH e2e_udp_us_p99 %.1f us\n", lr.udp_p99);
-    printf("BENCH e2e_frames_missing %llu frames\n",
+    printf("BENCH e2e_us_p50%s %.1f us\n", sfx, lr.p50);
+    printf("BENCH e2e_us_p99%s %.1f us\n", sfx, lr.p99);
+    printf("BENCH e2e_us_max%s %.0f us\n", sfx, lr.max);
+    printf("BENCH e2e_ws_us_p99%s %.1f us\n", sfx, lr.ws_p99);
+    printf("BENCH e2e_udp_us_p99%s %.1f us\n", sfx, lr.udp_p99);
+    printf("BENCH e2e_frames_missing%s %llu frames\n", sfx,
            (unsigned long long)(lr.missing_ws + lr.missing_udp));
-    printf("BENCH daemon_cpu_pct %.1f %%\n", lr.daemon_cpu_pct);
+    printf("BENCH daemon_cpu_pct%s %.1f %%\n", sfx, lr.daemon_cpu_pct);
     if (nsteps)
-        printf("BENCH capacity_subjects_250hz %d subjects\n", capacity);
-    printf("BENCH rss_growth_kb %ld kB\n", rss_growth);
+        printf("BENCH capacity_subjects_250hz%s %d subjects\n", sfx, capacity);
+    printf("BENCH rss_growth_kb%s %ld kB\n", sfx, rss_growth);
     if (ac.ctr && lr.allocs_live)
-        printf("BENCH allocs_per_frame %.4f allocs\n", lr.allocs_per_frame);
+        printf("BENCH allocs_per_frame%s %.4f allocs\n", sfx, lr.allocs_per_frame);
     else
-        printf("BENCH allocs_per_frame nan allocs\n");
-
+        printf("BENCH allocs_per_frame%s nan allocs\n", sfx);
     printf("\ngoals: p99 <= 250 us: %s; >= 20 subjects at 250 Hz: %s; RSS flat: %s; "
            "0 allocs per frame: %s\n",
            lr.p99 <= 250 ? "met" : "missed",
