@@ -67,6 +67,13 @@
 #define GLOBAL_MAX_ROT_STEP 0.2
 /* Rejected steps in a row before an iteration gives up. */
 #define GLOBAL_MAX_REJECT 6
+/* Re-initialisation of a warm frame: a bone whose own markers end farther
+ * than GLOBAL_REINIT_C robust scales (RMS) from the skeleton is refitted
+ * from its markers and the frame solved again; its joint centre weighs
+ * GLOBAL_REINIT_JOINT_W markers in that fit. */
+#define GLOBAL_REINIT_C 1.5
+#define GLOBAL_REINIT_JOINT_W 10.0
+#define GLOBAL_REINIT_PERSIST 2
 /* Damping bounds (relative to the diagonal). */
 #define GLOBAL_LAMBDA_MIN 1e-9
 #define GLOBAL_LAMBDA_MAX 1e8
@@ -139,6 +146,12 @@ struct solver_global {
     bool have_t;
     double last_t;
 
+    /* Re-initialisation (reinit): the warm solution kept while the
+     * re-initialised one is tried. */
+    double *jq_w, *ang_w, rootp_w[3];
+    bool *cut_w; /* [nm] */
+    bool *bad;   /* [nb] bone re-initialised this frame */
+
     double *rwork;        /* rigid fit work */
     double *pa, *pb, *pw; /* rigid fit points, nm each */
 };
@@ -197,6 +210,10 @@ void solver_global_free(solver_global *g)
     free(g->err);
     free(g->used);
     free(g->hist);
+    free(g->jq_w);
+    free(g->ang_w);
+    free(g->cut_w);
+    free(g->bad);
     free(g->rwork);
     free(g->pa);
     free(g->pb);
@@ -297,11 +314,12 @@ static void joint_mat(const solver_global *g, size_t b, double J[9])
     }
 }
 
-/* Forward kinematics of the current state, with the coordinates' world axes. */
-static void fk(solver_global *g)
+/* Forward kinematics of bone b (its parent's done), with its coordinates'
+ * world axes. */
+static void fk_bone(solver_global *g, size_t b)
 {
     const solver_subject *s = g->subj;
-    for (size_t b = 0; b < g->nb; b++) {
+    {
         const gbone *j = &g->gb[b];
         const solver_bone *sb = &s->bones[b];
         double F[9], J[9], *R = g->R + 9 * b, *p = g->p + 3 * b;
@@ -341,6 +359,13 @@ static void fk(solver_global *g)
         default: break;
         }
     }
+}
+
+/* Forward kinematics of the current state, parents first. */
+static void fk(solver_global *g)
+{
+    for (size_t b = 0; b < g->nb; b++)
+        fk_bone(g, b);
 }
 
 /* k-th smallest of x[0..n) (reorders x; quickselect, no allocation). */
@@ -794,6 +819,12 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->pa = calloc(3 * (nm ? nm : 1), sizeof *g->pa);
     g->pb = calloc(3 * (nm ? nm : 1), sizeof *g->pb);
     g->pw = calloc(nm ? nm : 1, sizeof *g->pw);
+    g->jq_w = calloc(4 * nb, sizeof *g->jq_w);
+    g->ang_w = calloc(2 * nb, sizeof *g->ang_w);
+    g->cut_w = calloc(nm ? nm : 1, sizeof *g->cut_w);
+    g->bad = calloc(nb, sizeof *g->bad);
+    if (!g->jq_w || !g->ang_w || !g->cut_w || !g->bad)
+        goto fail;
     if (!g->gb || !g->rel_R || !g->chstart || !g->chcount || !g->depth || !g->jq || !g->jq_s ||
         !g->ang || !g->ang_s || !g->R || !g->p || !g->vis || !g->subvis || !g->pred || !g->cut ||
         !g->keep || !g->e2s || !g->ncut || !g->res || !g->wr || !g->st || !g->err || !g->used ||
@@ -1061,6 +1092,188 @@ static void finish_frame(solver_global *g, double t_s, solver_global_stats *st, 
     }
 }
 
+/* Signed angle (rad) of the rotation J (a matrix) about the unit axis a:
+ * the twist of its swing-twist decomposition. */
+static double twist_angle(const double J[9], const double a[3])
+{
+    double q[4];
+    vm_mat_to_quat(q, J);
+    double t = 2 * atan2(q[0] * a[0] + q[1] * a[1] + q[2] * a[2], q[3]);
+    return t > M_PI ? t - 2 * M_PI : t < -M_PI ? t + 2 * M_PI : t;
+}
+
+/* Sets bone b's joint coordinates to the nearest the joint model allows to
+ * the bone rotation Rw (world), its parent's kinematics current: free and
+ * ball joints exactly, a hinge its twist about the axis, a universal joint
+ * its first angle from where the second axis went and its second from the
+ * rest; then projected onto the ranges. */
+static void set_from_rotation(solver_global *g, size_t b, const double Rw[9])
+{
+    const gbone *j = &g->gb[b];
+    const solver_bone *sb = &g->subj->bones[b];
+    double F[9], J[9];
+    if (sb->parent < 0)
+        memcpy(F, g->rel_R + 9 * b, sizeof F);
+    else
+        vm_mat_mul(F, g->R + 9 * (size_t)sb->parent, g->rel_R + 9 * b);
+    vm_mat_tmul(J, F, Rw);
+    switch (j->type) {
+    case SOLVER_JOINT_FREE:
+    case SOLVER_JOINT_BALL: vm_mat_to_quat(g->jq + 4 * b, J); break;
+    case SOLVER_JOINT_HINGE: g->ang[2 * b] = twist_angle(J, j->a0); break;
+    case SOLVER_JOINT_UNIVERSAL: {
+        /* J = Rot(a0, u) Rot(a1, v), so J a1 = Rot(a0, u) a1. */
+        double v[3], p0[3], p1[3], c[3], q[4], Q[9], K[9];
+        vm_mat_mulv(v, J, j->a1);
+        vm_axpy(p0, j->a1, -vm_dot(j->a1, j->a0), j->a0);
+        vm_axpy(p1, v, -vm_dot(v, j->a0), j->a0);
+        vm_cross(c, p0, p1);
+        double u = atan2(vm_dot(c, j->a0), vm_dot(p0, p1));
+        vm_quat_axis_angle(q, j->a0, -u);
+        vm_quat_to_mat(Q, q);
+        vm_mat_mul(K, Q, J);
+        g->ang[2 * b] = u;
+        g->ang[2 * b + 1] = twist_angle(K, j->a1);
+        break;
+    }
+    default: break;
+    }
+    project(g, b);
+}
+
+/* Whether marker m counts in a re-initialisation: the warm solution did not
+ * reject it, or it has been rejected for GLOBAL_REINIT_PERSIST frames in a
+ * row (a mislabel is a frame's accident; a marker the skeleton keeps missing
+ * is more likely a limb trapped on the wrong branch). */
+static bool reinit_uses(const solver_global *g, size_t m)
+{
+    return !g->cut_w[m] || g->ncut[m] >= GLOBAL_REINIT_PERSIST;
+}
+
+/* Re-initialises the bones flagged in bad (parents first, each after its
+ * parent's kinematics): a rigid fit of its own visible markers and its
+ * joint centre (where the parent puts it) when that gives three or more
+ * points, else the smallest rotation bringing its one marker in line with
+ * the joint centre. The rest keep their coordinates. */
+static void reinit_bones(solver_global *g, const double *xyz)
+{
+    const solver_subject *s = g->subj;
+    for (size_t b = 0; b < g->nb; b++) {
+        if (!g->bad[b]) {
+            fk_bone(g, b);
+            continue;
+        }
+        fk_bone(g, b); /* the origin where the parent puts it */
+        size_t n = 0;
+        const double *p = g->p + 3 * b;
+        for (size_t v = 0; v < g->nvis; v++) {
+            size_t m = (size_t)g->vis[v];
+            if ((size_t)s->markers[m].bone != b || !reinit_uses(g, m))
+                continue;
+            vm_copy(g->pa + 3 * n, mpos_of(g, m));
+            vm_copy(g->pb + 3 * n, xyz + 3 * m);
+            g->pw[n] = s->markers[m].weight;
+            n++;
+        }
+        double R[9], t[3];
+        if (s->bones[b].parent < 0) {
+            if (n >= 3 && solver_rigid_fit(g->pa, g->pb, g->pw, n, R, t, g->rwork) == SOLVER_OK) {
+                vm_copy(g->rootp, t);
+                set_from_rotation(g, b, R);
+            }
+        } else if (n >= 2) {
+            vm_set(g->pa + 3 * n, 0, 0, 0);
+            vm_copy(g->pb + 3 * n, p);
+            g->pw[n] = GLOBAL_REINIT_JOINT_W;
+            if (solver_rigid_fit(g->pa, g->pb, g->pw, n + 1, R, t, g->rwork) == SOLVER_OK)
+                set_from_rotation(g, b, R);
+        } else if (n == 1) {
+            double x[3], a[3], d[3], A[9];
+            vm_mat_mulv(a, g->R + 9 * b, g->pa);
+            vm_sub(d, g->pb, p);
+            vm_copy(x, a);
+            if (vm_normalize(x) > 1e-9 && vm_normalize(d) > 1e-9) {
+                vm_mat_align(A, x, d);
+                vm_mat_mul(R, A, g->R + 9 * b);
+                set_from_rotation(g, b, R);
+            }
+        }
+        fk_bone(g, b);
+    }
+}
+
+/* RMS residual of bone b's own visible markers (res current); -1 if none. */
+static void bone_rms(solver_global *g, double *rms)
+{
+    const solver_subject *s = g->subj;
+    memset(g->err, 0, g->nb * sizeof *g->err);
+    memset(g->used, 0, g->nb * sizeof *g->used);
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        size_t b = (size_t)s->markers[m].bone;
+        if (!reinit_uses(g, m))
+            continue;
+        g->err[b] += vm_dot(g->res + 3 * m, g->res + 3 * m);
+        g->used[b]++;
+    }
+    for (size_t b = 0; b < g->nb; b++)
+        rms[b] = g->used[b] ? sqrt(g->err[b] / g->used[b]) : -1;
+}
+
+/* Robust cost of the current kinematics over the visible markers the warm
+ * solution did not reject (cut_w), whatever the current solution rejects,
+ * so that two solutions compare on the same markers; leaves res current. */
+static double full_cost(solver_global *g, const double *xyz)
+{
+    double c2 = g->o.huber_mm * g->o.huber_mm, cost = 0;
+    residuals(g, xyz, g->o.huber_mm, false, false);
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        double e2 = vm_dot(g->res + 3 * m, g->res + 3 * m);
+        if (reinit_uses(g, m))
+            cost += g->subj->markers[m].weight * 0.5 * c2 * log1p(e2 / c2);
+    }
+    return cost;
+}
+
+/* After a warm solve: bones whose own markers are off by more than
+ * GLOBAL_REINIT_C robust scales (and GLOBAL_REINIT_MED times the frame's
+ * median bone residual) are taken as trapped on a wrong branch; they (and
+ * nothing else) are re-initialised from their markers and the frame solved
+ * again from there, keeping whichever solution has the lower plain robust
+ * cost. Returns the iterations used. */
+static int try_reinit(solver_global *g, const double *xyz, double *cost)
+{
+    memcpy(g->cut_w, g->cut, g->nm * sizeof *g->cut);
+    bone_rms(g, g->err);
+    double thr = GLOBAL_REINIT_C * g->o.huber_mm;
+    size_t nbad = 0;
+    for (size_t b = 0; b < g->nb; b++) {
+        g->bad[b] = g->err[b] > thr;
+        nbad += g->bad[b];
+    }
+    if (!nbad)
+        return 0;
+    memcpy(g->jq_w, g->jq, 4 * g->nb * sizeof *g->jq);
+    memcpy(g->ang_w, g->ang, 2 * g->nb * sizeof *g->ang);
+    vm_copy(g->rootp_w, g->rootp);
+    double c0 = full_cost(g, xyz);
+    reinit_bones(g, xyz);
+    double c1;
+    int it = lm(g, xyz, g->o.max_iter, 0, 0, &c1);
+    if (full_cost(g, xyz) < c0) {
+        *cost = c1;
+        return it;
+    }
+    memcpy(g->jq, g->jq_w, 4 * g->nb * sizeof *g->jq);
+    memcpy(g->ang, g->ang_w, 2 * g->nb * sizeof *g->ang);
+    vm_copy(g->rootp, g->rootp_w);
+    memcpy(g->cut, g->cut_w, g->nm * sizeof *g->cut);
+    fk(g);
+    residuals(g, xyz, g->o.huber_mm, false, false);
+    return it;
+}
+
 int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_pose *poses,
                         double *gaps, solver_global_stats *st)
 {
@@ -1098,6 +1311,7 @@ int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_
             if (g->subvis[b] > 0 && g->hist[b].n == 2)
                 predict(g, b, t_s);
         iters = lm(g, xyz, g->o.max_iter, 0, 0, &cost);
+        iters += try_reinit(g, xyz, &cost);
     }
     finish_frame(g, t_s, st, cost, iters);
     if (g->subvis[0] == 0 && g->st[0] == SOLVER_LOST)
