@@ -28,6 +28,16 @@
  * seen; the model is parsed once here, its marker names mapped to indices.
  * The current pose of every bone is kept between frames (R, p), which is
  * both the "previous rotation" of step 3 and the frozen pose of a lost bone.
+ *
+ * Modes and skid. A subject in mode "global" gets a solver_global inside;
+ * solver_solve and solver_reset forward to it, and the local tables above
+ * are built but unused. The markers' bone-local positions live in mpos, a
+ * copy of the static ones: when the subject has skin-skid laws, every frame
+ * first rewrites mpos from the laws at the joint angles of the previous
+ * frame's output (kept in prev; rest angles after a reset), and the local
+ * fits read mpos, as the global solver does through
+ * solver_global_set_marker_positions. Without laws mpos never changes, so
+ * the local path computes the same bits as with the static positions.
  */
 #include "solve.h"
 #include "global.h"
@@ -61,10 +71,6 @@ struct solver {
     int skid_passes;     /* 1: laws at the previous frame's angles; 2: again at this frame's */
     double *mpos;        /* [nm][3] bone-local marker positions used this frame */
     solver_pose *prev;   /* [nb] last frame's output (the skid laws' angles) */
-    /* Global mode with skid laws: the subject as the global solver sees it,
-     * a shallow copy whose own marker table takes mpos every frame. */
-    solver_subject gsubj;
-    solver_marker *gmarkers; /* [nm] */
 
     int *mstart, *mcount, *midx; /* own markers of bone i: midx[mstart[i]..+mcount[i]) */
     int *cstart, *ccount, *cidx; /* children of bone i, the same way */
@@ -194,7 +200,6 @@ void solver_free(solver *s)
     free(s->hist_s);
     solver_skid_free(s->skid);
     solver_global_free(s->glob);
-    free(s->gmarkers);
     free(s);
 }
 
@@ -278,21 +283,14 @@ static int new_modes(solver *s, const solver_opts *o, int global)
     }
     if (!global)
         return SOLVER_OK;
-    const solver_subject *gs = subject;
-    if (s->skid) {
-        /* global.h has no per-frame marker position input: the global
-         * solver reads the borrowed subject's marker table every frame, so
-         * it gets a copy whose positions this solver rewrites. */
-        s->gmarkers = calloc(nm ? nm : 1, sizeof *s->gmarkers);
-        if (!s->gmarkers)
-            return SOLVER_ENOMEM;
-        if (nm)
-            memcpy(s->gmarkers, subject->markers, nm * sizeof *s->gmarkers);
-        s->gsubj = *subject;
-        s->gsubj.markers = s->gmarkers;
-        gs = &s->gsubj;
-    }
-    return solver_global_new(gs, NULL, &s->glob);
+    int r = solver_global_new(subject, NULL, &s->glob);
+    if (r < 0)
+        return r;
+    /* The global fit reads the positions every frame; solver_solve fills
+     * them from the laws first. */
+    if (s->skid)
+        solver_global_set_marker_positions(s->glob, s->mpos);
+    return SOLVER_OK;
 }
 
 int solver_new_opts(const solver_subject *subject, const solver_opts *opts, solver **out)
@@ -975,12 +973,9 @@ int solver_solve(solver *s, const double *xyz, double t_s, solver_pose *poses, d
     if (s->skid)
         skid_update(s, s->prev);
     int rc = SOLVER_OK;
-    if (s->glob) {
-        if (s->skid)
-            for (size_t k = 0; k < s->nm; k++)
-                vm_copy(s->gmarkers[k].pos, s->mpos + 3 * k);
+    if (s->glob)
         rc = solver_global_solve(s->glob, xyz, t_s, poses, gaps, NULL);
-    } else
+    else
         solve_local(s, xyz, t_s, poses, gaps);
     if (s->skid && rc == SOLVER_OK)
         memcpy(s->prev, poses, s->nb * sizeof *poses);
