@@ -74,6 +74,9 @@
 #define GLOBAL_REINIT_C 1.5
 #define GLOBAL_REINIT_JOINT_W 10.0
 #define GLOBAL_REINIT_PERSIST 2
+/* A tracked bone whose own markers end farther than this many robust
+ * scales (RMS) from the skeleton gives no velocity for prediction. */
+#define GLOBAL_HIST_TRUST 4.0
 /* Damping bounds (relative to the diagonal). */
 #define GLOBAL_LAMBDA_MIN 1e-9
 #define GLOBAL_LAMBDA_MAX 1e8
@@ -93,6 +96,7 @@ typedef struct ghist {
     double q[2][4]; /* joint quaternion (free, ball) */
     double a[2][2]; /* angles (hinge, universal) */
     double p[2][3]; /* root origin */
+    bool stale;     /* [1] is untrusted: the next snapshot replaces it */
 } ghist;
 
 struct solver_global {
@@ -152,6 +156,11 @@ struct solver_global {
     bool *cut_w; /* [nm] */
     bool *bad;   /* [nb] bone re-initialised this frame */
 
+    /* Prior (opts prior_mm): the predicted coordinates of a warm frame. */
+    double *jq_p, *ang_p; /* [nb][4], [nb][2] */
+    bool prior_on;
+    double kp; /* prior_mm^2 */
+
     double *rwork;        /* rigid fit work */
     double *pa, *pb, *pw; /* rigid fit points, nm each */
 };
@@ -164,6 +173,7 @@ void solver_global_opts_init(solver_global_opts *o)
     o->huber_mm = 10.0;
     o->lambda0 = 1e-3;
     o->tol = 1e-6;
+    o->prior_mm = 3.0;
 }
 
 size_t solver_global_ncoords(const solver_global *g) { return g ? g->nc : 0; }
@@ -214,6 +224,8 @@ void solver_global_free(solver_global *g)
     free(g->ang_w);
     free(g->cut_w);
     free(g->bad);
+    free(g->jq_p);
+    free(g->ang_p);
     free(g->rwork);
     free(g->pa);
     free(g->pb);
@@ -400,6 +412,53 @@ static double select_kth(double *x, size_t n, size_t k)
     return x[k];
 }
 
+/* Deviation e of bone b's rotational coordinates from their predicted
+ * values, in the coordinates' own units (free/ball: the rotation vector of
+ * q_pred^-1 q, about the bone's axes, so that a step d moves it by about
+ * d); returns how many (0..3) and sets *k0 to the first one's index. */
+static int prior_dev(const solver_global *g, size_t b, double e[3], int *k0)
+{
+    const gbone *j = &g->gb[b];
+    double qc[4], dq[4];
+    switch (j->type) {
+    case SOLVER_JOINT_FREE:
+    case SOLVER_JOINT_BALL:
+        vm_quat_conj(qc, g->jq_p + 4 * b);
+        vm_quat_mul(dq, qc, g->jq + 4 * b);
+        quat_to_rotvec(e, dq);
+        *k0 = j->c0 + (j->type == SOLVER_JOINT_FREE ? 3 : 0);
+        return 3;
+    case SOLVER_JOINT_HINGE:
+    case SOLVER_JOINT_UNIVERSAL:
+        for (int k = 0; k < j->nc; k++)
+            e[k] = g->ang[2 * b + k] - g->ang_p[2 * b + k];
+        *k0 = j->c0;
+        return j->nc;
+    default: return 0;
+    }
+}
+
+/* The prior's cost 0.5 kp |e|^2 over every bone; with normal, its terms
+ * (kp on H's diagonal, kp e in g) are added too. */
+static double prior_terms(solver_global *g, bool normal)
+{
+    if (!g->prior_on)
+        return 0;
+    double cost = 0, e[3];
+    for (size_t b = 0; b < g->nb; b++) {
+        int k0, n = prior_dev(g, b, e, &k0);
+        for (int k = 0; k < n; k++) {
+            cost += 0.5 * g->kp * e[k] * e[k];
+            if (normal) {
+                size_t i = (size_t)(k0 + k);
+                g->H[i * g->nc + i] += g->kp;
+                g->gv[i] += g->kp * e[k];
+            }
+        }
+    }
+    return cost;
+}
+
 /* Residuals of the visible markers under the current kinematics; returns
  * the (robust, when c > 0) cost over the markers not cut. reweight: refresh
  * the robust weights and, when cut, the set of rejected markers (those
@@ -466,7 +525,7 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
                 g->wr[m] = 1.0;
         }
     }
-    return cost;
+    return cost + prior_terms(g, false);
 }
 
 /* H (lower triangle) and g of the current point. */
@@ -504,6 +563,7 @@ static void normal_equations(solver_global *g)
                 Hk[ch[j]] += w * vm_dot(col, g->cols + 3 * j);
         }
     }
+    prior_terms(g, true);
 }
 
 /* Solves (H + lambda diag H + eps I) d = -g with the factorisation
@@ -685,8 +745,15 @@ static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut
     return it;
 }
 
-static void hist_push(ghist *h, double t, const double q[4], const double a[2], const double p[3])
+/* Records a tracked snapshot. An untrusted one (its bone's markers
+ * disagree) is kept as the newest, without velocity, until the next
+ * snapshot replaces it: a jump into or out of it is never extrapolated. */
+static void hist_push(ghist *h, double t, const double q[4], const double a[2], const double p[3],
+                      bool untrusted)
 {
+    if (untrusted || h->stale)
+        h->n = 0;
+    h->stale = untrusted;
     if (h->n >= 1) {
         h->t[0] = h->t[1];
         memcpy(h->q[0], h->q[1], sizeof h->q[0]);
@@ -745,6 +812,7 @@ void solver_global_reset(solver_global *g)
         g->ang[2 * b] = g->ang[2 * b + 1] = 0;
         project(g, b);
         g->hist[b].n = 0;
+        g->hist[b].stale = false;
         g->st[b] = SOLVER_LOST;
         g->err[b] = 0;
         g->used[b] = 0;
@@ -766,7 +834,7 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
         o = &def;
     if (!s || !out || !s->bones || s->nbones == 0 || (s->nmarkers && !s->markers) ||
         o->max_iter < 1 || o->max_iter > 1000 || !(o->huber_mm > 0) || !(o->lambda0 >= 0) ||
-        !(o->tol >= 0))
+        !(o->tol >= 0) || !(o->prior_mm >= 0))
         return SOLVER_EINVAL;
     size_t nb = s->nbones, nm = s->nmarkers;
     for (size_t i = 0; i < nb; i++) {
@@ -823,6 +891,11 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->ang_w = calloc(2 * nb, sizeof *g->ang_w);
     g->cut_w = calloc(nm ? nm : 1, sizeof *g->cut_w);
     g->bad = calloc(nb, sizeof *g->bad);
+    g->jq_p = calloc(4 * nb, sizeof *g->jq_p);
+    g->ang_p = calloc(2 * nb, sizeof *g->ang_p);
+    g->kp = o->prior_mm * o->prior_mm;
+    if (!g->jq_p || !g->ang_p)
+        goto fail;
     if (!g->jq_w || !g->ang_w || !g->cut_w || !g->bad)
         goto fail;
     if (!g->gb || !g->rel_R || !g->chstart || !g->chcount || !g->depth || !g->jq || !g->jq_s ||
@@ -1076,7 +1149,12 @@ static void finish_frame(solver_global *g, double t_s, solver_global_stats *st, 
             g->st[b] = par >= 0 ? g->st[par] : SOLVER_LOST;
         } else if (g->subvis[b] > 0) {
             g->st[b] = SOLVER_TRACKED;
-            hist_push(&g->hist[b], t_s, g->jq + 4 * b, g->ang + 2 * b, g->rootp);
+            /* A bone its own markers disagree with (a mislabel dragged it,
+             * or it is on a wrong branch) gives no velocity to predict
+             * from: one such frame between good ones would otherwise
+             * extrapolate its jump into the next frames. */
+            hist_push(&g->hist[b], t_s, g->jq + 4 * b, g->ang + 2 * b, g->rootp,
+                      g->err[b] > GLOBAL_HIST_TRUST * g->o.huber_mm);
         } else {
             g->st[b] = g->pred[b] ? SOLVER_PREDICTED : SOLVER_LOST;
         }
@@ -1259,6 +1337,8 @@ static int try_reinit(solver_global *g, const double *xyz, double *cost)
     vm_copy(g->rootp_w, g->rootp);
     double c0 = full_cost(g, xyz);
     reinit_bones(g, xyz);
+    /* The prediction is what the bones are believed trapped at: no prior. */
+    g->prior_on = false;
     double c1;
     int it = lm(g, xyz, g->o.max_iter, 0, 0, &c1);
     if (full_cost(g, xyz) < c0) {
@@ -1310,8 +1390,12 @@ int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_
         for (size_t b = 0; b < g->nb; b++)
             if (g->subvis[b] > 0 && g->hist[b].n == 2)
                 predict(g, b, t_s);
+        memcpy(g->jq_p, g->jq, 4 * g->nb * sizeof *g->jq);
+        memcpy(g->ang_p, g->ang, 2 * g->nb * sizeof *g->ang);
+        g->prior_on = g->kp > 0;
         iters = lm(g, xyz, g->o.max_iter, 0, 0, &cost);
         iters += try_reinit(g, xyz, &cost);
+        g->prior_on = false;
     }
     finish_frame(g, t_s, st, cost, iters);
     if (g->subvis[0] == 0 && g->st[0] == SOLVER_LOST)

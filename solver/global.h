@@ -28,6 +28,14 @@ typedef struct solver_global_opts {
                         the Cauchy loss c^2/2 log(1 + r^2/c^2) */
     double lambda0;  /* initial damping (default 1e-3, relative to the diagonal) */
     double tol;      /* stop when the step is below tol (rad or mm) (default 1e-6) */
+    double prior_mm; /* weak prior on every rotational coordinate of a warm
+                        frame towards its predicted value (last frame moved
+                        on by its velocity): a deviation of 1 rad costs as
+                        much as a marker residual of prior_mm (default 3;
+                        0 = off). Markers dominate wherever they determine a
+                        coordinate (a marker 100 mm from the axis weighs
+                        about 1000 times more); it holds the ones they do
+                        not (a hand's roll about wrist-FIN) in place. */
 } solver_global_opts;
 
 /* Fills the defaults above. */
@@ -44,7 +52,7 @@ typedef struct solver_global solver_global;
 /* s is borrowed and must outlive the solver; o is copied (NULL: defaults).
  * On success *out is new (free with solver_global_free). Returns
  * SOLVER_EINVAL (inconsistent subject or options out of range: max_iter
- * 1..1000, huber_mm > 0, lambda0 >= 0, tol >= 0) or SOLVER_ENOMEM. */
+ * 1..1000, huber_mm > 0, lambda0 >= 0, tol >= 0, prior_mm >= 0) or SOLVER_ENOMEM. */
 int solver_global_new(const solver_subject *s, const solver_global_opts *o, solver_global **out);
 void solver_global_free(solver_global *g); /* accepts NULL */
 
