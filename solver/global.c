@@ -74,6 +74,10 @@
 #define GLOBAL_REINIT_C 1.5
 #define GLOBAL_REINIT_JOINT_W 10.0
 #define GLOBAL_REINIT_PERSIST 2
+/* ... and more than this many times its own running level (an exponential
+ * mean over frames, weight GLOBAL_LEVEL_RATE for the newest). */
+#define GLOBAL_REINIT_JUMP 2.0
+#define GLOBAL_LEVEL_RATE 0.05
 /* A tracked bone whose own markers end farther than this many robust
  * scales (RMS) from the skeleton gives no velocity for prediction. */
 #define GLOBAL_HIST_TRUST 4.0
@@ -155,6 +159,8 @@ struct solver_global {
     double *jq_w, *ang_w, rootp_w[3];
     bool *cut_w; /* [nm] */
     bool *bad;   /* [nb] bone re-initialised this frame */
+    double *mw;  /* [nm] marker weights in the fit (opts weight_cap) */
+    double *lvl; /* [nb] running level of the bone's own RMS residual, mm */
 
     /* Prior (opts prior_mm): the predicted coordinates of a warm frame. */
     double *jq_p, *ang_p; /* [nb][4], [nb][2] */
@@ -174,6 +180,7 @@ void solver_global_opts_init(solver_global_opts *o)
     o->lambda0 = 1e-3;
     o->tol = 1e-6;
     o->prior_mm = 3.0;
+    o->weight_cap = 3;
 }
 
 size_t solver_global_ncoords(const solver_global *g) { return g ? g->nc : 0; }
@@ -224,6 +231,8 @@ void solver_global_free(solver_global *g)
     free(g->ang_w);
     free(g->cut_w);
     free(g->bad);
+    free(g->lvl);
+    free(g->mw);
     free(g->jq_p);
     free(g->ang_p);
     free(g->rwork);
@@ -508,7 +517,6 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
     double cost = 0;
     for (size_t v = 0; v < g->nvis; v++) {
         size_t m = (size_t)g->vis[v];
-        const solver_marker *mk = &s->markers[m];
         double e2 = vm_dot(g->res + 3 * m, g->res + 3 * m);
         if (g->cut[m]) {
             if (reweight)
@@ -516,11 +524,11 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
             continue;
         }
         if (c > 0 && g->ncut[m] < GLOBAL_READMIT) {
-            cost += mk->weight * 0.5 * c2 * log1p(e2 / c2);
+            cost += g->mw[m] * 0.5 * c2 * log1p(e2 / c2);
             if (reweight)
                 g->wr[m] = 1.0 / (1.0 + e2 / c2);
         } else {
-            cost += mk->weight * 0.5 * e2;
+            cost += g->mw[m] * 0.5 * e2;
             if (reweight)
                 g->wr[m] = 1.0;
         }
@@ -541,7 +549,7 @@ static void normal_equations(solver_global *g)
         size_t b = (size_t)mk->bone;
         const int *ch = g->chidx + g->chstart[b];
         int n = g->chcount[b];
-        double x[3], w = mk->weight * g->wr[m];
+        double x[3], w = g->mw[m] * g->wr[m];
         const double *r = g->res + 3 * m;
         vm_mat_mulv(x, g->R + 9 * b, mpos_of(g, m));
         vm_add(x, x, g->p + 3 * b);
@@ -813,6 +821,7 @@ void solver_global_reset(solver_global *g)
         project(g, b);
         g->hist[b].n = 0;
         g->hist[b].stale = false;
+        g->lvl[b] = -1;
         g->st[b] = SOLVER_LOST;
         g->err[b] = 0;
         g->used[b] = 0;
@@ -834,7 +843,7 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
         o = &def;
     if (!s || !out || !s->bones || s->nbones == 0 || (s->nmarkers && !s->markers) ||
         o->max_iter < 1 || o->max_iter > 1000 || !(o->huber_mm > 0) || !(o->lambda0 >= 0) ||
-        !(o->tol >= 0) || !(o->prior_mm >= 0))
+        !(o->tol >= 0) || !(o->prior_mm >= 0) || !(o->weight_cap >= 0))
         return SOLVER_EINVAL;
     size_t nb = s->nbones, nm = s->nmarkers;
     for (size_t i = 0; i < nb; i++) {
@@ -891,11 +900,16 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->ang_w = calloc(2 * nb, sizeof *g->ang_w);
     g->cut_w = calloc(nm ? nm : 1, sizeof *g->cut_w);
     g->bad = calloc(nb, sizeof *g->bad);
+    g->lvl = calloc(nb, sizeof *g->lvl);
+    g->mw = calloc(nm ? nm : 1, sizeof *g->mw);
     g->jq_p = calloc(4 * nb, sizeof *g->jq_p);
     g->ang_p = calloc(2 * nb, sizeof *g->ang_p);
     g->kp = o->prior_mm * o->prior_mm;
-    if (!g->jq_p || !g->ang_p)
+    if (!g->jq_p || !g->ang_p || !g->lvl || !g->mw)
         goto fail;
+    for (size_t k = 0; k < nm; k++)
+        g->mw[k] =
+            o->weight_cap > 0 ? fmin(s->markers[k].weight, o->weight_cap) : s->markers[k].weight;
     if (!g->jq_w || !g->ang_w || !g->cut_w || !g->bad)
         goto fail;
     if (!g->gb || !g->rel_R || !g->chstart || !g->chcount || !g->depth || !g->jq || !g->jq_s ||
@@ -1041,7 +1055,7 @@ static void cold_start(solver_global *g, const double *xyz)
             continue;
         vm_copy(g->pa + 3 * n, mpos_of(g, m));
         vm_copy(g->pb + 3 * n, xyz + 3 * m);
-        g->pw[n] = s->markers[m].weight;
+        g->pw[n] = g->mw[m];
         n++;
     }
     double R[9], t[3];
@@ -1144,6 +1158,9 @@ static void finish_frame(solver_global *g, double t_s, solver_global_stats *st, 
     }
     for (size_t b = 0; b < g->nb; b++) {
         g->err[b] = g->used[b] ? sqrt(g->err[b] / g->used[b]) : 0.0;
+        if (g->used[b])
+            g->lvl[b] =
+                g->lvl[b] < 0 ? g->err[b] : g->lvl[b] + GLOBAL_LEVEL_RATE * (g->err[b] - g->lvl[b]);
         int par = s->bones[b].parent;
         if (!g->gb[b].has_markers) {
             g->st[b] = par >= 0 ? g->st[par] : SOLVER_LOST;
@@ -1250,7 +1267,7 @@ static void reinit_bones(solver_global *g, const double *xyz)
                 continue;
             vm_copy(g->pa + 3 * n, mpos_of(g, m));
             vm_copy(g->pb + 3 * n, xyz + 3 * m);
-            g->pw[n] = s->markers[m].weight;
+            g->pw[n] = g->mw[m];
             n++;
         }
         double R[9], t[3];
@@ -1309,7 +1326,7 @@ static double full_cost(solver_global *g, const double *xyz)
         size_t m = (size_t)g->vis[v];
         double e2 = vm_dot(g->res + 3 * m, g->res + 3 * m);
         if (reinit_uses(g, m))
-            cost += g->subj->markers[m].weight * 0.5 * c2 * log1p(e2 / c2);
+            cost += g->mw[m] * 0.5 * c2 * log1p(e2 / c2);
     }
     return cost;
 }
@@ -1327,7 +1344,11 @@ static int try_reinit(solver_global *g, const double *xyz, double *cost)
     double thr = GLOBAL_REINIT_C * g->o.huber_mm;
     size_t nbad = 0;
     for (size_t b = 0; b < g->nb; b++) {
-        g->bad[b] = g->err[b] > thr;
+        /* Trapped: off by more than thr, and jumped against the bone's
+         * own running level (a bone whose markers always sit that far,
+         * soft tissue on a real subject, is not re-fitted every frame). */
+        double lv = g->lvl[b] >= 0 ? g->lvl[b] : 0;
+        g->bad[b] = g->err[b] > thr && g->err[b] > GLOBAL_REINIT_JUMP * lv;
         nbad += g->bad[b];
     }
     if (!nbad)

@@ -23,12 +23,12 @@
 #include "solver/solve.h" /* solver_pose */
 
 typedef struct solver_global_opts {
-    int max_iter;    /* LM iterations per frame (default 8) */
-    double huber_mm; /* robust loss scale on marker residuals, mm (default 10):
+    int max_iter;      /* LM iterations per frame (default 8) */
+    double huber_mm;   /* robust loss scale on marker residuals, mm (default 10):
                         the Cauchy loss c^2/2 log(1 + r^2/c^2) */
-    double lambda0;  /* initial damping (default 1e-3, relative to the diagonal) */
-    double tol;      /* stop when the step is below tol (rad or mm) (default 1e-6) */
-    double prior_mm; /* weak prior on every rotational coordinate of a warm
+    double lambda0;    /* initial damping (default 1e-3, relative to the diagonal) */
+    double tol;        /* stop when the step is below tol (rad or mm) (default 1e-6) */
+    double prior_mm;   /* weak prior on every rotational coordinate of a warm
                         frame towards its predicted value (last frame moved
                         on by its velocity): a deviation of 1 rad costs as
                         much as a marker residual of prior_mm (default 3;
@@ -36,6 +36,8 @@ typedef struct solver_global_opts {
                         coordinate (a marker 100 mm from the axis weighs
                         about 1000 times more); it holds the ones they do
                         not (a hand's roll about wrist-FIN) in place. */
+    double weight_cap; /* marker weights above this are lowered to it in the
+                          fit (0 = the subject's weights as they are) */
 } solver_global_opts;
 
 /* Fills the defaults above. */
