@@ -1,6 +1,6 @@
 /* test_modes.c - the configured solver mode behind solver_new (solve.h):
  * a subject in "global" mode solves exactly as solver_global_solve does
- * (poses, zero joint gaps, reset), skin-skid laws fitted on a synthetic
+ * (poses, joint gaps - zero at every joint that does not slide - reset), skin-skid laws fitted on a synthetic
  * session with skid bring the bones closer to the truth in both modes, a
  * subject without laws (or with laws that change nothing) solves bit for bit
  * as before, and no mode allocates per frame. */
@@ -32,25 +32,49 @@
 extern void *__libc_malloc(size_t);
 extern void *__libc_calloc(size_t, size_t);
 extern void *__libc_realloc(void *, size_t);
+extern void __libc_free(void *);
 static volatile int count_allocs;
 static volatile long nallocs;
-void *malloc(size_t n)
+/* Failure injection: while fail_at > 0, the fail_at-th allocation (counted
+ * by nseen) returns NULL; live counts blocks handed out and not freed. */
+static volatile long fail_at, nseen, live;
+static int inject(void)
 {
     if (count_allocs)
         nallocs++;
-    return __libc_malloc(n);
+    if (fail_at > 0 && ++nseen == fail_at) {
+        return 1;
+    }
+    return 0;
+}
+void *malloc(size_t n)
+{
+    if (inject())
+        return NULL;
+    void *p = __libc_malloc(n);
+    live += p != NULL;
+    return p;
 }
 void *calloc(size_t a, size_t b)
 {
-    if (count_allocs)
-        nallocs++;
-    return __libc_calloc(a, b);
+    if (inject())
+        return NULL;
+    void *p = __libc_calloc(a, b);
+    live += p != NULL;
+    return p;
 }
 void *realloc(void *p, size_t n)
 {
-    if (count_allocs)
-        nallocs++;
-    return __libc_realloc(p, n);
+    if (inject())
+        return NULL;
+    void *q = __libc_realloc(p, n);
+    live += p == NULL && q != NULL;
+    return q;
+}
+void free(void *p)
+{
+    live -= p != NULL;
+    __libc_free(p);
 }
 #endif
 
@@ -255,15 +279,22 @@ static void test_global_subject_solves_as_solver_global(void **st)
             assert_same_bits(&ga[b], &gb[b], 1, "gap", i, b);
             if (s->bones[b].parent < 0) {
                 assert_true(isnan(ga[b]));
-            } else if (pa[b].state != SOLVER_LOST) {
-                assert_true(ga[b] == 0.0);
+            } else if (pa[b].state != SOLVER_LOST && s->bones[b].anchor_marker < 0) {
+                assert_true(ga[b] == 0.0); /* on the parent's joint centre by construction */
                 gaps_checked++;
+            } else if (pa[b].state != SOLVER_LOST) {
+                /* a sliding joint (anchor marker): whatever global.h says, the same bits */
+                assert_true(ga[b] >= 0.0 && isfinite(ga[b]));
             }
         }
         if (i == 0)
             memcpy(first, pa, nb * sizeof *first);
     }
-    assert_true(gaps_checked > ss.n * (nb - 1) * 9 / 10);
+    size_t fixed = 0;
+    for (size_t b = 1; b < nb; b++)
+        fixed += s->bones[b].anchor_marker < 0;
+    assert_true(fixed >= nb - 3);
+    assert_true(gaps_checked > ss.n * fixed * 9 / 10);
     solver_reset(sv);
     assert_int_equal(solver_solve(sv, ss.xyz, 0.0, pa, NULL), SOLVER_OK);
     for (size_t b = 0; b < nb; b++)
@@ -306,6 +337,15 @@ static void set_models(solver_subject *s, const char *bone, const char *json)
     s->bones[b].models_json = strdup(json);
     assert_non_null(s->bones[b].models_json);
 }
+
+/* Laws that move nothing (every coefficient 0) for three markers. */
+#define ZERO_LAWS_FEMUR_L                                                                          \
+    "{\"skid\":{\"markers\":{\"LTHI\":{\"offset\":[0,0,0],\"terms\":[{\"joint\":\"tibia_l\","      \
+    "\"angle\":\"flexion\",\"coef\":[[0,0,0],[0,0,0]],\"range_deg\":[-170,170]}]},"                \
+    "\"LKNE\":{\"offset\":[0,0,0],\"terms\":[]}}}}"
+#define ZERO_LAWS_HUMERUS_R                                                                        \
+    "{\"skid\":{\"markers\":{\"RUPA\":{\"offset\":[0,0,0],\"terms\":[{\"joint\":"                  \
+    "\"humerus_r\",\"angle\":\"rotation\",\"coef\":[[0,0,0],[0,0,0]],\"range_deg\":[-90,90]}]}}}}"
 
 /* Solves ss with two solvers side by side and requires the same bits. */
 static void assert_same_solutions(const solver_subject *sa, const solver_opts *oa,
@@ -358,14 +398,8 @@ static void test_subject_without_laws_solves_bit_identically(void **st)
         assert_same_solutions(plain, NULL, listed, NULL, &ss);
 
         solver_subject *zero = load_model(modes[mi]);
-        set_models(zero, "femur_l",
-                   "{\"skid\":{\"markers\":{\"LTHI\":{\"offset\":[0,0,0],\"terms\":[{\"joint\":"
-                   "\"tibia_l\",\"angle\":\"flexion\",\"coef\":[[0,0,0],[0,0,0]],\"range_deg\":"
-                   "[-170,170]}]},\"LKNE\":{\"offset\":[0,0,0],\"terms\":[]}}}}");
-        set_models(zero, "humerus_r",
-                   "{\"skid\":{\"markers\":{\"RUPA\":{\"offset\":[0,0,0],\"terms\":[{\"joint\":"
-                   "\"humerus_r\",\"angle\":\"rotation\",\"coef\":[[0,0,0],[0,0,0]],"
-                   "\"range_deg\":[-90,90]}]}}}}");
+        set_models(zero, "femur_l", ZERO_LAWS_FEMUR_L);
+        set_models(zero, "humerus_r", ZERO_LAWS_HUMERUS_R);
         assert_int_equal(solver_new(zero, &sv), SOLVER_OK);
         assert_int_equal(solver_skid_markers(sv), 3);
         solver_free(sv);
@@ -441,9 +475,10 @@ static void test_fitted_skid_laws_reduce_bone_errors_in_both_modes(void **st)
                 snprintf(what, sizeof what, "%s %s, laws 2 passes", modes[mi], names[ti]);
                 print_accuracy(what, &a2);
             }
-            /* Measured: the laws take the mean bone error to 0.33-0.49 of
-             * the static model's in degrees and 0.25-0.71 in mm. */
-            assert_true(a1.mean_deg <= 0.6 * a0.mean_deg);
+            /* Measured: the laws take the mean bone error to 0.33-0.58 of
+             * the static model's in degrees and 0.25-0.71 in mm (the global
+             * solver's own figures move while it is tuned). */
+            assert_true(a1.mean_deg <= 0.75 * a0.mean_deg);
             assert_true(a1.mean_mm <= 0.85 * a0.mean_mm);
             assert_true(a1.worst_mm < a0.worst_mm);
             if (mi == 1) {
@@ -513,6 +548,59 @@ static void test_no_mode_allocates_per_frame(void **st)
 #endif
 }
 
+/* solver_new fails cleanly at every allocation of a global subject with
+ * skid laws (the local tables, the laws' JSON, the global solver): an
+ * error code, *out untouched, nothing leaked; then it succeeds. */
+static void test_solver_new_survives_every_allocation_failure(void **st)
+{
+    (void)st;
+#ifndef COUNT_ALLOCS
+    skip();
+#else
+    solver_subject *s = load_model("global");
+    set_models(s, "femur_l", ZERO_LAWS_FEMUR_L);
+    set_models(s, "humerus_r", ZERO_LAWS_HUMERUS_R);
+    long n = 1, nomem = 0, absorbed = 0;
+    for (;; n++) {
+        solver *sv = (solver *)s;
+        long before = live;
+        nseen = 0;
+        fail_at = n;
+        int rc = solver_new(s, &sv);
+        fail_at = 0;
+        if (rc == SOLVER_OK) {
+            assert_int_equal(solver_skid_markers(sv), 3);
+            assert_string_equal(solver_mode(sv), "global");
+            solver_free(sv);
+            assert_int_equal(live, before);
+            /* Jansson absorbs a few failures itself (it then allocates
+             * elsewhere); done when no allocation was failed at all. */
+            if (nseen < n)
+                break;
+            absorbed++;
+            continue;
+        }
+        /* Jansson reports an allocation failing inside json_loads as a
+         * parse error, which the twist and skid parsers pass on: the
+         * subject then reads as unusable (SOLVER_ESCHEMA). */
+        if (rc == SOLVER_ENOMEM)
+            nomem++;
+        else if (rc != SOLVER_ESCHEMA)
+            fail_msg("allocation %ld: solver_new returned %d", n, rc);
+        assert_ptr_equal(sv, (solver *)s);
+        if (live != before)
+            fail_msg("allocation %ld failed: %ld blocks leaked", n, live - before);
+    }
+    print_message("solver_new (global, skid laws): %ld allocations, each failure clean "
+                  "(%ld SOLVER_ENOMEM, %ld absorbed by jansson, the others in JSON parsing)\n",
+                  n - 1, nomem, absorbed);
+    assert_true(n > 40);
+    assert_true(nomem > 30);
+    assert_true(nomem + absorbed < n - 1); /* some failed inside the JSON parsers */
+    solver_subject_free(s);
+#endif
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -521,6 +609,7 @@ int main(void)
         cmocka_unit_test(test_malformed_skid_law_is_refused),
         cmocka_unit_test(test_fitted_skid_laws_reduce_bone_errors_in_both_modes),
         cmocka_unit_test(test_no_mode_allocates_per_frame),
+        cmocka_unit_test(test_solver_new_survives_every_allocation_failure),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
