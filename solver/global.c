@@ -81,6 +81,12 @@
 /* A tracked bone whose own markers end farther than this many robust
  * scales (RMS) from the skeleton gives no velocity for prediction. */
 #define GLOBAL_HIST_TRUST 4.0
+/* Sliding joints (a bone with an anchor marker, subject.h): the joint
+ * centre may move up to GLOBAL_SLIDE_MM along each of its parent's axes,
+ * held by a spring costing GLOBAL_SLIDE_K / 2 |s|^2 (marker-weight units:
+ * a 10 mm slide costs as much as a marker sqrt(GLOBAL_SLIDE_K) * 10 mm off). */
+#define GLOBAL_SLIDE_MM 30.0
+#define GLOBAL_SLIDE_K 0.1
 /* Damping bounds (relative to the diagonal). */
 #define GLOBAL_LAMBDA_MIN 1e-9
 #define GLOBAL_LAMBDA_MAX 1e8
@@ -92,6 +98,7 @@ typedef struct gbone {
     int nr;              /* ranges (rad) on the rotational coordinates */
     double lo[3], hi[3];
     bool has_markers; /* some marker of the subject lies in its subtree */
+    int cs;           /* sliding joint: first of its 3 slide coordinates, else -1 */
 } gbone;
 
 typedef struct ghist {
@@ -126,6 +133,9 @@ struct solver_global {
     double *jq, *jq_s;   /* [nb][4] */
     double *ang, *ang_s; /* [nb][2] */
     double rootp[3], rootp_s[3];
+    double *sl, *sl_s, *sl_w; /* [nb][3] joint slide (parent frame, mm) */
+    int *anch;                /* [nm] bone whose slide marker m rides, -1 */
+    bool *trans;              /* [nc] translational coordinate */
 
     /* Forward kinematics of the current state. */
     double *R, *p; /* [nb][9], [nb][3] */
@@ -233,6 +243,11 @@ void solver_global_free(solver_global *g)
     free(g->bad);
     free(g->lvl);
     free(g->mw);
+    free(g->sl);
+    free(g->sl_s);
+    free(g->sl_w);
+    free(g->anch);
+    free(g->trans);
     free(g->jq_p);
     free(g->ang_p);
     free(g->rwork);
@@ -353,8 +368,15 @@ static void fk_bone(solver_global *g, size_t b)
         } else {
             const double *Rp = g->R + 9 * (size_t)sb->parent, *pp = g->p + 3 * (size_t)sb->parent;
             double o[3];
+            double jc[3];
+            vm_copy(jc, sb->joint_in_parent);
+            if (j->cs >= 0) {
+                vm_add(jc, jc, g->sl + 3 * b);
+                for (int k = 0; k < 3; k++)
+                    vm_mat_col(g->ax + 3 * (size_t)(j->cs + k), Rp, k);
+            }
             vm_mat_mul(F, Rp, g->rel_R + 9 * b);
-            vm_mat_mulv(o, Rp, sb->joint_in_parent);
+            vm_mat_mulv(o, Rp, jc);
             vm_add(p, pp, o);
         }
         joint_mat(g, b, J);
@@ -421,6 +443,42 @@ static double select_kth(double *x, size_t n, size_t k)
     return x[k];
 }
 
+/* World position of marker m under the current kinematics; a sliding
+ * joint's anchor marker moves with the slide. */
+static void marker_world(const solver_global *g, size_t m, double x[3])
+{
+    size_t b = (size_t)g->subj->markers[m].bone;
+    const double *R = g->R + 9 * b;
+    double pos[3];
+    vm_copy(pos, mpos_of(g, m));
+    if (g->anch[m] >= 0)
+        vm_add(pos, pos, g->sl + 3 * (size_t)g->anch[m]);
+    vm_mat_mulv(x, R, pos);
+    vm_add(x, x, g->p + 3 * b);
+}
+
+/* The slide springs' cost over every sliding joint; with normal, their
+ * terms are added to H and g too. */
+static double slide_terms(solver_global *g, bool normal)
+{
+    double cost = 0;
+    for (size_t b = 0; b < g->nb; b++) {
+        int cs = g->gb[b].cs;
+        if (cs < 0)
+            continue;
+        for (int k = 0; k < 3; k++) {
+            double e = g->sl[3 * b + (size_t)k];
+            cost += 0.5 * GLOBAL_SLIDE_K * e * e;
+            if (normal) {
+                size_t i = (size_t)(cs + k);
+                g->H[i * g->nc + i] += GLOBAL_SLIDE_K;
+                g->gv[i] += GLOBAL_SLIDE_K * e;
+            }
+        }
+    }
+    return cost;
+}
+
 /* Deviation e of bone b's rotational coordinates from their predicted
  * values, in the coordinates' own units (free/ball: the rotation vector of
  * q_pred^-1 q, about the bone's axes, so that a step d moves it by about
@@ -439,10 +497,10 @@ static int prior_dev(const solver_global *g, size_t b, double e[3], int *k0)
         return 3;
     case SOLVER_JOINT_HINGE:
     case SOLVER_JOINT_UNIVERSAL:
-        for (int k = 0; k < j->nc; k++)
+        for (int k = 0; k < solver_joint_nrot(j->type); k++)
             e[k] = g->ang[2 * b + k] - g->ang_p[2 * b + k];
         *k0 = j->c0;
-        return j->nc;
+        return solver_joint_nrot(j->type);
     default: return 0;
     }
 }
@@ -481,10 +539,8 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
     double c2 = c * c, t2 = GLOBAL_REJECT * GLOBAL_REJECT * c2;
     for (size_t v = 0; v < g->nvis; v++) {
         size_t m = (size_t)g->vis[v];
-        const solver_marker *mk = &s->markers[m];
         double x[3], *r = g->res + 3 * m;
-        vm_mat_mulv(x, g->R + 9 * (size_t)mk->bone, mpos_of(g, m));
-        vm_add(x, x, g->p + 3 * (size_t)mk->bone);
+        marker_world(g, m, x);
         vm_sub(r, x, xyz + 3 * m);
     }
     if (reweight) {
@@ -533,7 +589,7 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
                 g->wr[m] = 1.0;
         }
     }
-    return cost + prior_terms(g, false);
+    return cost + prior_terms(g, false) + slide_terms(g, false);
 }
 
 /* H (lower triangle) and g of the current point. */
@@ -551,14 +607,13 @@ static void normal_equations(solver_global *g)
         int n = g->chcount[b];
         double x[3], w = g->mw[m] * g->wr[m];
         const double *r = g->res + 3 * m;
-        vm_mat_mulv(x, g->R + 9 * b, mpos_of(g, m));
-        vm_add(x, x, g->p + 3 * b);
+        marker_world(g, m, x);
         for (int i = 0; i < n; i++) {
             int k = ch[i];
             const double *a = g->ax + 3 * (size_t)k;
             double *col = g->cols + 3 * i;
             int kb = g->cbone[k];
-            if (g->gb[kb].type == SOLVER_JOINT_FREE && k - g->gb[kb].c0 < 3) {
+            if (g->trans[k]) {
                 vm_copy(col, a);
             } else {
                 double lev[3];
@@ -570,8 +625,24 @@ static void normal_equations(solver_global *g)
             for (int j = 0; j <= i; j++)
                 Hk[ch[j]] += w * vm_dot(col, g->cols + 3 * j);
         }
+        /* An anchor marker moves with its joint's slide too: three more
+         * columns (the slide axes), after every coordinate of its path. */
+        if (g->anch[m] >= 0) {
+            int cs = g->gb[g->anch[m]].cs;
+            for (int i = 0; i < 3; i++) {
+                size_t k = (size_t)(cs + i);
+                const double *col = g->ax + 3 * k;
+                g->gv[k] += w * vm_dot(col, r);
+                double *Hk = g->H + k * nc;
+                for (int j = 0; j < n; j++)
+                    Hk[ch[j]] += w * vm_dot(col, g->cols + 3 * j);
+                for (int j = 0; j <= i; j++)
+                    Hk[cs + j] += w * vm_dot(col, g->ax + 3 * (size_t)(cs + j));
+            }
+        }
     }
     prior_terms(g, true);
+    slide_terms(g, true);
 }
 
 /* Solves (H + lambda diag H + eps I) d = -g with the factorisation
@@ -637,6 +708,7 @@ static void save_state(solver_global *g)
 {
     memcpy(g->jq_s, g->jq, 4 * g->nb * sizeof *g->jq);
     memcpy(g->ang_s, g->ang, 2 * g->nb * sizeof *g->ang);
+    memcpy(g->sl_s, g->sl, 3 * g->nb * sizeof *g->sl);
     vm_copy(g->rootp_s, g->rootp);
 }
 
@@ -644,6 +716,7 @@ static void restore_state(solver_global *g)
 {
     memcpy(g->jq, g->jq_s, 4 * g->nb * sizeof *g->jq);
     memcpy(g->ang, g->ang_s, 2 * g->nb * sizeof *g->ang);
+    memcpy(g->sl, g->sl_s, 3 * g->nb * sizeof *g->sl);
     vm_copy(g->rootp, g->rootp_s);
 }
 
@@ -664,8 +737,8 @@ static double apply_step(solver_global *g)
         if (fabs(g->d[k]) > dmax)
             dmax = fabs(g->d[k]);
         int b = g->cbone[k];
-        bool trans = g->gb[b].type == SOLVER_JOINT_FREE && (int)k - g->gb[b].c0 < 3;
-        if (!trans && fabs(g->d[k]) > rmax)
+        (void)b;
+        if (!g->trans[k] && fabs(g->d[k]) > rmax)
             rmax = fabs(g->d[k]);
     }
     /* Trust region: near a singular configuration (e.g. a two-axis joint
@@ -694,6 +767,10 @@ static double apply_step(solver_global *g)
             break;
         default: break;
         }
+        if (j->cs >= 0)
+            for (int k = 0; k < 3; k++)
+                g->sl[3 * b + (size_t)k] = clampd(g->sl[3 * b + (size_t)k] + g->d[j->cs + k],
+                                                  -GLOBAL_SLIDE_MM, GLOBAL_SLIDE_MM);
         project(g, b);
     }
     return dmax;
@@ -821,6 +898,7 @@ void solver_global_reset(solver_global *g)
         project(g, b);
         g->hist[b].n = 0;
         g->hist[b].stale = false;
+        vm_set(g->sl + 3 * b, 0, 0, 0);
         g->lvl[b] = -1;
         g->st[b] = SOLVER_LOST;
         g->err[b] = 0;
@@ -902,11 +980,17 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->bad = calloc(nb, sizeof *g->bad);
     g->lvl = calloc(nb, sizeof *g->lvl);
     g->mw = calloc(nm ? nm : 1, sizeof *g->mw);
+    g->sl = calloc(3 * nb, sizeof *g->sl);
+    g->sl_s = calloc(3 * nb, sizeof *g->sl_s);
+    g->sl_w = calloc(3 * nb, sizeof *g->sl_w);
+    g->anch = calloc(nm ? nm : 1, sizeof *g->anch);
     g->jq_p = calloc(4 * nb, sizeof *g->jq_p);
     g->ang_p = calloc(2 * nb, sizeof *g->ang_p);
     g->kp = o->prior_mm * o->prior_mm;
-    if (!g->jq_p || !g->ang_p || !g->lvl || !g->mw)
+    if (!g->jq_p || !g->ang_p || !g->lvl || !g->mw || !g->sl || !g->sl_s || !g->sl_w || !g->anch)
         goto fail;
+    for (size_t k = 0; k < nm; k++)
+        g->anch[k] = -1;
     for (size_t k = 0; k < nm; k++)
         g->mw[k] =
             o->weight_cap > 0 ? fmin(s->markers[k].weight, o->weight_cap) : s->markers[k].weight;
@@ -926,6 +1010,16 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
         j->type = sj->type;
         j->c0 = (int)nc;
         j->nc = solver_joint_ncoords(sj->type);
+        j->cs = -1;
+        /* A sliding joint (its anchor marker rides the parent): three
+         * slide coordinates after the rotational ones. */
+        int am = s->bones[i].anchor_marker;
+        if (s->bones[i].parent >= 0 && am >= 0 && (size_t)am < nm &&
+            s->markers[am].bone == s->bones[i].parent && g->anch[am] < 0) {
+            j->cs = j->c0 + j->nc;
+            j->nc += 3;
+            g->anch[am] = (int)i;
+        }
         nc += (size_t)j->nc;
         vm_copy(j->a0, sj->axes[0]);
         vm_copy(j->a1, sj->axes[1]);
@@ -970,8 +1064,19 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->gv = calloc(nc ? nc : 1, sizeof *g->gv);
     g->d = calloc(nc ? nc : 1, sizeof *g->d);
     g->cols = calloc(3 * (size_t)(g->maxch ? g->maxch : 1), sizeof *g->cols);
-    if (!g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d || !g->cols)
+    g->trans = calloc(nc ? nc : 1, sizeof *g->trans);
+    if (!g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d || !g->cols ||
+        !g->trans)
         goto fail;
+    for (size_t i = 0; i < nb; i++) {
+        const gbone *j = &g->gb[i];
+        for (int k = 0; k < 3; k++) {
+            if (j->type == SOLVER_JOINT_FREE)
+                g->trans[j->c0 + k] = true;
+            if (j->cs >= 0)
+                g->trans[j->cs + k] = true;
+        }
+    }
     for (size_t i = 0; i < nb; i++) {
         /* Root first: walk up, then fill from the far end. */
         int pos = g->chstart[i] + g->chcount[i];
@@ -1042,6 +1147,7 @@ static void cold_start(solver_global *g, const double *xyz)
     for (size_t b = 0; b < g->nb; b++) {
         vm_quat_identity(g->jq + 4 * b);
         g->ang[2 * b] = g->ang[2 * b + 1] = 0;
+        vm_set(g->sl + 3 * b, 0, 0, 0);
         project(g, b);
     }
     vm_copy(g->rootp, s->bones[0].rest_p);
@@ -1104,6 +1210,8 @@ void solver_global_coords(const solver_global *g, double *q)
             break;
         default: break;
         }
+        if (j->cs >= 0)
+            vm_copy(q + j->cs, g->sl + 3 * b);
     }
 }
 
@@ -1355,6 +1463,7 @@ static int try_reinit(solver_global *g, const double *xyz, double *cost)
         return 0;
     memcpy(g->jq_w, g->jq, 4 * g->nb * sizeof *g->jq);
     memcpy(g->ang_w, g->ang, 2 * g->nb * sizeof *g->ang);
+    memcpy(g->sl_w, g->sl, 3 * g->nb * sizeof *g->sl);
     vm_copy(g->rootp_w, g->rootp);
     double c0 = full_cost(g, xyz);
     reinit_bones(g, xyz);
@@ -1368,6 +1477,7 @@ static int try_reinit(solver_global *g, const double *xyz, double *cost)
     }
     memcpy(g->jq, g->jq_w, 4 * g->nb * sizeof *g->jq);
     memcpy(g->ang, g->ang_w, 2 * g->nb * sizeof *g->ang);
+    memcpy(g->sl, g->sl_w, 3 * g->nb * sizeof *g->sl);
     vm_copy(g->rootp, g->rootp_w);
     memcpy(g->cut, g->cut_w, g->nm * sizeof *g->cut);
     fk(g);

@@ -79,12 +79,18 @@ int solver_global_solve(solver_global *g, const double *xyz, double t_s, solver_
  * must outlive the solver or be replaced; NULL returns to the subject's. */
 void solver_global_set_marker_positions(solver_global *g, const double *mpos);
 
-/* Number of joint coordinates (the sum over bones of solver_joint_ncoords). */
+/* Number of joint coordinates: the sum over bones of solver_joint_ncoords,
+ * plus 3 for each sliding joint (a bone whose anchor_marker rides its
+ * parent, subject.h: the shoulder follows SHO). A sliding joint's centre
+ * moves by a slide s (mm, the parent's axes), each component bounded to
+ * +-30 mm and held by a spring; its anchor marker moves with s, and its
+ * reported gap is |s| instead of 0. */
 size_t solver_global_ncoords(const solver_global *g);
 
 /* Last solution's coordinates, bones in order: free root p (mm, world) then
  * the rotation vector of J (rad); ball the rotation vector of J (rad, about
- * the bone-local x, y, z); hinge / universal the angle(s) (rad). q holds
+ * the bone-local x, y, z); hinge / universal the angle(s) (rad); a sliding
+ * joint's slide (mm, 3) after its bone's rotational ones. q holds
  * solver_global_ncoords() doubles. */
 void solver_global_coords(const solver_global *g, double *q);
 

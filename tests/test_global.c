@@ -91,6 +91,14 @@ static solver_subject *load_model(void)
 /* Test-side forward kinematics from coordinates laid out as
  * solver_global_coords() reports them (an independent reading of the
  * conventions of subject.h and global.h). */
+/* Slide coordinates of bone b: 3 for a sliding joint (an anchor marker on
+ * its parent, global.h), after its rotational ones. */
+static size_t nslide(const solver_subject *s, size_t b)
+{
+    int am = s->bones[b].anchor_marker, par = s->bones[b].parent;
+    return par >= 0 && am >= 0 && s->markers[am].bone == par ? 3 : 0;
+}
+
 static void fk_coords(const solver_subject *s, const double *q, solver_pose *P)
 {
     size_t c = 0;
@@ -130,14 +138,17 @@ static void fk_coords(const solver_subject *s, const double *q, solver_pose *P)
                 vm_copy(P[b].p, bn->rest_p);
         } else {
             const solver_pose *pp = &P[bn->parent];
-            double qq[4], o[3];
+            double qq[4], o[3], jc[3];
             vm_quat_mul(qq, pp->q, bn->rest_q_rel);
             vm_quat_mul(P[b].q, qq, J);
-            vm_quat_rotate(o, pp->q, bn->joint_in_parent);
+            vm_copy(jc, bn->joint_in_parent);
+            if (nslide(s, b))
+                vm_add(jc, jc, q + c + solver_joint_ncoords(j->type));
+            vm_quat_rotate(o, pp->q, jc);
             vm_add(P[b].p, pp->p, o);
         }
         vm_quat_canon(P[b].q);
-        c += (size_t)solver_joint_ncoords(j->type);
+        c += (size_t)solver_joint_ncoords(j->type) + nslide(s, b);
     }
 }
 
@@ -172,7 +183,10 @@ static void random_coords(const solver_subject *s, rng *r, double *q)
             }
             q[c + (size_t)k] = lo + (0.15 + 0.7 * rng_u(r)) * (hi - lo);
         }
-        c += (size_t)n;
+        /* Slides at rest: their springs make 0 the exact optimum. */
+        for (size_t k = 0; k < nslide(s, b); k++)
+            q[c + (size_t)n + k] = 0;
+        c += (size_t)n + nslide(s, b);
     }
 }
 
@@ -190,7 +204,9 @@ static void test_known_coordinates_are_recovered_exactly(void **state)
     solver_global *g = NULL;
     assert_int_equal(solver_global_new(s, NULL, &g), SOLVER_OK);
     size_t nc = solver_global_ncoords(g);
-    assert_int_equal(nc, 6 + 2 * 3 + 2 * 1 + 2 * 2 + 3 + 3 + 2 * 3 + 2 * 1 + 2 * 1 + 2 * 2);
+    /* root, hips, knees, ankles, trunk, head, shoulders (3 + 3 slides:
+     * anchored on SHO), elbows, forearms, wrists */
+    assert_int_equal(nc, 6 + 2 * 3 + 2 * 1 + 2 * 2 + 3 + 3 + 2 * 6 + 2 * 1 + 2 * 1 + 2 * 2);
     rng r = {12345};
     double q[NC_MAX], got[NC_MAX], xyz[3 * NM_MAX], gaps[NB_MAX];
     solver_pose P[NB_MAX], o[NB_MAX];
@@ -211,8 +227,10 @@ static void test_known_coordinates_are_recovered_exactly(void **state)
             /* acos near 1 resolves no better than ~1e-6 deg */
             assert_true(quat_angle_deg(o[b].q, P[b].q) < 1e-5);
             assert_int_equal(o[b].state, SOLVER_TRACKED);
-            if (b > 0)
+            if (b > 0 && !nslide(s, b))
                 assert_true(gaps[b] == 0.0);
+            if (nslide(s, b)) /* the slide, recovered at 0 */
+                assert_true(gaps[b] < 1e-6);
         }
         assert_true(isnan(gaps[0]));
         assert_true(st.rms_mm < 1e-6);
@@ -271,6 +289,7 @@ typedef struct result {
     double g_deg, g_mm, l_deg, l_mm; /* RMS over bones and frames */
     double g_deg_max, g_mm_max;      /* worst bone RMS */
     double max_gap;                  /* global */
+    double max_slide;                /* global, sliding joints' gaps */
     double max_hinge_off;            /* deg, hinge rotation off its axis */
     double max_range_excess;         /* deg beyond a range */
     long allocs;
@@ -348,7 +367,10 @@ static double range_excess_deg(const solver_subject *s, const double *q)
             double x = q[c + (size_t)(k0 + k)] * DEG;
             worst = fmax(worst, fmax(j->range_deg[k][0] - x, x - j->range_deg[k][1]));
         }
-        c += (size_t)n;
+        /* Slides (mm) within their bound. */
+        for (size_t k = 0; k < nslide(s, b); k++)
+            worst = fmax(worst, fabs(q[c + (size_t)n + k]) - 30.0);
+        c += (size_t)n + nslide(s, b);
     }
     return worst;
 }
@@ -399,8 +421,11 @@ static void run_session(const solver_subject *s, const session *se, result *res)
         acc_add(&ag, s, og, truth);
         acc_add(&al, s, ol, truth);
         for (size_t b = 1; b < s->nbones; b++) {
-            if (og[b].state != SOLVER_LOST)
+            /* A sliding joint's gap is its slide, bounded (global.h). */
+            if (og[b].state != SOLVER_LOST && !nslide(s, b))
                 res->max_gap = fmax(res->max_gap, gaps[b]);
+            if (og[b].state != SOLVER_LOST && nslide(s, b))
+                res->max_slide = fmax(res->max_slide, gaps[b]);
             if (s->bones[b].joint.type == SOLVER_JOINT_HINGE)
                 res->max_hinge_off = fmax(res->max_hinge_off, hinge_off_deg(&s->bones[b], &og[b]));
         }
@@ -430,9 +455,10 @@ static void run_session(const solver_subject *s, const session *se, result *res)
 
 static void check_invariants(const result *r)
 {
-    assert_true(r->max_gap == 0.0);          /* joint gaps zero by construction */
-    assert_true(r->max_hinge_off < 1e-6);    /* hinges bend only about their axis */
-    assert_true(r->max_range_excess < 1e-9); /* ranges respected */
+    assert_true(r->max_gap == 0.0);                       /* joint gaps zero by construction */
+    assert_true(r->max_slide <= 30.0 * sqrt(3.0) + 1e-9); /* slides bounded */
+    assert_true(r->max_hinge_off < 1e-6);                 /* hinges bend only about their axis */
+    assert_true(r->max_range_excess < 1e-9);              /* ranges respected */
 #ifdef COUNT_ALLOCS
     assert_int_equal(r->allocs, 0);
 #endif
@@ -625,11 +651,12 @@ static void test_real_recordings_joint_centres_against_vicon(void **state)
         const char *cal, *dyn;
         double diameter, lim_lower, lim_resid;
     } cases[] = {
-        /* measured: lower body 29-52 mm, residual 34 mm */
-        {"c3d/pyCGM/Static_trial.c3d", "c3d/pyCGM/Movement_trial.c3d", 0, 60, 40},
-        /* measured: lower body 3.7-9.5 mm, residual 17.5 mm */
+        /* measured: lower body 12-53 mm, residual 25.1 mm (34 before the
+         * sliding shoulder and the weight cap) */
+        {"c3d/pyCGM/Static_trial.c3d", "c3d/pyCGM/Movement_trial.c3d", 0, 60, 30},
+        /* measured: lower body 3.7-9.6 mm, residual 8.0 mm (17.5 before) */
         {"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d",
-         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 16, 12, 22},
+         "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 16, 12, 12},
     };
     for (size_t i = 0; i < sizeof cases / sizeof *cases; i++) {
         solver_subject *s = calibrate(cases[i].cal, cases[i].diameter);
