@@ -16,34 +16,7 @@
 #include "server/subopts.h"
 #include "solver/solve.h"
 
-/* ---- allocation counting (glibc), as in test_solve.c: the filtered
- * stream's frame path must not allocate ---- */
-#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
-#define COUNT_ALLOCS 1
-extern void *__libc_malloc(size_t);
-extern void *__libc_calloc(size_t, size_t);
-extern void *__libc_realloc(void *, size_t);
-static volatile int count_allocs;
-static volatile long nallocs;
-void *malloc(size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_malloc(n);
-}
-void *calloc(size_t a, size_t b)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_calloc(a, b);
-}
-void *realloc(void *p, size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_realloc(p, n);
-}
-#endif
+#include "tests/alloc_count.h"
 
 #define S2 0.70710678118654752440
 

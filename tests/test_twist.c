@@ -26,33 +26,7 @@
 
 #define DEG (M_PI / 180.0)
 
-/* ---- allocation counting (glibc), as tests/test_solve.c ---- */
-#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
-#define COUNT_ALLOCS 1
-extern void *__libc_malloc(size_t);
-extern void *__libc_calloc(size_t, size_t);
-extern void *__libc_realloc(void *, size_t);
-static volatile int count_allocs;
-static volatile long nallocs;
-void *malloc(size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_malloc(n);
-}
-void *calloc(size_t a, size_t b)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_calloc(a, b);
-}
-void *realloc(void *p, size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_realloc(p, n);
-}
-#endif
+#include "tests/alloc_count.h"
 
 #define assert_near(a, b, tol) assert_near_(a, b, tol, #a, __FILE__, __LINE__)
 static void assert_near_(double a, double b, double tol, const char *what, const char *file,
