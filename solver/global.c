@@ -120,12 +120,11 @@ struct solver_global {
 
     /* Coordinates of bone b's path from the root: chidx[chstart[b]..+chcount[b]). */
     int *chstart, *chcount, *chidx;
-    int maxch;
     int *cbone; /* [nc] bone of coordinate k */
     int *depth; /* [nb] 0 for the root, parent's + 1 */
-    /* Per coordinate i: the coordinates before it on its bone's path (anc)
-     * and those after it whose path holds it (desc), ascending. */
-    int *ancstart, *anccount, *anc, *descstart, *desccount, *desc;
+    /* Per coordinate i: the coordinates before it on its bone's path (anc),
+     * ascending. */
+    int *ancstart, *anccount, *anc;
     int maxdepth;
     int stage; /* coordinates of bones deeper than this are held (cold start) */
 
@@ -153,7 +152,8 @@ struct solver_global {
     double *res;            /* [nm][3] residuals of visible markers */
     double *wr;             /* [nm] robust weights */
     double *H, *A, *gv, *d; /* nc*nc, nc*nc, nc, nc */
-    double *cols;           /* [maxch][3] */
+    double *mom;            /* [nb][MOM_N] composite marker moments */
+    double *sw, *sv;        /* [nc][3] motion axes of the coordinates */
 
     /* Per bone output and history. */
     solver_state *st;
@@ -209,9 +209,6 @@ void solver_global_free(solver_global *g)
     free(g->ancstart);
     free(g->anccount);
     free(g->anc);
-    free(g->descstart);
-    free(g->desccount);
-    free(g->desc);
     free(g->jq);
     free(g->jq_s);
     free(g->ang);
@@ -232,7 +229,9 @@ void solver_global_free(solver_global *g)
     free(g->A);
     free(g->gv);
     free(g->d);
-    free(g->cols);
+    free(g->mom);
+    free(g->sw);
+    free(g->sv);
     free(g->st);
     free(g->err);
     free(g->used);
@@ -592,53 +591,155 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
     return cost + prior_terms(g, false) + slide_terms(g, false);
 }
 
-/* H (lower triangle) and g of the current point. */
-static void normal_equations(solver_global *g)
+/* H (lower triangle) and g of the current point, by composite moments (as
+ * the composite-rigid-body algorithm forms a mass matrix). A coordinate k
+ * moves a point x of its subtree with the velocity u_k(x) = w_k x x + v_k
+ * (w_k its world axis; v_k = o_k x w_k for a rotation about o_k, w_k for a
+ * translation, w_k then 0), so with the weighted marker moments of bone j's
+ * subtree, W = sum w, s = sum w x, S = sum w x x^T, taken about the root's
+ * origin to keep them small,
+ *     sum w u_i . u_j = w_i . (tr(S) w_j - S w_j + s x v_j)
+ *                       + v_i . (w_j x s + W v_j)
+ * for i on j's path, and g_k = w_k . sum w x x r + v_k . sum w r: each
+ * marker is touched once, each pair of coordinates costs two 3-vector dot
+ * products. An anchor marker (on the parent of a sliding joint) also moves
+ * with the slide: its three columns are added explicitly. */
+enum {
+    MOM_W,
+    MOM_S = 1,
+    MOM_XX = 4,
+    MOM_XY,
+    MOM_XZ,
+    MOM_YY,
+    MOM_YZ,
+    MOM_ZZ,
+    MOM_R = 10,
+    MOM_XR = 13,
+    MOM_N = 16
+};
+
+static void moments_add_marker(double *mo, double w, const double x[3], const double r[3])
+{
+    mo[MOM_W] += w;
+    for (int k = 0; k < 3; k++) {
+        mo[MOM_S + k] += w * x[k];
+        mo[MOM_R + k] += w * r[k];
+    }
+    mo[MOM_XX] += w * x[0] * x[0];
+    mo[MOM_XY] += w * x[0] * x[1];
+    mo[MOM_XZ] += w * x[0] * x[2];
+    mo[MOM_YY] += w * x[1] * x[1];
+    mo[MOM_YZ] += w * x[1] * x[2];
+    mo[MOM_ZZ] += w * x[2] * x[2];
+    double xr[3];
+    vm_cross(xr, x, r);
+    for (int k = 0; k < 3; k++)
+        mo[MOM_XR + k] += w * xr[k];
+}
+
+/* F = (sum w x x u, sum w u) of the moments mo for the motion (w, v). */
+static void moments_apply(const double *mo, const double w[3], const double v[3], double fa[3],
+                          double fl[3])
+{
+    const double *sx = mo + MOM_S;
+    double tr = mo[MOM_XX] + mo[MOM_YY] + mo[MOM_ZZ];
+    double sw0 = mo[MOM_XX] * w[0] + mo[MOM_XY] * w[1] + mo[MOM_XZ] * w[2];
+    double sw1 = mo[MOM_XY] * w[0] + mo[MOM_YY] * w[1] + mo[MOM_YZ] * w[2];
+    double sw2 = mo[MOM_XZ] * w[0] + mo[MOM_YZ] * w[1] + mo[MOM_ZZ] * w[2];
+    double sv[3], ws[3];
+    vm_cross(sv, sx, v);
+    fa[0] = tr * w[0] - sw0 + sv[0];
+    fa[1] = tr * w[1] - sw1 + sv[1];
+    fa[2] = tr * w[2] - sw2 + sv[2];
+    vm_cross(ws, w, sx);
+    for (int k = 0; k < 3; k++)
+        fl[k] = ws[k] + mo[MOM_W] * v[k];
+}
+
+static void normal_equations(solver_global *g, const double *xyz)
 {
     const solver_subject *s = g->subj;
-    size_t nc = g->nc;
+    size_t nc = g->nc, nb = g->nb;
+    const double *c = g->p; /* the root's origin: the moments' reference */
     memset(g->H, 0, nc * nc * sizeof *g->H);
     memset(g->gv, 0, nc * sizeof *g->gv);
+    memset(g->mom, 0, nb * MOM_N * sizeof *g->mom);
     for (size_t v = 0; v < g->nvis; v++) {
         size_t m = (size_t)g->vis[v];
-        const solver_marker *mk = &s->markers[m];
-        size_t b = (size_t)mk->bone;
-        const int *ch = g->chidx + g->chstart[b];
-        int n = g->chcount[b];
-        double x[3], w = g->mw[m] * g->wr[m];
+        double w = g->mw[m] * g->wr[m];
+        if (w == 0)
+            continue;
         const double *r = g->res + 3 * m;
-        marker_world(g, m, x);
-        for (int i = 0; i < n; i++) {
-            int k = ch[i];
-            const double *a = g->ax + 3 * (size_t)k;
-            double *col = g->cols + 3 * i;
-            int kb = g->cbone[k];
-            if (g->trans[k]) {
-                vm_copy(col, a);
-            } else {
-                double lev[3];
-                vm_sub(lev, x, g->p + 3 * (size_t)kb);
-                vm_cross(col, a, lev);
-            }
-            g->gv[k] += w * vm_dot(col, r);
-            double *Hk = g->H + (size_t)k * nc;
-            for (int j = 0; j <= i; j++)
-                Hk[ch[j]] += w * vm_dot(col, g->cols + 3 * j);
+        double x[3];
+        vm_add(x, r, xyz + 3 * m);
+        vm_sub(x, x, c);
+        moments_add_marker(g->mom + MOM_N * (size_t)s->markers[m].bone, w, x, r);
+    }
+    for (size_t b = nb; b-- > 1;) {
+        const double *mb = g->mom + MOM_N * b;
+        double *mp = g->mom + MOM_N * (size_t)s->bones[b].parent;
+        for (int k = 0; k < MOM_N; k++)
+            mp[k] += mb[k];
+    }
+    /* Motion axes (w, v) of every coordinate. */
+    for (size_t k = 0; k < nc; k++) {
+        double *sw = g->sw + 3 * k, *sv = g->sv + 3 * k;
+        if (g->trans[k]) {
+            vm_set(sw, 0, 0, 0);
+            vm_copy(sv, g->ax + 3 * k);
+        } else {
+            double o[3];
+            vm_copy(sw, g->ax + 3 * k);
+            vm_sub(o, g->p + 3 * (size_t)g->cbone[k], c);
+            vm_cross(sv, o, sw);
         }
-        /* An anchor marker moves with its joint's slide too: three more
-         * columns (the slide axes), after every coordinate of its path. */
-        if (g->anch[m] >= 0) {
-            int cs = g->gb[g->anch[m]].cs;
-            for (int i = 0; i < 3; i++) {
-                size_t k = (size_t)(cs + i);
-                const double *col = g->ax + 3 * k;
-                g->gv[k] += w * vm_dot(col, r);
-                double *Hk = g->H + k * nc;
-                for (int j = 0; j < n; j++)
-                    Hk[ch[j]] += w * vm_dot(col, g->cols + 3 * j);
-                for (int j = 0; j <= i; j++)
-                    Hk[cs + j] += w * vm_dot(col, g->ax + 3 * (size_t)(cs + j));
+    }
+    for (size_t j = 0; j < nc; j++) {
+        size_t bj = (size_t)g->cbone[j];
+        const double *mo = g->mom + MOM_N * bj;
+        if (mo[MOM_W] == 0)
+            continue;
+        double fa[3], fl[3];
+        moments_apply(mo, g->sw + 3 * j, g->sv + 3 * j, fa, fl);
+        double *Hj = g->H + j * nc;
+        const int *ch = g->chidx + g->chstart[bj];
+        int n = g->chcount[bj];
+        for (int a = 0; a < n && ch[a] <= (int)j; a++) {
+            size_t i = (size_t)ch[a];
+            Hj[i] = vm_dot(g->sw + 3 * i, fa) + vm_dot(g->sv + 3 * i, fl);
+        }
+        g->gv[j] = vm_dot(g->sw + 3 * j, mo + MOM_XR) + vm_dot(g->sv + 3 * j, mo + MOM_R);
+    }
+    /* Anchor markers: the slide columns (translations along the slide
+     * axes) against the coordinates of the marker's own path. */
+    for (size_t v = 0; v < g->nvis; v++) {
+        size_t m = (size_t)g->vis[v];
+        if (g->anch[m] < 0)
+            continue;
+        double w = g->mw[m] * g->wr[m];
+        if (w == 0)
+            continue;
+        size_t b = (size_t)s->markers[m].bone;
+        const int *ch = g->chidx + g->chstart[b];
+        int n = g->chcount[b], cs = g->gb[g->anch[m]].cs;
+        const double *r = g->res + 3 * m;
+        double x[3];
+        vm_add(x, r, xyz + 3 * m);
+        vm_sub(x, x, c);
+        for (int i = 0; i < 3; i++) {
+            size_t k = (size_t)(cs + i);
+            const double *col = g->ax + 3 * k;
+            g->gv[k] += w * vm_dot(col, r);
+            double *Hk = g->H + k * nc;
+            for (int a = 0; a < n; a++) {
+                size_t q = (size_t)ch[a];
+                double u[3];
+                vm_cross(u, g->sw + 3 * q, x);
+                vm_add(u, u, g->sv + 3 * q);
+                Hk[q] += w * vm_dot(col, u);
             }
+            for (int j = 0; j <= i; j++)
+                Hk[cs + j] += w * vm_dot(col, g->ax + 3 * (size_t)(cs + j));
         }
     }
     prior_terms(g, true);
@@ -649,9 +750,10 @@ static void normal_equations(solver_global *g)
  * H = M^T M, M lower triangular, computed from the last coordinate up. With
  * coordinates numbered parents first, H_ij is non-zero only when one
  * coordinate's bone is an ancestor of (or is) the other's, and eliminating
- * leaves first creates no fill-in: M_ij (j < i) is non-zero only for j on
- * i's path (anc lists) and the sums run over i's descendants (desc lists),
- * a few hundred products instead of the dense n^3/6. Held coordinates (a
+ * leaves first creates no fill-in: eliminating coordinate i touches only
+ * the pairs of coordinates on its path (anc lists), a few thousand products
+ * for the full body instead of the dense n^3/6. The elimination is
+ * right-looking over rows of M (contiguous in memory). Held coordinates (a
  * cold start stage) get identity rows. Returns false when the matrix is not
  * positive definite. */
 static bool solve_step(solver_global *g, double lambda)
@@ -663,41 +765,56 @@ static bool solve_step(solver_global *g, double lambda)
             dmax = g->H[i * n + i];
     double eps = 1e-9 * dmax + 1e-12;
     double *M = g->A;
-    for (size_t ii = n; ii-- > 0;) {
-        bool held = g->depth[g->cbone[ii]] > g->stage;
-        const int *an = g->anc + g->ancstart[ii], *de = g->desc + g->descstart[ii];
-        int na = g->anccount[ii], nd = g->desccount[ii];
-        double dii = held ? 1.0 : g->H[ii * n + ii] * (1 + lambda) + eps;
-        for (int r = 0; r < nd; r++) {
-            double m = M[(size_t)de[r] * n + ii];
-            dii -= m * m;
-        }
-        if (!(dii > 0))
-            return false;
-        dii = sqrt(dii);
-        M[ii * n + ii] = dii;
+    for (size_t i = 0; i < n; i++) {
+        bool held = g->depth[g->cbone[i]] > g->stage;
+        const int *an = g->anc + g->ancstart[i];
+        int na = g->anccount[i];
+        double *Mi = M + i * n;
+        const double *Hi = g->H + i * n;
+        Mi[i] = held ? 1.0 : Hi[i] * (1 + lambda) + eps;
         for (int a = 0; a < na; a++) {
             size_t j = (size_t)an[a];
-            double h = held || g->depth[g->cbone[j]] > g->stage ? 0.0 : g->H[ii * n + j];
-            for (int r = 0; r < nd; r++)
-                h -= M[(size_t)de[r] * n + ii] * M[(size_t)de[r] * n + j];
-            M[ii * n + j] = h / dii;
+            Mi[j] = held || g->depth[g->cbone[j]] > g->stage ? 0.0 : Hi[j];
+        }
+    }
+    for (size_t i = n; i-- > 0;) {
+        const int *an = g->anc + g->ancstart[i];
+        int na = g->anccount[i];
+        double *Mi = M + i * n;
+        if (!(Mi[i] > 0))
+            return false;
+        double dii = sqrt(Mi[i]), inv = 1.0 / dii;
+        Mi[i] = dii;
+        for (int a = 0; a < na; a++)
+            Mi[an[a]] *= inv;
+        for (int a = 0; a < na; a++) {
+            size_t j = (size_t)an[a];
+            double mj = Mi[j];
+            if (mj == 0)
+                continue;
+            double *Mj = M + j * n;
+            for (int b = 0; b <= a; b++)
+                Mj[an[b]] -= mj * Mi[an[b]];
         }
     }
     /* M^T y = -g (from the last), then M d = y (from the first). */
-    for (size_t ii = n; ii-- > 0;) {
-        const int *de = g->desc + g->descstart[ii];
-        double sum = g->depth[g->cbone[ii]] > g->stage ? 0.0 : -g->gv[ii];
-        for (int r = 0; r < g->desccount[ii]; r++)
-            sum -= M[(size_t)de[r] * n + ii] * g->d[de[r]];
-        g->d[ii] = sum / M[ii * n + ii];
+    for (size_t i = 0; i < n; i++)
+        g->d[i] = g->depth[g->cbone[i]] > g->stage ? 0.0 : -g->gv[i];
+    for (size_t i = n; i-- > 0;) {
+        const int *an = g->anc + g->ancstart[i];
+        const double *Mi = M + i * n;
+        double y = g->d[i] / Mi[i];
+        g->d[i] = y;
+        for (int a = 0; a < g->anccount[i]; a++)
+            g->d[an[a]] -= Mi[an[a]] * y;
     }
-    for (size_t ii = 0; ii < n; ii++) {
-        const int *an = g->anc + g->ancstart[ii];
-        double sum = g->d[ii];
-        for (int a = 0; a < g->anccount[ii]; a++)
-            sum -= M[ii * n + (size_t)an[a]] * g->d[an[a]];
-        g->d[ii] = sum / M[ii * n + ii];
+    for (size_t i = 0; i < n; i++) {
+        const int *an = g->anc + g->ancstart[i];
+        const double *Mi = M + i * n;
+        double sum = g->d[i];
+        for (int a = 0; a < g->anccount[i]; a++)
+            sum -= Mi[an[a]] * g->d[an[a]];
+        g->d[i] = sum / Mi[i];
     }
     return true;
 }
@@ -789,7 +906,7 @@ static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut
         double cw = it < plain ? 0 : c;
         bool cut = it >= cut_from;
         cost = residuals(g, xyz, cw, true, cut);
-        normal_equations(g);
+        normal_equations(g, xyz);
         save_state(g);
         bool accepted = false;
         double step = 0, gain = 0;
@@ -1053,8 +1170,6 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
         g->chstart[i] = (int)total;
         g->chcount[i] = n;
         total += (size_t)n;
-        if (n > g->maxch)
-            g->maxch = n;
     }
     g->chidx = calloc(total ? total : 1, sizeof *g->chidx);
     g->cbone = calloc(nc ? nc : 1, sizeof *g->cbone);
@@ -1063,10 +1178,12 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->A = calloc(nc ? nc * nc : 1, sizeof *g->A);
     g->gv = calloc(nc ? nc : 1, sizeof *g->gv);
     g->d = calloc(nc ? nc : 1, sizeof *g->d);
-    g->cols = calloc(3 * (size_t)(g->maxch ? g->maxch : 1), sizeof *g->cols);
+    g->mom = calloc(MOM_N * nb, sizeof *g->mom);
+    g->sw = calloc(3 * (nc ? nc : 1), sizeof *g->sw);
+    g->sv = calloc(3 * (nc ? nc : 1), sizeof *g->sv);
     g->trans = calloc(nc ? nc : 1, sizeof *g->trans);
-    if (!g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d || !g->cols ||
-        !g->trans)
+    if (!g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d || !g->mom ||
+        !g->sw || !g->sv || !g->trans)
         goto fail;
     for (size_t i = 0; i < nb; i++) {
         const gbone *j = &g->gb[i];
@@ -1097,43 +1214,30 @@ fail:
     return rc;
 }
 
-/* The anc and desc lists of solve_step from the paths (chidx). */
+/* The anc lists of solve_step from the paths (chidx). */
 static int build_lists(solver_global *g)
 {
     size_t nc = g->nc, tot = 0;
     g->ancstart = calloc(nc ? nc : 1, sizeof *g->ancstart);
     g->anccount = calloc(nc ? nc : 1, sizeof *g->anccount);
-    g->descstart = calloc(nc ? nc : 1, sizeof *g->descstart);
-    g->desccount = calloc(nc ? nc : 1, sizeof *g->desccount);
-    if (!g->ancstart || !g->anccount || !g->descstart || !g->desccount)
+    if (!g->ancstart || !g->anccount)
         return SOLVER_ENOMEM;
     for (size_t i = 0; i < nc; i++) {
         int b = g->cbone[i];
         const int *ch = g->chidx + g->chstart[b];
-        for (int k = 0; k < g->chcount[b] && ch[k] < (int)i; k++) {
+        for (int k = 0; k < g->chcount[b] && ch[k] < (int)i; k++)
             g->anccount[i]++;
-            g->desccount[ch[k]]++;
-        }
+        g->ancstart[i] = (int)tot;
         tot += (size_t)g->anccount[i];
     }
     g->anc = calloc(tot ? tot : 1, sizeof *g->anc);
-    g->desc = calloc(tot ? tot : 1, sizeof *g->desc);
-    if (!g->anc || !g->desc)
+    if (!g->anc)
         return SOLVER_ENOMEM;
-    for (size_t i = 0, a = 0, d = 0; i < nc; i++) {
-        g->ancstart[i] = (int)a;
-        g->descstart[i] = (int)d;
-        a += (size_t)g->anccount[i];
-        d += (size_t)g->desccount[i];
-        g->desccount[i] = 0;
-    }
     for (size_t i = 0; i < nc; i++) {
         int b = g->cbone[i];
         const int *ch = g->chidx + g->chstart[b];
-        for (int k = 0; k < g->anccount[i]; k++) {
+        for (int k = 0; k < g->anccount[i]; k++)
             g->anc[g->ancstart[i] + k] = ch[k];
-            g->desc[g->descstart[ch[k]] + g->desccount[ch[k]]++] = (int)i;
-        }
     }
     return 0;
 }
