@@ -27,8 +27,9 @@
 static const char *const angle_names[3] = {"flexion", "abduction", "rotation"};
 
 typedef struct skid_term {
-    int bone;  /* joint = this bone's joint to its parent */
-    int angle; /* 0 flexion, 1 abduction, 2 rotation */
+    int bone;   /* joint = this bone's joint to its parent */
+    int marker; /* the marker whose law holds the term */
+    int angle;  /* 0 flexion, 1 abduction, 2 rotation */
     double lin[3], quad[3];
     double lo, hi; /* validity range, rad */
 } skid_term;
@@ -45,6 +46,11 @@ struct solver_skid {
     double *rest_q_rel; /* [nbones][4] */
     skid_law *laws;
     skid_term *terms;
+    /* The terms grouped by joint (stable in term order), so each joint's
+     * angles are computed once per evaluation: joint j's terms are
+     * terms[jidx[jstart[j] .. jstart[j + 1])]. */
+    size_t *jstart; /* [nbones + 1] */
+    size_t *jidx;   /* [nterms] */
 };
 
 static int fail_at(solver_error *err, int code, const char *bone, const char *path, const char *fmt,
@@ -69,6 +75,8 @@ void solver_skid_free(solver_skid *k)
     free(k->rest_q_rel);
     free(k->laws);
     free(k->terms);
+    free(k->jstart);
+    free(k->jidx);
     free(k);
 }
 
@@ -95,20 +103,40 @@ void solver_skid_joint_angles(const solver_subject *s, size_t b, const double q_
 void solver_skid_positions(const solver_skid *k, const solver_pose *poses, double *pos)
 {
     memcpy(pos, k->pos, k->nmarkers * 3 * sizeof *pos);
-    for (size_t l = 0; l < k->nlaws; l++) {
-        const skid_law *L = &k->laws[l];
-        double *o = pos + 3 * L->marker;
-        vm_copy(o, L->base);
-        for (size_t t = L->t0; t < L->t0 + L->nt; t++) {
-            const skid_term *T = &k->terms[t];
-            double a[3];
-            angles_from(k->rest_q_rel + 4 * T->bone, poses[T->bone].q_rel, a);
+    for (size_t l = 0; l < k->nlaws; l++)
+        vm_copy(pos + 3 * k->laws[l].marker, k->laws[l].base);
+    /* Joint by joint: one angle decomposition per joint, not per term. The
+     * terms of a law are joint-major in ascending bone order when fitted, so
+     * each marker's sum runs in its law's term order. */
+    for (size_t j = 0; j < k->nbones; j++) {
+        if (k->jstart[j] == k->jstart[j + 1])
+            continue;
+        double a[3];
+        angles_from(k->rest_q_rel + 4 * j, poses[j].q_rel, a);
+        for (size_t u = k->jstart[j]; u < k->jstart[j + 1]; u++) {
+            const skid_term *T = &k->terms[k->jidx[u]];
+            double *o = pos + 3 * T->marker;
             double x = a[T->angle];
             x = x < T->lo ? T->lo : x > T->hi ? T->hi : x;
             vm_axpy(o, o, x, T->lin);
             vm_axpy(o, o, x * x, T->quad);
         }
     }
+}
+
+/* Groups the parsed terms by joint (counting sort, stable). */
+static void index_joints(solver_skid *k)
+{
+    memset(k->jstart, 0, (k->nbones + 1) * sizeof *k->jstart);
+    for (size_t t = 0; t < k->nterms; t++)
+        k->jstart[k->terms[t].bone + 1]++;
+    for (size_t j = 0; j < k->nbones; j++)
+        k->jstart[j + 1] += k->jstart[j]; /* jstart[j]: first slot of joint j */
+    for (size_t t = 0; t < k->nterms; t++)
+        k->jidx[k->jstart[k->terms[t].bone]++] = t; /* jstart[j] ends at joint j's end */
+    for (size_t j = k->nbones; j > 0; j--)
+        k->jstart[j] = k->jstart[j - 1];
+    k->jstart[0] = 0;
 }
 
 /* ---- parsing ---- */
@@ -178,7 +206,9 @@ static int parse_bone(const solver_subject *s, size_t b, solver_skid *k, bool fi
     json_error_t je;
     json_t *root = json_loads(bn->models_json, 0, &je);
     if (!root)
-        return fail_at(err, SOLVER_EPARSE, bn->name, "", "models are not JSON: %s", je.text);
+        return fail_at(
+            err, json_error_code(&je) == json_error_out_of_memory ? SOLVER_ENOMEM : SOLVER_EPARSE,
+            bn->name, "", "models are not JSON: %s", je.text);
     int rc = 0;
     const json_t *skid = json_object_get(root, "skid");
     const json_t *mk = skid ? json_object_get(skid, "markers") : NULL;
@@ -213,10 +243,12 @@ static int parse_bone(const solver_subject *s, size_t b, solver_skid *k, bool fi
             vm_add(L->base, s->markers[m].pos, off);
             L->t0 = k->nterms;
             L->nt = json_array_size(terms);
-            for (size_t t = 0; t < L->nt; t++)
+            for (size_t t = 0; t < L->nt; t++) {
                 if ((rc = parse_term(s, bn->name, name, t, json_array_get(terms, t),
                                      &k->terms[k->nterms + t], err)) != 0)
                     goto done;
+                k->terms[k->nterms + t].marker = m;
+            }
         }
         k->nlaws++;
         k->nterms += json_array_size(terms);
@@ -243,7 +275,9 @@ int solver_skid_new(const solver_subject *s, solver_skid **out, solver_error *er
     k->rest_q_rel = malloc((s->nbones * 4 + 1) * sizeof *k->rest_q_rel);
     k->laws = calloc(k->nlaws + 1, sizeof *k->laws);
     k->terms = calloc(k->nterms + 1, sizeof *k->terms);
-    if (!k->pos || !k->rest_q_rel || !k->laws || !k->terms) {
+    k->jstart = calloc(s->nbones + 1, sizeof *k->jstart);
+    k->jidx = calloc(k->nterms + 1, sizeof *k->jidx);
+    if (!k->pos || !k->rest_q_rel || !k->laws || !k->terms || !k->jstart || !k->jidx) {
         rc = fail_at(err, SOLVER_ENOMEM, "?", "", "out of memory");
         goto fail;
     }
@@ -255,6 +289,7 @@ int solver_skid_new(const solver_subject *s, solver_skid **out, solver_error *er
     for (size_t b = 0; b < s->nbones; b++)
         if ((rc = parse_bone(s, b, k, true, err)) != 0)
             goto fail;
+    index_joints(k);
     *out = k;
     return 0;
 fail:
@@ -440,12 +475,17 @@ static json_t *vec_json(const double v[3]) { return json_pack("[f,f,f]", v[0], v
 static json_t *law_json(const solver_subject *s, const fit_law *L)
 {
     json_t *terms = json_array();
-    for (size_t t = 0; t < L->nterms && terms; t++) {
+    if (!terms)
+        return NULL;
+    for (size_t t = 0; t < L->nterms; t++) {
         const skid_term *T = &L->terms[t];
-        json_array_append_new(
-            terms, json_pack("{s:s,s:s,s:[o,o],s:[f,f]}", "joint", s->bones[T->bone].name, "angle",
-                             angle_names[T->angle], "coef", vec_json(T->lin), vec_json(T->quad),
-                             "range_deg", T->lo / DEG, T->hi / DEG));
+        json_t *jt = json_pack("{s:s,s:s,s:[o,o],s:[f,f]}", "joint", s->bones[T->bone].name,
+                               "angle", angle_names[T->angle], "coef", vec_json(T->lin),
+                               vec_json(T->quad), "range_deg", T->lo / DEG, T->hi / DEG);
+        if (json_array_append_new(terms, jt) != 0) {
+            json_decref(terms);
+            return NULL;
+        }
     }
     return json_pack("{s:o,s:o,s:I,s:f}", "offset", vec_json(L->offset), "terms", terms, "frames",
                      (json_int_t)L->frames, "rms_mm", L->after);
@@ -487,18 +527,21 @@ int solver_skid_fit(solver_subject *s, size_t n, const solver_pose *poses, const
     }
     for (size_t b = 0; b < s->nbones; b++) {
         const solver_bone *bn = &s->bones[b];
-        json_t *models = bn->models_json ? json_loads(bn->models_json, 0, NULL) : json_object();
+        json_error_t je;
+        json_t *models = bn->models_json ? json_loads(bn->models_json, 0, &je) : json_object();
         if (!models) {
-            rc = fail_at(err, SOLVER_EPARSE, bn->name, "", "models are not JSON");
+            bool oom = !bn->models_json || json_error_code(&je) == json_error_out_of_memory;
+            rc = fail_at(err, oom ? SOLVER_ENOMEM : SOLVER_EPARSE, bn->name, "",
+                         oom ? "out of memory" : "models are not JSON");
             goto fail;
         }
-        if (laws[b]) {
-            json_object_set_new(models, "skid", json_pack("{s:O}", "markers", laws[b]));
-        } else {
+        bool bad = false;
+        if (laws[b])
+            bad = json_object_set_new(models, "skid", json_pack("{s:O}", "markers", laws[b])) != 0;
+        else
             json_object_del(models, "skid");
-        }
-        txt[b] = json_object_size(models) ? json_dumps(models, JSON_COMPACT) : NULL;
-        bool bad = json_object_size(models) && !txt[b];
+        txt[b] = !bad && json_object_size(models) ? json_dumps(models, JSON_COMPACT) : NULL;
+        bad = bad || (json_object_size(models) && !txt[b]);
         json_decref(models);
         if (bad)
             goto nomem;

@@ -55,6 +55,26 @@
 #define SOLVE_ROLL_MIN_FRAC 0.15
 /* Largest rotation (rad) a prediction may extrapolate. */
 #define SOLVE_PREDICT_MAX_ANGLE (0.5 * M_PI)
+/* Outlier rejection (docs/solver.md, "Mislabelled and swapped markers"). A
+ * marker farther than this (mm) from where the bone's predicted pose puts
+ * it is suspect this frame... */
+#define SOLVE_GATE_MM 50.0
+/* ...and is rejected when its residual in a rigid fit with the bone's other
+ * points exceeds this (mm), or outright when the fit has two points. */
+#define SOLVE_CONSIST_MM 30.0
+/* A bone fitted from four or more own markers drops its worst marker, suspect
+ * or not, when its residual exceeds this (mm) and SOLVE_WORST_RATIO times
+ * the RMS residual of the others. */
+#define SOLVE_WORST_MM 15.0
+#define SOLVE_WORST_RATIO 2.5
+/* Off: on the real pyCGM Movement trial it dropped good shoulder markers
+ * (residuals of 25-35 mm there), shoulders 10 -> 37 mm off Vicon's. */
+#define SOLVE_WORST_RULE 0
+/* At most this many markers rejected per bone and frame. */
+#define SOLVE_MAX_DROPS 2
+/* A marker rejected this many frames in a row is no longer suspect from the
+ * prediction (the prediction is stale); only its fit residual can reject it. */
+#define SOLVE_READMIT_FRAMES 25
 
 typedef struct solver_hist {
     int n; /* tracked poses stored, 0..2; [1] is the newest */
@@ -94,6 +114,15 @@ struct solver {
     double last_t;
     bool have_t;
     const double *xyz; /* this frame's markers, during solver_solve */
+
+    /* Outlier rejection. */
+    bool *flag;       /* [nm] suspect: far from its bone's predicted pose */
+    bool *rej;        /* [nm] rejected this frame (flag until its bone decides) */
+    int *rej_run;     /* [nm] consecutive frames rejected */
+    double *mpred;    /* [nm][3] predicted world position (valid when flag) */
+    double *mdev;     /* [nm] distance from the prediction, mm */
+    int *brej;        /* [nb] own markers rejected this frame */
+    size_t rej_total; /* since solver_new or solver_reset */
 
     /* Snapshot of the per-bone state before a frame (second skid pass). */
     double *R_s, *p_s, *q_s, *err_s;
@@ -156,6 +185,13 @@ void solver_reset(solver *s)
         s->err[i] = 0;
         s->used[i] = 0;
     }
+    for (size_t k = 0; k < s->nm; k++) {
+        s->flag[k] = s->rej[k] = false;
+        s->rej_run[k] = 0;
+    }
+    for (size_t i = 0; i < s->nb; i++)
+        s->brej[i] = 0;
+    s->rej_total = 0;
     s->have_t = false;
     s->last_t = 0;
 }
@@ -198,6 +234,12 @@ void solver_free(solver *s)
     free(s->st_s);
     free(s->used_s);
     free(s->hist_s);
+    free(s->flag);
+    free(s->rej);
+    free(s->rej_run);
+    free(s->mpred);
+    free(s->mdev);
+    free(s->brej);
     solver_skid_free(s->skid);
     solver_global_free(s->glob);
     free(s);
@@ -213,6 +255,13 @@ void solver_opts_init(solver_opts *o)
 }
 
 const char *solver_mode(const solver *s) { return s && s->glob ? "global" : "local"; }
+
+int solver_rejected(const solver *s, size_t bone)
+{
+    return s && !s->glob && bone < s->nb ? s->brej[bone] : 0;
+}
+
+size_t solver_rejected_total(const solver *s) { return s && !s->glob ? s->rej_total : 0; }
 
 size_t solver_skid_markers(const solver *s)
 {
@@ -342,11 +391,17 @@ int solver_new_opts(const solver_subject *subject, const solver_opts *opts, solv
     s->work = calloc(solver_rigid_work_size(), sizeof *s->work);
     s->tw = calloc(nb, sizeof *s->tw);
     s->has_tw = calloc(nb, sizeof *s->has_tw);
+    s->flag = calloc(nm ? nm : 1, sizeof *s->flag);
+    s->rej = calloc(nm ? nm : 1, sizeof *s->rej);
+    s->rej_run = calloc(nm ? nm : 1, sizeof *s->rej_run);
+    s->mpred = calloc(3 * (nm ? nm : 1), sizeof *s->mpred);
+    s->mdev = calloc(nm ? nm : 1, sizeof *s->mdev);
+    s->brej = calloc(nb, sizeof *s->brej);
     int rc = SOLVER_ENOMEM;
     if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
         !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R ||
         !s->p || !s->q || !s->st || !s->err || !s->used || !s->hist || !s->work || !s->tw ||
-        !s->has_tw)
+        !s->has_tw || !s->flag || !s->rej || !s->rej_run || !s->mpred || !s->mdev || !s->brej)
         goto fail;
 
     /* Twist models: parsed once, marker names mapped to indices. A model
@@ -422,7 +477,7 @@ int solver_new_opts(const solver_subject *subject, const solver_opts *opts, solv
             }
     }
 
-    s->maxpts = maxm + 2; /* own markers, a rigid roll_ref, the anchor */
+    s->maxpts = 2 * maxm + 2; /* own markers, their predictions, a rigid roll_ref, the anchor */
     s->pa = calloc(3 * s->maxpts, sizeof *s->pa);
     s->pb = calloc(3 * s->maxpts, sizeof *s->pb);
     s->pw = calloc(s->maxpts, sizeof *s->pw);
@@ -453,6 +508,12 @@ static void store_q(solver *s, size_t i, const double q[4])
     vm_quat_to_mat(s->R + 9 * i, qi);
 }
 
+/* Marker k is seen this frame and not rejected as an outlier. */
+static bool seen(const solver *s, const double *xyz, int k)
+{
+    return vm_isfinite3(xyz + 3 * (size_t)k) && !s->rej[k];
+}
+
 /* Where the parent's current pose puts bone i's joint centre. A bone with an
  * anchor_marker (a marker on the parent, seen this frame) has a sliding
  * joint: the centre moves with that marker's deviation from where the
@@ -465,7 +526,7 @@ static void joint_world(const solver *s, size_t i, double out[3])
     vm_mat_mulv(out, Rp, b->joint_in_parent);
     vm_add(out, out, pp);
     int am = b->anchor_marker;
-    if (am >= 0 && s->xyz && vm_isfinite3(s->xyz + 3 * (size_t)am)) {
+    if (am >= 0 && s->xyz && seen(s, s->xyz, am)) {
         double pred[3], dev[3];
         vm_mat_mulv(pred, Rp, s->mpos + 3 * (size_t)am);
         vm_add(pred, pred, pp);
@@ -544,7 +605,7 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
      * lines up its projection off the axis with the rest one (the method's
      * marker vector against its rest vector). */
     int rr = s->subj->bones[i].roll_ref;
-    if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr) && s->roll_hinge[i]) {
+    if (rr >= 0 && seen(s, xyz, rr) && s->roll_hinge[i]) {
         double vl[3], vw[3], h0[3], uh[3];
         vm_sub(vl, s->roll_rest + 3 * i, a0);
         vm_sub(vw, xyz + 3 * (size_t)rr, b0);
@@ -571,7 +632,7 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
             }
             memcpy(R, best, sizeof best);
         }
-    } else if (rr >= 0 && vm_isfinite3(xyz + 3 * (size_t)rr)) {
+    } else if (rr >= 0 && seen(s, xyz, rr)) {
         double vl[3], vr[3], vw[3], pr[3], pw[3];
         vm_sub(vl, s->roll_rest + 3 * i, a0);
         vm_mat_mulv(vr, R, vl);
@@ -616,7 +677,7 @@ static bool solve_two(solver *s, size_t i, size_t k0, size_t k1, bool anchored,
 static bool roll_ref_wins(const solver *s, size_t i, size_t n, const double *xyz)
 {
     int rr = s->subj->bones[i].roll_ref;
-    if (rr < 0 || !s->roll_hinge[i] || !vm_isfinite3(xyz + 3 * (size_t)rr))
+    if (rr < 0 || !s->roll_hinge[i] || !seen(s, xyz, rr))
         return false;
     const double *b0 = s->pb + 3 * (n - 1);
     size_t far = 0;
@@ -662,25 +723,16 @@ static void hist_push(solver_hist *h, double t, const double p[3], const double 
         h->n++;
 }
 
-/* Bone i has no usable points: extrapolate, or declare it lost. */
-static void predict(solver *s, size_t i, double t, bool par_ok)
+/* Bone i's pose at t extrapolated from its last tracked poses (constant
+ * linear and angular velocity, the angle capped). False without a tracked
+ * pose within predict_max_s. */
+static bool extrapolate(const solver *s, size_t i, double t, double q[4], double pos[3])
 {
     const solver_hist *h = &s->hist[i];
-    s->err[i] = 0;
-    s->used[i] = 0;
-    if (h->n == 0) {
-        set_rest(s, i);
-        s->st[i] = SOLVER_LOST;
-        return;
-    }
     double dt = t - h->t[1];
-    if (!(dt <= s->subj->predict_max_s)) {
-        /* Keep the pose of the last frame (the last prediction). */
-        s->st[i] = SOLVER_LOST;
-        return;
-    }
-    double q[4], pos[3];
-    memcpy(q, h->q[1], sizeof q);
+    if (h->n == 0 || !(dt <= s->subj->predict_max_s))
+        return false;
+    memcpy(q, h->q[1], 4 * sizeof *q);
     vm_copy(pos, h->p[1]);
     if (h->n == 2) {
         double span = h->t[1] - h->t[0];
@@ -704,6 +756,25 @@ static void predict(solver *s, size_t i, double t, bool par_ok)
             vm_axpy(pos, pos, dt / span, v);
         }
     }
+    return true;
+}
+
+/* Bone i has no usable points: extrapolate, or declare it lost. */
+static void predict(solver *s, size_t i, double t, bool par_ok)
+{
+    s->err[i] = 0;
+    s->used[i] = 0;
+    if (s->hist[i].n == 0) {
+        set_rest(s, i);
+        s->st[i] = SOLVER_LOST;
+        return;
+    }
+    double q[4], pos[3];
+    if (!extrapolate(s, i, t, q, pos)) {
+        /* Keep the pose of the last frame (the last prediction). */
+        s->st[i] = SOLVER_LOST;
+        return;
+    }
     store_q(s, i, q);
     if (par_ok) {
         double anc[3], ra[3];
@@ -715,6 +786,49 @@ static void predict(solver *s, size_t i, double t, bool par_ok)
     s->st[i] = SOLVER_PREDICTED;
 }
 
+/* Before a frame: every marker far from where its bone's predicted pose
+ * puts it is suspect (flag; rej too until its bone decides, so a bone
+ * solved earlier that borrows it as roll_ref sees it as missing). A marker
+ * rejected SOLVE_READMIT_FRAMES frames in a row is not suspect: the
+ * prediction is what is stale by then. */
+static void gate(solver *s, const double *xyz, double t)
+{
+    for (size_t i = 0; i < s->nb; i++) {
+        s->brej[i] = 0;
+        double q[4], pos[3], R[9];
+        /* Only a bone tracked in the last frame with a velocity predicts
+         * well enough to judge its markers by. */
+        bool pred = s->mcount[i] > 0 && s->st[i] == SOLVER_TRACKED && s->hist[i].n == 2 &&
+                    extrapolate(s, i, t, q, pos);
+        if (pred) {
+            vm_quat_canon(q);
+            vm_quat_to_mat(R, q);
+        }
+        for (int j = 0; j < s->mcount[i]; j++) {
+            int k = s->midx[s->mstart[i] + j];
+            const double *x = xyz + 3 * (size_t)k;
+            double *mp = s->mpred + 3 * (size_t)k;
+            bool f = false;
+            if (pred && vm_isfinite3(x)) {
+                vm_mat_mulv(mp, R, s->mpos + 3 * (size_t)k);
+                vm_add(mp, mp, pos);
+                s->mdev[k] = vm_dist(mp, x);
+                f = s->mdev[k] > SOLVE_GATE_MM && s->rej_run[k] < SOLVE_READMIT_FRAMES;
+            }
+            s->flag[k] = s->rej[k] = f;
+        }
+    }
+}
+
+/* After a frame: rejection runs and the running total. */
+static void gate_done(solver *s)
+{
+    for (size_t k = 0; k < s->nm; k++)
+        s->rej_run[k] = s->rej[k] ? s->rej_run[k] + 1 : 0;
+    for (size_t i = 0; i < s->nb; i++)
+        s->rej_total += (size_t)s->brej[i];
+}
+
 /* Bone i by its twist model, when its four markers are seen. err_mm and
  * markers report the bone's own visible markers against the model's pose
  * (they are not fitted). Returns false to fall back to the rules. */
@@ -724,7 +838,7 @@ static bool solve_twist(solver *s, size_t i, const double *xyz, double t_s)
     double mk[4][3], R[9], t[3];
     for (int k = 0; k < 4; k++) {
         const double *x = xyz + 3 * (size_t)m->idx[k];
-        if (!vm_isfinite3(x))
+        if (!seen(s, xyz, m->idx[k]))
             return false;
         vm_copy(mk[k], x);
     }
@@ -753,57 +867,57 @@ static bool solve_twist(solver *s, size_t i, const double *xyz, double t_s)
     return true;
 }
 
-static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
+/* Fits bone i to its seen own markers (and stand-ins for rejected ones),
+ * with the joint anchor and a rigid roll_ref when they are needed, by the
+ * rules of the DESIGN paragraph. On true R, t hold the pose and the scratch
+ * arrays the n points behind it (*np); *nown counts the real own markers
+ * gathered, *own_fit says whether the rigid fit was of own points only and
+ * *two whether the two-point rule gave the pose. */
+static bool fit_points(solver *s, size_t i, const double *xyz, bool par_ok, double R[9],
+                       double t[3], size_t *np, size_t *nown, bool *own_fit, bool *two)
 {
     const solver_subject *subj = s->subj;
     const solver_bone *b = &subj->bones[i];
     int par = b->parent;
-    bool par_ok = par >= 0 && s->st[par] != SOLVER_LOST;
-
-    if (s->has_tw[i] && solve_twist(s, i, xyz, t_s))
-        return;
-    if (s->mcount[i] == 0) {
-        /* No markers in the subject: follow the parent rigidly. */
-        s->err[i] = 0;
-        s->used[i] = 0;
-        if (par < 0) {
-            set_rest(s, i);
-            s->st[i] = SOLVER_LOST;
-            return;
-        }
-        double R[9], pos[3];
-        vm_mat_mul(R, s->R + 9 * (size_t)par, s->rel_R + 9 * i);
-        joint_world(s, i, pos);
-        store_R(s, i, R);
-        vm_copy(s->p + 3 * i, pos);
-        s->st[i] = s->st[par];
-        return;
-    }
-
+    *two = false;
     size_t n = 0;
     for (int j = 0; j < s->mcount[i]; j++) {
         int k = s->midx[s->mstart[i] + j];
-        const double *x = xyz + 3 * (size_t)k;
-        if (!vm_isfinite3(x))
+        if (!seen(s, xyz, k))
             continue;
         vm_copy(s->pa + 3 * n, s->mpos + 3 * (size_t)k);
-        vm_copy(s->pb + 3 * n, x);
+        vm_copy(s->pb + 3 * n, xyz + 3 * (size_t)k);
         s->pw[n] = subj->markers[k].weight;
         s->pidx[n] = k;
         n++;
     }
-    size_t nown = n;
+    *nown = n;
+    /* Too few real points: a rejected marker stands in at its predicted
+     * position (not counted as used), which keeps the degree of freedom it
+     * fixed moving as it did. */
+    for (int j = 0; n < 3 && j < s->mcount[i]; j++) {
+        int k = s->midx[s->mstart[i] + j];
+        if (!s->rej[k] || !s->flag[k])
+            continue;
+        vm_copy(s->pa + 3 * n, s->mpos + 3 * (size_t)k);
+        vm_copy(s->pb + 3 * n, s->mpred + 3 * (size_t)k);
+        s->pw[n] = subj->markers[k].weight;
+        s->pidx[n] = -3;
+        n++;
+    }
 
-    double R[9], t[3];
     bool ok = false;
-    if (nown >= 3)
+    *own_fit = false;
+    if (n >= 3) {
         ok = solver_rigid_fit(s->pa, s->pb, s->pw, n, R, t, s->work) == SOLVER_OK;
+        *own_fit = ok;
+    }
     if (!ok && par_ok) {
         /* A roll_ref that is not on a descendant keeps its whole vector in
          * this bone's frame: it is one more point of the fit (not counted
          * as an own marker). */
         int rr = b->roll_ref;
-        if (rr >= 0 && !s->roll_hinge[i] && vm_isfinite3(xyz + 3 * (size_t)rr)) {
+        if (rr >= 0 && !s->roll_hinge[i] && seen(s, xyz, rr)) {
             vm_copy(s->pa + 3 * n, s->roll_rest + 3 * i);
             vm_copy(s->pb + 3 * n, xyz + 3 * (size_t)rr);
             s->pw[n] = subj->markers[rr].weight;
@@ -868,7 +982,107 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
                 memcpy(s->pidx, ti, sizeof ti);
             }
             n = 2;
+            *two = true;
         }
+    }
+    *np = n;
+    return ok;
+}
+
+/* Residual (mm) of point k of the scratch arrays under R, t. */
+static double point_res(const solver *s, size_t k, const double R[9], const double t[3])
+{
+    double f[3];
+    vm_mat_mulv(f, R, s->pa + 3 * k);
+    vm_add(f, f, t);
+    return vm_dist(f, s->pb + 3 * k);
+}
+
+/* The marker to reject after a fit of n points, or -1. A suspect marker
+ * whose residual exceeds SOLVE_CONSIST_MM is inconsistent with the other
+ * points (the worst such); under the two-point rule nothing checks it, so a
+ * suspect in the pair goes (the farther from its prediction). Else, in a
+ * fit of four or more own markers, the worst marker when it stands out. */
+static int pick_victim(const solver *s, size_t n, const double R[9], const double t[3],
+                       bool own_fit, bool two)
+{
+    int best = -1;
+    double best_score = -1;
+    for (size_t k = 0; k < n; k++) {
+        int m = s->pidx[k];
+        if (m < 0 || !s->flag[m])
+            continue;
+        if (two)
+            continue; /* nothing checks it: measured worse than keeping it */
+        double score = point_res(s, k, R, t);
+        if (score <= SOLVE_CONSIST_MM)
+            continue;
+        if (score > best_score) {
+            best_score = score;
+            best = m;
+        }
+    }
+    if (best >= 0 || two || !own_fit || n < 4 || !SOLVE_WORST_RULE)
+        return best;
+    double worst = -1, sum = 0;
+    for (size_t k = 0; k < n; k++) {
+        double r = point_res(s, k, R, t);
+        sum += r * r;
+        if (r > worst) {
+            worst = r;
+            best = s->pidx[k];
+        }
+    }
+    double others = sqrt((sum - worst * worst) / (double)(n - 1));
+    return worst > SOLVE_WORST_MM && worst > SOLVE_WORST_RATIO * others ? best : -1;
+}
+
+static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
+{
+    const solver_subject *subj = s->subj;
+    const solver_bone *b = &subj->bones[i];
+    int par = b->parent;
+    bool par_ok = par >= 0 && s->st[par] != SOLVER_LOST;
+
+    if (s->has_tw[i] && solve_twist(s, i, xyz, t_s)) {
+        for (int j = 0; j < s->mcount[i]; j++)
+            s->rej[s->midx[s->mstart[i] + j]] = false;
+        return;
+    }
+    if (s->mcount[i] == 0) {
+        /* No markers in the subject: follow the parent rigidly. */
+        s->err[i] = 0;
+        s->used[i] = 0;
+        if (par < 0) {
+            set_rest(s, i);
+            s->st[i] = SOLVER_LOST;
+            return;
+        }
+        double R[9], pos[3];
+        vm_mat_mul(R, s->R + 9 * (size_t)par, s->rel_R + 9 * i);
+        joint_world(s, i, pos);
+        store_R(s, i, R);
+        vm_copy(s->p + 3 * i, pos);
+        s->st[i] = s->st[par];
+        return;
+    }
+
+    /* Outliers: the frame's suspects are back in the running (rej was
+     * their flag so far); each fit may reject one marker and fit again. */
+    for (int j = 0; j < s->mcount[i]; j++)
+        s->rej[s->midx[s->mstart[i] + j]] = false;
+    double R[9], t[3];
+    size_t n, nown;
+    bool own_fit, two, ok;
+    for (;;) {
+        ok = fit_points(s, i, xyz, par_ok, R, t, &n, &nown, &own_fit, &two);
+        if (!ok || s->brej[i] >= SOLVE_MAX_DROPS)
+            break;
+        int v = pick_victim(s, n, R, t, own_fit, two);
+        if (v < 0)
+            break;
+        s->rej[v] = true;
+        s->brej[i]++;
     }
     if (!ok) {
         predict(s, i, t_s, par_ok);
@@ -945,6 +1159,7 @@ static void solve_local(solver *s, const double *xyz, double t_s, solver_pose *p
     s->xyz = xyz;
     if (s->skid && s->skid_passes == 2)
         snapshot(s, true);
+    gate(s, xyz, t_s);
     for (size_t i = 0; i < s->nb; i++)
         solve_bone(s, i, xyz, t_s);
     if (s->skid && s->skid_passes == 2) {
@@ -953,9 +1168,11 @@ static void solve_local(solver *s, const double *xyz, double t_s, solver_pose *p
         write_poses(s, poses, NULL);
         skid_update(s, poses);
         snapshot(s, false);
+        gate(s, xyz, t_s);
         for (size_t i = 0; i < s->nb; i++)
             solve_bone(s, i, xyz, t_s);
     }
+    gate_done(s);
     write_poses(s, poses, gaps);
     s->xyz = NULL;
 }

@@ -12,6 +12,12 @@
  *   - no information: predicted from the last two solved poses for at most
  *     subject->predict_max_s, flagged SOLVER_PREDICTED, then SOLVER_LOST;
  *   - bones with no markers at all in the subject follow their parent rigidly.
+ *   - outliers (mislabelled or swapped markers): a marker far from where the
+ *     bone's predicted pose puts it is suspect, and rejected for the frame
+ *     when it is inconsistent with a rigid fit of the bone's other points
+ *     (or the bone has only two points); a bone of four or more markers
+ *     also drops a marker whose residual stands out. A rejected marker that
+ *     leaves fewer than three points stands in at its predicted position.
  *   - a bone with a forearm twist model ("models":{"twist":...}, solver/twist.h)
  *     is posed by the model from its four markers whenever all four are
  *     seen (tracked; err_mm/markers report its own markers against that
@@ -84,6 +90,13 @@ const char *solver_mode(const solver *s);
 
 /* Markers whose bone-local position follows a skid law (0: static model). */
 size_t solver_skid_markers(const solver *s);
+
+/* Outlier rejection (local mode; docs/solver.md). Own markers of bone
+ * rejected in the last solved frame (0 for a bad bone index or the global
+ * mode), and markers rejected in all frames since solver_new or the last
+ * reset. */
+int solver_rejected(const solver *s, size_t bone);
+size_t solver_rejected_total(const solver *s);
 
 /* Forgets history (prediction), e.g. when a stream restarts. */
 void solver_reset(solver *s);
