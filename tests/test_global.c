@@ -32,33 +32,7 @@
 #define NM_MAX 96
 #define NC_MAX 64
 
-/* ---- allocation counting (glibc), as in test_solve.c ---- */
-#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
-#define COUNT_ALLOCS 1
-extern void *__libc_malloc(size_t);
-extern void *__libc_calloc(size_t, size_t);
-extern void *__libc_realloc(void *, size_t);
-static volatile int count_allocs;
-static volatile long nallocs;
-void *malloc(size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_malloc(n);
-}
-void *calloc(size_t a, size_t b)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_calloc(a, b);
-}
-void *realloc(void *p, size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_realloc(p, n);
-}
-#endif
+#include "tests/alloc_count.h"
 
 /* ------------------------------------------------------------ helpers --- */
 
