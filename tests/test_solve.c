@@ -1,6 +1,7 @@
 /* test_solve.c - rigid fit and per-frame solver: known solutions built by
  * forward kinematics on subjects made in code, noise bounds, occlusion modes,
- * prediction, roll, gaps, restarts and the no-allocation promise. */
+ * prediction, roll, gaps, restarts, outlier rejection on a synthetic walk
+ * and the no-allocation promise. */
 #include <setjmp.h>
 #include <stdarg.h>
 #include <stddef.h>
@@ -14,40 +15,15 @@
 
 #include "solver/solve.h"
 #include "solver/subject.h"
+#include "solver/synth.h"
 #include "solver/vecmath.h"
 
 #define NB_MAX 32
 #define NM_MAX 64
 #define DEG (180.0 / M_PI)
 
-/* ---- allocation counting (glibc): solver_solve must not allocate ----
- * Not under AddressSanitizer, which supplies its own allocator. */
-#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
-#define COUNT_ALLOCS 1
-extern void *__libc_malloc(size_t);
-extern void *__libc_calloc(size_t, size_t);
-extern void *__libc_realloc(void *, size_t);
-static volatile int count_allocs;
-static volatile long nallocs;
-void *malloc(size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_malloc(n);
-}
-void *calloc(size_t a, size_t b)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_calloc(a, b);
-}
-void *realloc(void *p, size_t n)
-{
-    if (count_allocs)
-        nallocs++;
-    return __libc_realloc(p, n);
-}
-#endif
+/* solver_solve must not allocate (the shared counter). */
+#include "tests/alloc_count.h"
 
 /* ---- helpers ---- */
 #define assert_near(a, b, tol) assert_near_(a, b, tol, #a, __FILE__, __LINE__)
@@ -1255,6 +1231,272 @@ static void test_solve_rejects_null_arguments(void **state)
     solver_subject_free(s);
 }
 
+/* ---- outlier rejection (local mode) on a synthetic walk ---- */
+
+typedef enum corrupt_kind {
+    CORRUPT_NONE,
+    CORRUPT_SWAP, /* m0 and m1 trade positions */
+    CORRUPT_WILD, /* m0 moved by off[] in world mm */
+    CORRUPT_MOVE  /* m0 re-stuck off[] mm away on its bone (bone-local), for good */
+} corrupt_kind;
+
+typedef struct corrupt {
+    corrupt_kind kind;
+    const char *bone, *m0, *m1;
+    int start, len; /* corrupted frames [start, start + len) */
+    double off[3];
+} corrupt;
+
+#define OUT_FRAMES 160
+#define OUT_AFTER 30 /* frames watched after the corruption ends */
+
+typedef struct outlier_run {
+    double max_deg, max_mm;     /* watched bone, corrupted frames and OUT_AFTER after */
+    double all_deg, all_mm;     /* every tracked bone, same frames */
+    int rej[OUT_FRAMES];        /* solver_rejected(bone) per frame */
+    int markers[OUT_FRAMES];    /* its markers used per frame */
+    double dev_deg[OUT_FRAMES]; /* its deviation from the clean run per frame */
+    double dev_mm[OUT_FRAMES];
+    size_t total; /* solver_rejected_total at the end */
+    long allocs;  /* allocations inside solver_solve */
+} outlier_run;
+
+static void corrupt_frame(const solver_subject *s, const corrupt *c, const solver_pose *truth,
+                          int f, double *xyz)
+{
+    if (c->kind == CORRUPT_NONE || f < c->start || f >= c->start + c->len)
+        return;
+    int k0 = solver_subject_marker_find(s, c->m0);
+    assert_true(k0 >= 0);
+    double *x0 = xyz + 3 * (size_t)k0;
+    if (c->kind == CORRUPT_SWAP) {
+        int k1 = solver_subject_marker_find(s, c->m1);
+        assert_true(k1 >= 0);
+        double tmp[3], *x1 = xyz + 3 * (size_t)k1;
+        vm_copy(tmp, x0);
+        vm_copy(x0, x1);
+        vm_copy(x1, tmp);
+    } else if (c->kind == CORRUPT_WILD) {
+        vm_add(x0, x0, c->off);
+    } else {
+        double R[9], d[3];
+        vm_quat_to_mat(R, truth[s->markers[k0].bone].q);
+        vm_mat_mulv(d, R, c->off);
+        vm_add(x0, x0, d);
+    }
+}
+
+/* Walks the full-body subject (0.5 mm noise, 100 Hz) through OUT_FRAMES
+ * frames twice in step, clean and with the corruption c, and records how
+ * far the corrupted run's watched bone (and every bone) is from the clean
+ * run's, which has the same noise: the rule's effect alone. */
+static void outlier_walk(const corrupt *c, outlier_run *out)
+{
+    solver_subject *s = fullbody_subject();
+    int bone = solver_subject_bone_find(s, c->bone);
+    assert_true(bone >= 0);
+    solver_synth_config cfg;
+    solver_synth_config_init(&cfg);
+    cfg.noise_mm = 0.5;
+    cfg.seed = 5;
+    solver_synth *sy;
+    solver *sv, *ref;
+    assert_int_equal(solver_synth_new(s, &cfg, &sy), SOLVER_OK);
+    assert_int_equal(solver_new(s, &sv), SOLVER_OK);
+    assert_int_equal(solver_new(s, &ref), SOLVER_OK);
+    memset(out, 0, sizeof *out);
+    double xyz[3 * NM_MAX], bad[3 * NM_MAX];
+    solver_pose truth[NB_MAX], o[NB_MAX], oc[NB_MAX];
+    int end = c->start + c->len + OUT_AFTER;
+    for (int f = 0; f < OUT_FRAMES; f++) {
+        assert_int_equal(solver_synth_next(sy, xyz, truth), SOLVER_OK);
+        memcpy(bad, xyz, sizeof(double) * 3 * s->nmarkers);
+        corrupt_frame(s, c, truth, f, bad);
+        assert_int_equal(solver_solve(ref, xyz, f / cfg.rate, oc, NULL), SOLVER_OK);
+#ifdef COUNT_ALLOCS
+        nallocs = 0;
+        count_allocs = 1;
+#endif
+        int rc = solver_solve(sv, bad, f / cfg.rate, o, NULL);
+#ifdef COUNT_ALLOCS
+        count_allocs = 0;
+        out->allocs += nallocs;
+#endif
+        assert_int_equal(rc, SOLVER_OK);
+        out->rej[f] = solver_rejected(sv, (size_t)bone);
+        out->markers[f] = o[bone].markers;
+        out->dev_deg[f] = qerr_deg(o[bone].q, oc[bone].q);
+        out->dev_mm[f] = vm_dist(o[bone].p, oc[bone].p);
+        if (f < c->start || f >= end)
+            continue;
+        for (size_t i = 0; i < s->nbones; i++) {
+            double de = qerr_deg(o[i].q, oc[i].q), dm = vm_dist(o[i].p, oc[i].p);
+            out->all_deg = de > out->all_deg ? de : out->all_deg;
+            out->all_mm = dm > out->all_mm ? dm : out->all_mm;
+            if ((int)i == bone) {
+                out->max_deg = de > out->max_deg ? de : out->max_deg;
+                out->max_mm = dm > out->max_mm ? dm : out->max_mm;
+            }
+        }
+    }
+    out->total = solver_rejected_total(sv);
+    assert_int_equal(solver_rejected(sv, s->nbones), 0);
+    assert_int_equal(out->allocs, 0); /* rejections and stand-ins allocate nothing */
+    solver_free(sv);
+    solver_free(ref);
+    solver_synth_free(sy);
+    solver_subject_free(s);
+}
+
+static int count_rejecting(const outlier_run *r, int from, int to)
+{
+    int n = 0;
+    for (int f = from; f < to; f++)
+        n += r->rej[f] > 0;
+    return n;
+}
+
+static void report(const char *what, const corrupt *c, const outlier_run *r)
+{
+    print_message("  %-30s %s: %.3f deg / %.3f mm (all bones %.3f deg / %.3f mm), "
+                  "%d frames rejecting, total %zu\n",
+                  what, c->bone, r->max_deg, r->max_mm, r->all_deg, r->all_mm,
+                  count_rejecting(r, 0, OUT_FRAMES), r->total);
+}
+
+static void test_outliers_clean_walk_rejects_nothing(void **state)
+{
+    corrupt c = {CORRUPT_NONE, "humerus_r", NULL, NULL, 0, OUT_FRAMES - OUT_AFTER, {0, 0, 0}};
+    outlier_run r;
+    outlier_walk(&c, &r);
+    assert_int_equal(r.total, 0);
+    assert_int_equal(count_rejecting(&r, 0, OUT_FRAMES), 0);
+    assert_below(r.all_deg, 1e-9); /* the two solvers agree bit for bit */
+}
+
+/* A swapped pair for one frame: both are suspect, both rejected, and the
+ * bone is fitted to its remaining markers and stand-ins. Deviation from the
+ * clean run measured: radius_l 0.51 deg / 0.86 mm, thorax 0.26 / 1.28,
+ * head 0.55 / 1.66, pelvis 0.35 / 0.49; humerus_r 4.6 / 2.0 (its three
+ * markers are nearly collinear: the clean run's roll jitters by 4 deg with
+ * 0.5 mm noise, so its prediction is that poor). */
+static void test_outliers_one_frame_swap_is_rejected(void **state)
+{
+    corrupt cs[] = {
+        {CORRUPT_SWAP, "radius_l", "LFRA", "LWRA", 40, 1, {0, 0, 0}}, /* 3 markers */
+        {CORRUPT_SWAP, "head", "LFHD", "LBHD", 40, 1, {0, 0, 0}},     /* 4 */
+        {CORRUPT_SWAP, "pelvis", "LASI", "RPSI", 40, 1, {0, 0, 0}},   /* 4 */
+        {CORRUPT_SWAP, "thorax", "C7", "STRN", 40, 1, {0, 0, 0}},     /* 5 */
+        {CORRUPT_SWAP, "humerus_r", "RUPA", "RELB", 40, 1, {0, 0, 0}},
+    };
+    const double lim_deg[] = {1, 1, 1, 1, 6}, lim_mm[] = {2, 2, 2, 2, 3};
+    for (size_t i = 0; i < sizeof cs / sizeof cs[0]; i++) {
+        outlier_run r;
+        outlier_walk(&cs[i], &r);
+        report("swap, 1 frame", &cs[i], &r);
+        assert_int_equal(r.rej[39], 0);
+        assert_int_equal(r.rej[40], 2);
+        assert_int_equal(r.rej[41], 0);
+        assert_int_equal(r.total, 2);
+        assert_below(r.max_deg, lim_deg[i]);
+        assert_below(r.max_mm, lim_mm[i]);
+        /* and the frame after is the clean run's again */
+        assert_below(r.dev_deg[41], 1e-6);
+        assert_below(r.dev_mm[41], 1e-6);
+    }
+}
+
+/* A swapped pair for 20 frames. The rule rejects the pair in every frame;
+ * with five markers (thorax, three left) the bone stays within 0.65 deg /
+ * 3.0 mm of the clean run. With fewer real points the stand-ins are the
+ * extrapolated pose fed back frame after frame and drift (radius_l, three
+ * markers: 3.5 deg / 4.8 mm after 3 frames, 23.6 deg / 88 mm after 20;
+ * head, four markers: within 1.3 deg / 3.4 mm for 5 frames, then the fit
+ * accepts the swap flipped, 178 deg). The moment the labels are right
+ * again the bone is the clean run's. */
+static void test_outliers_twenty_frame_swap(void **state)
+{
+    corrupt thorax = {CORRUPT_SWAP, "thorax", "C7", "STRN", 40, 20, {0, 0, 0}};
+    outlier_run r;
+    outlier_walk(&thorax, &r);
+    report("swap, 20 frames", &thorax, &r);
+    assert_int_equal(count_rejecting(&r, 40, 60), 20);
+    assert_int_equal(r.total, 40);
+    assert_below(r.max_deg, 1);
+    assert_below(r.max_mm, 4);
+
+    corrupt radius = {CORRUPT_SWAP, "radius_l", "LFRA", "LWRA", 40, 20, {0, 0, 0}};
+    outlier_walk(&radius, &r);
+    report("swap, 20 frames", &radius, &r);
+    assert_int_equal(count_rejecting(&r, 40, 60), 20);
+    assert_int_equal(r.total, 40);
+    for (int f = 40; f < 43; f++) {
+        assert_below(r.dev_deg[f], 4);
+        assert_below(r.dev_mm[f], 5.5);
+    }
+    for (int f = 60; f < OUT_FRAMES; f++) {
+        assert_int_equal(r.rej[f], 0);
+        assert_below(r.dev_deg[f], 1e-6);
+    }
+
+    corrupt head = {CORRUPT_SWAP, "head", "LFHD", "LBHD", 40, 20, {0, 0, 0}};
+    outlier_walk(&head, &r);
+    report("swap, 20 frames", &head, &r);
+    for (int f = 40; f < 45; f++) {
+        assert_int_equal(r.rej[f], 2);
+        assert_below(r.dev_deg[f], 2);
+        assert_below(r.dev_mm[f], 4);
+    }
+    for (int f = 60; f < OUT_FRAMES; f++)
+        assert_below(r.dev_deg[f], 1e-6);
+}
+
+/* One marker 200 mm off for one frame: rejected, the bone within 0.53 deg
+ * / 0.83 mm of the clean run (measured). */
+static void test_outliers_wild_marker_is_rejected(void **state)
+{
+    corrupt cs[] = {
+        {CORRUPT_WILD, "humerus_r", "RUPA", NULL, 40, 1, {200, 0, 0}},
+        {CORRUPT_WILD, "radius_l", "LWRB", NULL, 40, 1, {0, 200, 0}},
+        {CORRUPT_WILD, "pelvis", "RPSI", NULL, 40, 1, {0, 0, 200}},
+        {CORRUPT_WILD, "head", "RFHD", NULL, 40, 1, {0, 200, 0}},
+    };
+    for (size_t i = 0; i < sizeof cs / sizeof cs[0]; i++) {
+        outlier_run r;
+        outlier_walk(&cs[i], &r);
+        report("wild +200 mm", &cs[i], &r);
+        assert_int_equal(r.rej[40], 1);
+        assert_int_equal(r.total, 1);
+        assert_below(r.max_deg, 1);
+        assert_below(r.max_mm, 1.5);
+    }
+}
+
+/* A marker re-stuck 60 mm away for good: rejected while the prediction is
+ * trusted, re-admitted after 25 frames in a row, used from then on (the
+ * bone then follows the stale calibration: head 4.0 deg / 14 mm off the
+ * clean run, measured). */
+static void test_outliers_moved_marker_is_readmitted(void **state)
+{
+    corrupt c = {CORRUPT_MOVE, "head", "RFHD", NULL, 40, OUT_FRAMES, {60, 0, 0}};
+    outlier_run r;
+    outlier_walk(&c, &r);
+    report("re-stuck 60 mm", &c, &r);
+    for (int f = 40; f < 65; f++) {
+        assert_int_equal(r.rej[f], 1);
+        assert_int_equal(r.markers[f], 3);
+        assert_below(r.dev_deg[f], 1);
+        assert_below(r.dev_mm[f], 2);
+    }
+    for (int f = 65; f < OUT_FRAMES; f++) {
+        assert_int_equal(r.rej[f], 0);
+        assert_int_equal(r.markers[f], 4);
+    }
+    assert_int_equal(r.total, 25);
+    /* re-admitted: the bone moved to the marker's new place */
+    assert_true(r.dev_mm[OUT_FRAMES - 1] > 5);
+}
+
 static void test_solve_never_allocates(void **state)
 {
 #ifndef COUNT_ALLOCS
@@ -1317,6 +1559,11 @@ int main(void)
         cmocka_unit_test(test_time_going_backwards_restarts_the_stream),
         cmocka_unit_test(test_solve_rejects_null_arguments),
         cmocka_unit_test(test_solve_never_allocates),
+        cmocka_unit_test(test_outliers_clean_walk_rejects_nothing),
+        cmocka_unit_test(test_outliers_one_frame_swap_is_rejected),
+        cmocka_unit_test(test_outliers_twenty_frame_swap),
+        cmocka_unit_test(test_outliers_wild_marker_is_rejected),
+        cmocka_unit_test(test_outliers_moved_marker_is_readmitted),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
