@@ -60,7 +60,7 @@
  * it is suspect this frame... */
 #define SOLVE_GATE_MM 50.0
 /* ...and is rejected when its residual in a rigid fit with the bone's other
- * points exceeds this (mm), or outright when the fit has two points. */
+ * points exceeds this (mm); with only two points a suspect is kept. */
 #define SOLVE_CONSIST_MM 30.0
 /* A bone fitted from four or more own markers drops its worst marker, suspect
  * or not, when its residual exceeds this (mm) and SOLVE_WORST_RATIO times

@@ -15,9 +15,9 @@
  *   - outliers (mislabelled or swapped markers): a marker far from where the
  *     bone's predicted pose puts it is suspect, and rejected for the frame
  *     when it is inconsistent with a rigid fit of the bone's other points
- *     (or the bone has only two points); a bone of four or more markers
- *     also drops a marker whose residual stands out. A rejected marker that
- *     leaves fewer than three points stands in at its predicted position.
+ *     (a bone with only two points keeps its suspects: nothing can check
+ *     them). A rejected marker that leaves fewer than three points stands in
+ *     at its predicted position (docs/solver.md, Outliers).
  *   - a bone with a forearm twist model ("models":{"twist":...}, solver/twist.h)
  *     is posed by the model from its four markers whenever all four are
  *     seen (tracked; err_mm/markers report its own markers against that
