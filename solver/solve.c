@@ -75,6 +75,22 @@
 /* A marker rejected this many frames in a row is no longer suspect from the
  * prediction (the prediction is stale); only its fit residual can reject it. */
 #define SOLVE_READMIT_FRAMES 25
+/* A fit that keeps suspects and turns the bone farther from its predicted
+ * rotation than SOLVE_ROT_RATE_DPS times the time since its last tracked
+ * pose (never less than SOLVE_ROT_MIN_DEG) is not believed: its suspects
+ * are rejected and the bone refitted. 600 deg/s is above the segment
+ * angular velocities of walking and running (the shank peaks near
+ * 400-500 deg/s); the check is against the constant-velocity prediction, so
+ * it bounds the change of angular velocity over the step. The floor covers
+ * the roll jitter of a nearly collinear bone (about 4 deg at 0.5 mm noise,
+ * doubled by the extrapolation). */
+#define SOLVE_ROT_RATE_DPS 600.0
+#define SOLVE_ROT_MIN_DEG 15.0
+/* Rejected markers that leave fewer than three real points stand in at
+ * their predicted positions for this many frames in a row; after that they
+ * are missing (anchored or two-point rule, else predicted, then lost):
+ * stand-ins are the bone's own extrapolation fed back, and drift. */
+#define SOLVE_STANDIN_FRAMES 3
 
 typedef struct solver_hist {
     int n; /* tracked poses stored, 0..2; [1] is the newest */
@@ -122,6 +138,10 @@ struct solver {
     double *mpred;    /* [nm][3] predicted world position (valid when flag) */
     double *mdev;     /* [nm] distance from the prediction, mm */
     int *brej;        /* [nb] own markers rejected this frame */
+    int *stand_run;   /* [nb] consecutive frames fitted with stand-ins */
+    double *bq;       /* [nb][4] predicted rotation this frame (valid when bpred) */
+    double *bdt;      /* [nb] time since the last tracked pose, s */
+    bool *bpred;      /* [nb] the gate predicted the bone */
     size_t rej_total; /* since solver_new or solver_reset */
 
     /* Snapshot of the per-bone state before a frame (second skid pass). */
@@ -129,6 +149,7 @@ struct solver {
     solver_state *st_s;
     int *used_s;
     solver_hist *hist_s;
+    int *stand_run_s;
 
     /* Per-bone scratch, maxpts points. */
     size_t maxpts;
@@ -189,8 +210,11 @@ void solver_reset(solver *s)
         s->flag[k] = s->rej[k] = false;
         s->rej_run[k] = 0;
     }
-    for (size_t i = 0; i < s->nb; i++)
+    for (size_t i = 0; i < s->nb; i++) {
         s->brej[i] = 0;
+        s->stand_run[i] = 0;
+        s->bpred[i] = false;
+    }
     s->rej_total = 0;
     s->have_t = false;
     s->last_t = 0;
@@ -234,12 +258,17 @@ void solver_free(solver *s)
     free(s->st_s);
     free(s->used_s);
     free(s->hist_s);
+    free(s->stand_run_s);
     free(s->flag);
     free(s->rej);
     free(s->rej_run);
     free(s->mpred);
     free(s->mdev);
     free(s->brej);
+    free(s->stand_run);
+    free(s->bq);
+    free(s->bdt);
+    free(s->bpred);
     solver_skid_free(s->skid);
     solver_global_free(s->glob);
     free(s);
@@ -316,8 +345,9 @@ static int new_modes(solver *s, const solver_opts *o, int global)
     s->st_s = calloc(nb, sizeof *s->st_s);
     s->used_s = calloc(nb, sizeof *s->used_s);
     s->hist_s = calloc(nb, sizeof *s->hist_s);
+    s->stand_run_s = calloc(nb, sizeof *s->stand_run_s);
     if (!s->mpos || !s->prev || !s->R_s || !s->p_s || !s->q_s || !s->err_s || !s->st_s ||
-        !s->used_s || !s->hist_s)
+        !s->used_s || !s->hist_s || !s->stand_run_s)
         return SOLVER_ENOMEM;
     for (size_t k = 0; k < nm; k++)
         vm_copy(s->mpos + 3 * k, subject->markers[k].pos);
@@ -397,11 +427,16 @@ int solver_new_opts(const solver_subject *subject, const solver_opts *opts, solv
     s->mpred = calloc(3 * (nm ? nm : 1), sizeof *s->mpred);
     s->mdev = calloc(nm ? nm : 1, sizeof *s->mdev);
     s->brej = calloc(nb, sizeof *s->brej);
+    s->stand_run = calloc(nb, sizeof *s->stand_run);
+    s->bq = calloc(4 * nb, sizeof *s->bq);
+    s->bdt = calloc(nb, sizeof *s->bdt);
+    s->bpred = calloc(nb, sizeof *s->bpred);
     int rc = SOLVER_ENOMEM;
     if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
         !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R ||
         !s->p || !s->q || !s->st || !s->err || !s->used || !s->hist || !s->work || !s->tw ||
-        !s->has_tw || !s->flag || !s->rej || !s->rej_run || !s->mpred || !s->mdev || !s->brej)
+        !s->has_tw || !s->flag || !s->rej || !s->rej_run || !s->mpred || !s->mdev || !s->brej ||
+        !s->stand_run || !s->bq || !s->bdt || !s->bpred)
         goto fail;
 
     /* Twist models: parsed once, marker names mapped to indices. A model
@@ -798,12 +833,16 @@ static void gate(solver *s, const double *xyz, double t)
         double q[4], pos[3], R[9];
         /* Only a bone tracked in the last frame with a velocity predicts
          * well enough to judge its markers by. */
-        bool pred = s->mcount[i] > 0 && s->st[i] == SOLVER_TRACKED && s->hist[i].n == 2 &&
-                    extrapolate(s, i, t, q, pos);
+        bool live =
+            s->st[i] == SOLVER_TRACKED || (s->st[i] == SOLVER_PREDICTED && s->stand_run[i] > 0);
+        bool pred = s->mcount[i] > 0 && live && s->hist[i].n == 2 && extrapolate(s, i, t, q, pos);
         if (pred) {
             vm_quat_canon(q);
             vm_quat_to_mat(R, q);
+            memcpy(s->bq + 4 * i, q, sizeof q);
+            s->bdt[i] = t - s->hist[i].t[1];
         }
+        s->bpred[i] = pred;
         for (int j = 0; j < s->mcount[i]; j++) {
             int k = s->midx[s->mstart[i] + j];
             const double *x = xyz + 3 * (size_t)k;
@@ -894,8 +933,10 @@ static bool fit_points(solver *s, size_t i, const double *xyz, bool par_ok, doub
     *nown = n;
     /* Too few real points: a rejected marker stands in at its predicted
      * position (not counted as used), which keeps the degree of freedom it
-     * fixed moving as it did. */
-    for (int j = 0; n < 3 && j < s->mcount[i]; j++) {
+     * fixed moving as it did, for the first SOLVE_STANDIN_FRAMES frames of
+     * a run; after that it is simply missing (the stand-ins would be the
+     * bone's own extrapolation fed back). */
+    for (int j = 0; n < 3 && s->stand_run[i] < SOLVE_STANDIN_FRAMES && j < s->mcount[i]; j++) {
         int k = s->midx[s->mstart[i] + j];
         if (!s->rej[k] || !s->flag[k])
             continue;
@@ -1037,6 +1078,78 @@ static int pick_victim(const solver *s, size_t n, const double R[9], const doubl
     return worst > SOLVE_WORST_MM && worst > SOLVE_WORST_RATIO * others ? best : -1;
 }
 
+/* Bone i's seen own markers: suspects (*nsus) and the others (*nreal). */
+static void count_suspects(const solver *s, size_t i, const double *xyz, int *nsus, int *nreal)
+{
+    int a = 0, c = 0;
+    for (int j = 0; j < s->mcount[i]; j++) {
+        int k = s->midx[s->mstart[i] + j];
+        if (!vm_isfinite3(xyz + 3 * (size_t)k))
+            continue;
+        if (s->flag[k])
+            a++;
+        else
+            c++;
+    }
+    *nsus = a;
+    *nreal = c;
+}
+
+/* Judges bone i's suspects against a rigid fit of its other own markers
+ * (three or more): a suspect that fit puts more than SOLVE_CONSIST_MM off
+ * stays rejected, the others are re-admitted. Returns false, with every
+ * suspect back in the running, when that fit fails (collinear markers). */
+static bool judge_left_out(solver *s, size_t i, const double *xyz, bool par_ok)
+{
+    double R[9], t[3];
+    size_t n, nown;
+    bool own_fit, two;
+    for (int j = 0; j < s->mcount[i]; j++) {
+        int k = s->midx[s->mstart[i] + j];
+        s->rej[k] = s->flag[k];
+    }
+    bool ok = fit_points(s, i, xyz, par_ok, R, t, &n, &nown, &own_fit, &two) && own_fit;
+    for (int j = 0; j < s->mcount[i]; j++) {
+        int k = s->midx[s->mstart[i] + j];
+        if (!s->flag[k] || !vm_isfinite3(xyz + 3 * (size_t)k))
+            continue;
+        if (!ok) {
+            s->rej[k] = false;
+            continue;
+        }
+        double f[3];
+        vm_mat_mulv(f, R, s->mpos + 3 * (size_t)k);
+        vm_add(f, f, t);
+        s->rej[k] = vm_dist(f, xyz + 3 * (size_t)k) > SOLVE_CONSIST_MM;
+        s->brej[i] += s->rej[k];
+    }
+    return ok;
+}
+
+/* Whether a fit of n points still holds a suspect of bone i. */
+static bool keeps_suspect(const solver *s, size_t n)
+{
+    for (size_t k = 0; k < n; k++)
+        if (s->pidx[k] >= 0 && s->flag[s->pidx[k]])
+            return true;
+    return false;
+}
+
+/* Whether rotation R of bone i is farther from the gate's prediction than
+ * a physiological step (SOLVE_ROT_RATE_DPS over the time since the last
+ * tracked pose, at least SOLVE_ROT_MIN_DEG). */
+static bool turns_too_far(const solver *s, size_t i, const double R[9])
+{
+    if (!s->bpred[i])
+        return false;
+    double q[4];
+    vm_mat_to_quat(q, R);
+    double lim = SOLVE_ROT_RATE_DPS * s->bdt[i];
+    if (lim < SOLVE_ROT_MIN_DEG)
+        lim = SOLVE_ROT_MIN_DEG;
+    return vm_quat_angle_between(q, s->bq + 4 * i) * (180.0 / M_PI) > lim;
+}
+
 static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
 {
     const solver_subject *subj = s->subj;
@@ -1047,6 +1160,7 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
     if (s->has_tw[i] && solve_twist(s, i, xyz, t_s)) {
         for (int j = 0; j < s->mcount[i]; j++)
             s->rej[s->midx[s->mstart[i] + j]] = false;
+        s->stand_run[i] = 0;
         return;
     }
     if (s->mcount[i] == 0) {
@@ -1068,9 +1182,15 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
     }
 
     /* Outliers: the frame's suspects are back in the running (rej was
-     * their flag so far); each fit may reject one marker and fit again. */
+     * their flag so far). With three or more other markers they are judged
+     * against the fit of those alone; else each fit may reject one marker
+     * and fit again. */
     for (int j = 0; j < s->mcount[i]; j++)
         s->rej[s->midx[s->mstart[i] + j]] = false;
+    int nsus, nreal;
+    count_suspects(s, i, xyz, &nsus, &nreal);
+    if (nsus > 0 && nreal >= 3)
+        judge_left_out(s, i, xyz, par_ok);
     double R[9], t[3];
     size_t n, nown;
     bool own_fit, two, ok;
@@ -1084,6 +1204,22 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
         s->rej[v] = true;
         s->brej[i]++;
     }
+    if (ok && nreal > 0 && keeps_suspect(s, n) && turns_too_far(s, i, R)) {
+        /* The suspects turned the bone beyond a physiological step from
+         * its prediction while a marker agreeing with it remains (when
+         * every marker jumped, the prediction is what is wrong): fit
+         * without them (stand-ins), else predict. */
+        for (size_t k = 0; k < n; k++) {
+            int m = s->pidx[k];
+            if (m >= 0 && s->flag[m] && !s->rej[m]) {
+                s->rej[m] = true;
+                s->brej[i]++;
+            }
+        }
+        ok = fit_points(s, i, xyz, par_ok, R, t, &n, &nown, &own_fit, &two);
+    }
+    /* Frames in a row whose rejections left fewer than three real points. */
+    s->stand_run[i] = s->brej[i] > 0 && nown < 3 ? s->stand_run[i] + 1 : 0;
     if (!ok) {
         predict(s, i, t_s, par_ok);
         return;
@@ -1142,6 +1278,7 @@ static void snapshot(solver *s, bool save)
     SNAP(st_s, st, nb);
     SNAP(used_s, used, nb);
     SNAP(hist_s, hist, nb);
+    SNAP(stand_run_s, stand_run, nb);
 #undef SNAP
 }
 
