@@ -1407,13 +1407,15 @@ static void test_outliers_one_frame_swap_is_rejected(void **state)
 }
 
 /* A swapped pair for 20 frames. The rule rejects the pair in every frame;
- * with five markers (thorax, three left) the bone stays within 0.65 deg /
- * 3.0 mm of the clean run. With fewer real points the stand-ins are the
- * extrapolated pose fed back frame after frame and drift (radius_l, three
- * markers: 3.5 deg / 4.8 mm after 3 frames, 23.6 deg / 88 mm after 20;
- * head, four markers: within 1.3 deg / 3.4 mm for 5 frames, then the fit
- * accepts the swap flipped, 178 deg). The moment the labels are right
- * again the bone is the clean run's. */
+ * with five markers (thorax, three left, the pair judged against a fit of
+ * those) the bone stays within 0.65 deg / 3.0 mm of the clean run. With
+ * fewer real points the rejected pair stands in at its predicted place for
+ * three frames, then is missing (before: stand-ins fed back for all 20
+ * frames drifted, radius_l 23.6 deg / 88 mm, and the head's fit accepted
+ * the swap flipped, 178 deg). Measured: radius_l (one real marker left,
+ * then anchored to the elbow) 3.5 deg / 4.8 mm for 3 frames, 12.4 deg /
+ * 4.8 mm over the 20; head 0.94 deg / 2.5 mm. The moment the labels are
+ * right again the bone is the clean run's. */
 static void test_outliers_twenty_frame_swap(void **state)
 {
     corrupt thorax = {CORRUPT_SWAP, "thorax", "C7", "STRN", 40, 20, {0, 0, 0}};
@@ -1434,6 +1436,8 @@ static void test_outliers_twenty_frame_swap(void **state)
         assert_below(r.dev_deg[f], 4);
         assert_below(r.dev_mm[f], 5.5);
     }
+    assert_below(r.max_deg, 15);
+    assert_below(r.max_mm, 6);
     for (int f = 60; f < OUT_FRAMES; f++) {
         assert_int_equal(r.rej[f], 0);
         assert_below(r.dev_deg[f], 1e-6);
@@ -1442,11 +1446,11 @@ static void test_outliers_twenty_frame_swap(void **state)
     corrupt head = {CORRUPT_SWAP, "head", "LFHD", "LBHD", 40, 20, {0, 0, 0}};
     outlier_walk(&head, &r);
     report("swap, 20 frames", &head, &r);
-    for (int f = 40; f < 45; f++) {
+    for (int f = 40; f < 60; f++)
         assert_int_equal(r.rej[f], 2);
-        assert_below(r.dev_deg[f], 2);
-        assert_below(r.dev_mm[f], 4);
-    }
+    assert_int_equal(r.total, 40);
+    assert_below(r.max_deg, 1.5);
+    assert_below(r.max_mm, 3.5);
     for (int f = 60; f < OUT_FRAMES; f++)
         assert_below(r.dev_deg[f], 1e-6);
 }
@@ -1495,6 +1499,46 @@ static void test_outliers_moved_marker_is_readmitted(void **state)
     assert_int_equal(r.total, 25);
     /* re-admitted: the bone moved to the marker's new place */
     assert_true(r.dev_mm[OUT_FRAMES - 1] > 5);
+}
+
+/* Corruptions a rigid fit with the suspects can absorb: the symmetric
+ * pelvis pair LASI/RASI swapped (the fit turns 180 deg and neither suspect
+ * is then far off it) and RUPA moved 60 mm on the nearly collinear
+ * humerus_r (absorbed as a 106 deg roll). Neither leaves three other
+ * markers to judge the suspects by, so the fit's turn from the prediction
+ * rejects them. */
+static void test_outliers_absorbable_corruptions_are_rejected(void **state)
+{
+    corrupt pelvis1 = {CORRUPT_SWAP, "pelvis", "LASI", "RASI", 40, 1, {0, 0, 0}};
+    outlier_run r;
+    outlier_walk(&pelvis1, &r);
+    report("swap, 1 frame", &pelvis1, &r);
+    assert_int_equal(r.rej[40], 2);
+    assert_int_equal(r.total, 2);
+    assert_below(r.max_deg, 1);
+    assert_below(r.max_mm, 2);
+
+    corrupt pelvis20 = {CORRUPT_SWAP, "pelvis", "LASI", "RASI", 40, 20, {0, 0, 0}};
+    outlier_walk(&pelvis20, &r);
+    report("swap, 20 frames", &pelvis20, &r);
+    assert_int_equal(count_rejecting(&r, 40, 60), 20);
+    assert_int_equal(r.total, 40);
+    assert_below(r.max_deg, 3); /* measured 2.0 deg / 3.7 mm */
+    assert_below(r.max_mm, 5);
+    for (int f = 60; f < OUT_FRAMES; f++)
+        assert_below(r.dev_deg[f], 1e-6);
+
+    corrupt rupa = {CORRUPT_MOVE, "humerus_r", "RUPA", NULL, 40, 20, {60, 0, 0}};
+    outlier_walk(&rupa, &r);
+    report("moved 60 mm, 20 frames", &rupa, &r);
+    assert_int_equal(count_rejecting(&r, 40, 60), 20);
+    assert_int_equal(r.total, 20);
+    /* measured 8.3 deg / 3.4 mm: the clean run's own roll jitter (4 deg)
+     * enters through the prediction and the two-point rule */
+    assert_below(r.max_deg, 12);
+    assert_below(r.max_mm, 5);
+    for (int f = 60; f < OUT_FRAMES; f++)
+        assert_below(r.dev_deg[f], 1e-6);
 }
 
 static void test_solve_never_allocates(void **state)
@@ -1564,6 +1608,7 @@ int main(void)
         cmocka_unit_test(test_outliers_twenty_frame_swap),
         cmocka_unit_test(test_outliers_wild_marker_is_rejected),
         cmocka_unit_test(test_outliers_moved_marker_is_readmitted),
+        cmocka_unit_test(test_outliers_absorbable_corruptions_are_rejected),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
