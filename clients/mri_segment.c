@@ -51,10 +51,12 @@ static int parse_args(int argc, char **argv, seg_cfg *c)
         {"--bone", "NAME=X,Y,Z", CLI_LIST, c->bone, .count = &c->nbone,
          .max_count = SOLVER_SEG_MAX_BONES,
          .help = "a bone and its seed in world mm, or NAME=vox:I,J,K in voxels;\n"
-                 "repeat per bone: labels 1..N in this order"},
+                 "repeat per bone: labels 1..N in this order; a name\n"
+                 "repeated adds another seed to that bone"},
         {"--seeds", "FILE", CLI_STRING, &c->seeds,
          .help = "seeds from JSON {\"units\":\"mm\",\"seeds\":[{\"name\":..,\"p\":[x,y,z]}]}\n"
-                 "(\"voxel\":[i,j,k] instead of \"p\"); after the --bone seeds"},
+                 "(\"voxel\":[i,j,k] instead of \"p\"); after the --bone seeds; a name\n"
+                 "repeated adds another seed to that bone"},
         {"--method", "NAME=M", CLI_LIST, c->method, .count = &c->nmethod,
          .max_count = SOLVER_SEG_MAX_BONES,
          .help = "auto (default), shell (cortical ring) or threshold (complex bone)"},
@@ -273,8 +275,35 @@ static void sidecar_path(const char *out, char *buf, size_t size)
     snprintf(buf, size, "%.*s.json", (int)n, out);
 }
 
-static int write_sidecar(const char *path, const char *vol, const solver_seg_bone *bones, size_t nb,
-                         int skin, const solver_seg_report *rep, const char *axis)
+/* The seeds of label l (label_of[0..nseed)) as [[i, j, k], ...]. */
+static json_t *seed_list(const solver_seg_bone *bones, const size_t *label_of, size_t nseed,
+                         size_t l)
+{
+    json_t *a = json_array();
+    for (size_t b = 0; a && b < nseed; b++)
+        if (label_of[b] == l &&
+            json_array_append_new(
+                a, json_pack("[fff]", bones[b].seed[0], bones[b].seed[1], bones[b].seed[2])) != 0) {
+            json_decref(a);
+            return NULL;
+        }
+    return a;
+}
+
+/* Index of the first seed of label l. */
+static size_t first_seed(const size_t *label_of, size_t nseed, size_t l)
+{
+    size_t b = 0;
+    while (b + 1 < nseed && label_of[b] != l)
+        b++;
+    return b;
+}
+
+/* labels.json: each bone once (label 1..nb), with all its seeds; bones has
+ * nseed entries, label_of maps them to labels. */
+static int write_sidecar(const char *path, const char *vol, const solver_seg_bone *bones,
+                         const size_t *label_of, size_t nseed, size_t nb, int skin,
+                         const solver_seg_report *rep, const char *axis)
 {
     json_t *root = json_object(), *labs = json_array();
     int rc = -1;
@@ -290,7 +319,8 @@ static int write_sidecar(const char *path, const char *vol, const solver_seg_bon
         if (!e)
             goto fail;
         json_object_set_new(e, "value", json_integer((json_int_t)l));
-        json_object_set_new(e, "name", json_string(b < nb ? bones[b].name : "skin"));
+        size_t f = first_seed(label_of, nseed, l);
+        json_object_set_new(e, "name", json_string(b < nb ? bones[f].name : "skin"));
         if (b < nb) {
             json_object_set_new(e, "method", json_string(solver_seg_method_name(rep->used[l])));
             if (rep->dark[l])
@@ -301,9 +331,18 @@ static int write_sidecar(const char *path, const char *vol, const solver_seg_bon
         if (b < nb) {
             json_t *sl =
                 json_pack("[II]", (json_int_t)rep->first_slice[l], (json_int_t)rep->last_slice[l]);
-            json_t *sd = json_pack("[fff]", bones[b].seed[0], bones[b].seed[1], bones[b].seed[2]);
+            json_t *sd = json_pack("[fff]", bones[f].seed[0], bones[f].seed[1], bones[f].seed[2]);
+            json_t *all = seed_list(bones, label_of, nseed, l);
+            if (!sl || !sd || !all) {
+                json_decref(sl);
+                json_decref(sd);
+                json_decref(all);
+                json_decref(e);
+                goto fail;
+            }
             json_object_set_new(e, "slices", sl);
             json_object_set_new(e, "seed_voxel", sd);
+            json_object_set_new(e, "seeds_voxel", all);
         }
         json_array_append_new(labs, e);
     }
@@ -348,11 +387,18 @@ static plane_geo plane_of(const solver_volume *v, int axis)
     return g;
 }
 
+/* The seeds (nseed entries, label_of their labels) and the number of bones
+ * nb (labels 1..nb; the skin nb + 1). */
+typedef struct seed_set {
+    const solver_seg_bone *bones;
+    const size_t *label_of;
+    size_t nseed, nb;
+} seed_set;
+
 /* One overlay: slice s, pixels square (nearest neighbour), contours of every
- * label in its colour, seeds in this slice as crosses. */
+ * label in its colour, seeds in this slice as crosses in their bone's colour. */
 static int write_overlay(const char *dir, const solver_volume *img, const solver_volume *lab,
-                         int axis, size_t s, double lo, double hi, const solver_seg_bone *bones,
-                         size_t nb, int skin)
+                         int axis, size_t s, double lo, double hi, const seed_set *ss, int skin)
 {
     plane_geo g = plane_of(img, axis);
     double d = fmin(g.du, g.dv);
@@ -371,6 +417,8 @@ static int write_overlay(const char *dir, const solver_volume *img, const solver
         ow *= grow;
         oh *= grow;
     }
+    const solver_seg_bone *bones = ss->bones;
+    size_t nb = ss->nb;
     uint8_t *px = malloc(ow * oh * 3);
     if (!px) {
         fprintf(stderr, PROG ": out of memory for a picture\n");
@@ -412,12 +460,12 @@ static int write_overlay(const char *dir, const solver_volume *img, const solver
         }
     }
     int a_u = axis == 0 ? 1 : 0, a_v = axis == 2 ? 1 : 2;
-    for (size_t b = 0; b < nb; b++) {
+    for (size_t b = 0; b < ss->nseed; b++) {
         if (lround(bones[b].seed[axis]) != (long)s)
             continue;
         double cx = (bones[b].seed[a_u] + 0.5) * (double)ow / (double)g.W;
         double cy = (bones[b].seed[a_v] + 0.5) * (double)oh / (double)g.H;
-        const uint8_t *col = palette[b % (sizeof palette / sizeof palette[0])];
+        const uint8_t *col = palette[(ss->label_of[b] - 1) % (sizeof palette / sizeof palette[0])];
         for (long k = -6; k <= 6; k++) {
             long pts[2][2] = {{lround(cx) + k, lround(cy)}, {lround(cx), lround(cy) + k}};
             for (int q = 0; q < 2; q++) {
@@ -444,7 +492,7 @@ static int write_overlay(const char *dir, const solver_volume *img, const solver
 /* Pictures every png_every-th slice holding a bone, and every seed slice.
  * Returns the number written, or -1. */
 static long write_overlays(const seg_cfg *c, const solver_volume *img, const solver_volume *lab,
-                           const solver_seg_bone *bones, size_t nb)
+                           const seed_set *ss)
 {
     if (cli_make_dirs(PROG, c->png) != 0)
         return -1;
@@ -457,17 +505,17 @@ static long write_overlays(const seg_cfg *c, const solver_volume *img, const sol
     long written = 0;
     for (size_t s = 0; s < g.ns; s++) {
         int seed = 0, bone = 0;
-        for (size_t b = 0; b < nb; b++)
-            seed |= lround(bones[b].seed[c->axis]) == (long)s;
+        for (size_t b = 0; b < ss->nseed; b++)
+            seed |= lround(ss->bones[b].seed[c->axis]) == (long)s;
         if (!seed && s % (size_t)c->png_every == 0)
             for (size_t v = 0; v < g.H && !bone; v++)
                 for (size_t u = 0; u < g.W && !bone; u++) {
                     float l = lab->data[s * g.ss + v * g.sv + u * g.su];
-                    bone = l >= 1 && l <= (float)nb;
+                    bone = l >= 1 && l <= (float)ss->nb;
                 }
         if (!seed && !bone)
             continue;
-        if (write_overlay(c->png, img, lab, c->axis, s, st.p1, st.p99, bones, nb, c->skin) != 0)
+        if (write_overlay(c->png, img, lab, c->axis, s, st.p1, st.p99, ss, c->skin) != 0)
             return -1;
         written++;
     }
@@ -493,12 +541,6 @@ int mri_segment_main(int argc, char **argv)
             return 2;
     if (c.seeds && load_seeds(c.seeds, args, &nb) != 0)
         return 1;
-    for (size_t i = 0; i < nb; i++)
-        for (size_t j = 0; j < i; j++)
-            if (!strcmp(args[i].name, args[j].name)) {
-                fprintf(stderr, PROG ": bone %s given twice\n", args[i].name);
-                return 2;
-            }
     if (apply_methods(&c, args, nb) != 0)
         return 2;
 
@@ -547,20 +589,29 @@ int mri_segment_main(int argc, char **argv)
     }
     char side[1024];
     sidecar_path(c.out, side, sizeof side);
-    if (write_sidecar(side, c.vol, bones, nb, c.skin, &rep, axis_names[c.axis]) != 0)
+    size_t label_of[SOLVER_SEG_MAX_BONES];
+    size_t nlab = solver_seg_labels(bones, nb, label_of);
+    if (write_sidecar(side, c.vol, bones, label_of, nb, nlab, c.skin, &rep, axis_names[c.axis]) !=
+        0)
         goto fail;
     long pics = 0;
-    if (c.png && (pics = write_overlays(&c, img, lab, bones, nb)) < 0)
+    seed_set ss = {bones, label_of, nb, nlab};
+    if (c.png && (pics = write_overlays(&c, img, lab, &ss)) < 0)
         goto fail;
 
-    printf("%-6s %-20s %-10s %10s %10s  slices\n", "label", "name", "method", "voxels", "ml");
-    for (size_t b = 0; b < nb; b++)
-        printf("%-6zu %-20s %-10s %10zu %10.2f  %zu..%zu\n", b + 1, bones[b].name,
-               solver_seg_method_name(rep.used[b + 1]), rep.voxels[b + 1],
-               rep.volume_mm3[b + 1] / 1000, rep.first_slice[b + 1], rep.last_slice[b + 1]);
+    printf("%-6s %-20s %-10s %10s %10s  slices   seeds\n", "label", "name", "method", "voxels",
+           "ml");
+    for (size_t l = 1; l <= nlab; l++) {
+        size_t f = first_seed(label_of, nb, l), n = 0;
+        for (size_t b = 0; b < nb; b++)
+            n += label_of[b] == l;
+        printf("%-6zu %-20s %-10s %10zu %10.2f  %zu..%zu  %zu\n", l, bones[f].name,
+               solver_seg_method_name(rep.used[l]), rep.voxels[l], rep.volume_mm3[l] / 1000,
+               rep.first_slice[l], rep.last_slice[l], n);
+    }
     if (c.skin)
-        printf("%-6zu %-20s %-10s %10zu %10.2f\n", nb + 1, "skin", "outline", rep.voxels[nb + 1],
-               rep.volume_mm3[nb + 1] / 1000);
+        printf("%-6zu %-20s %-10s %10zu %10.2f\n", nlab + 1, "skin", "outline",
+               rep.voxels[nlab + 1], rep.volume_mm3[nlab + 1] / 1000);
     if (!c.quiet) {
         fprintf(stderr, PROG ": %.2f s; wrote %s and %s", dt, c.out, side);
         if (c.png)

@@ -289,6 +289,35 @@ static void fill_spans(uint8_t *mask, size_t W, size_t H, uint8_t *tmp)
     }
 }
 
+/* The pixels between the outermost pixels of mask along their row OR along
+ * their column into out: a dark bone a limb's cut by the field of view
+ * leaves open at the border lies in it (the body mask, which asks for both,
+ * loses it), the background beyond the skin does not. */
+static void span_hull(const uint8_t *mask, size_t W, size_t H, uint8_t *out)
+{
+    memset(out, 0, W * H);
+    for (size_t y = 0; y < H; y++) {
+        size_t a = W, b = 0;
+        for (size_t x = 0; x < W; x++)
+            if (mask[y * W + x]) {
+                a = a == W ? x : a;
+                b = x;
+            }
+        for (size_t x = a; x < W && x <= b; x++)
+            out[y * W + x] = 1;
+    }
+    for (size_t x = 0; x < W; x++) {
+        size_t a = H, b = 0;
+        for (size_t y = 0; y < H; y++)
+            if (mask[y * W + x]) {
+                a = a == H ? y : a;
+                b = y;
+            }
+        for (size_t y = a; y < H && y <= b; y++)
+            out[y * W + x] = 1;
+    }
+}
+
 /* ---- morphology: exact Euclidean distances in mm ----
  *
  * Erosion, dilation, opening and closing by a disc (a ball in 3-D) of
@@ -694,11 +723,11 @@ static void cut_barrier(seg_ctx *c, size_t s, float level, uint8_t *cand)
         cand[p] = cand[p] == 1;
 }
 
-/* The candidate region nearest seed (pixel coordinates) in slice s, holes
- * filled, into out; *dist_mm is the seed's distance to it. Returns its area
+/* The candidate region nearest seed (pixel coordinates) in slice s of bone
+ * `label`, holes filled, into out; *dist_mm is the seed's distance to it. Returns its area
  * (0 when there is no candidate left). */
 static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int dark, float ref,
-                               uint8_t *out, double *dist_mm)
+                               uint8_t label, uint8_t *out, double *dist_mm)
 {
     size_t W = c->W, H = c->H, wh = c->wh;
     const float *pl = c->sm + s * wh;
@@ -710,9 +739,17 @@ static size_t threshold_region(seg_ctx *c, size_t s, const double seed[2], int d
     float half = 0.5f * (c->med[s] + ref);
     float t = dark ? fminf(c->q13[s], half) : fmaxf(c->q23[s], half);
     uint8_t *cand = c->m1;
-    const uint8_t *taken = c->lab + s * wh; /* earlier bones are barriers */
+    const uint8_t *taken = c->lab + s * wh; /* other bones are barriers, an earlier seed
+                                                of the same bone is not */
+    /* dark bone: within the body's row or column spans (c->m2 is free until
+     * the sparse test below) */
+    const uint8_t *inb = b;
+    if (dark && has_body) {
+        span_hull(b, W, H, c->m2);
+        inb = c->m2;
+    }
     for (size_t p = 0; p < wh; p++) {
-        int in = (!has_body || b[p]) && !taken[p];
+        int in = (!has_body || inb[p]) && (!taken[p] || taken[p] == label);
         cand[p] = in && (dark ? pl[p] <= t : pl[p] >= t);
     }
     if (dark)
@@ -974,6 +1011,7 @@ static size_t shell_region(seg_ctx *c, size_t s, const double seed[2], double se
 /* ---- tracking ---- */
 
 typedef struct bone_state {
+    uint8_t label; /* the bone's label value (seeds of one bone share it) */
     solver_seg_method method;
     int dark;
     float ref; /* the bone's intensity at the seed (smoothed 3x3 mean) */
@@ -991,7 +1029,7 @@ static size_t find_region(seg_ctx *c, size_t s, const double seed[2], const bone
     /* the region must be at the seed, as in the seed slice: a bone that
      * ended leaves only regions elsewhere */
     double d = INFINITY;
-    size_t n = threshold_region(c, s, seed, bs->dark, bs->ref, out, &d);
+    size_t n = threshold_region(c, s, seed, bs->dark, bs->ref, bs->label, out, &d);
     return d <= fmax(SEED_NEAR_MM, 0.5 * search_mm) ? n : 0;
 }
 
@@ -1122,8 +1160,8 @@ static size_t refine_slice(seg_ctx *c, size_t s, uint8_t label, uint8_t *m, cons
     return keep_best(c, m, prev, seed);
 }
 
-/* Writes region m of slice s as label. Pixels an earlier bone took stay
- * its own (counted in overlap) and the part of m left nearest the seed is
+/* Writes region m of slice s as label. Pixels another bone took stay its
+ * own (counted in overlap; an earlier seed of the same bone takes nothing) and the part of m left nearest the seed is
  * kept, so each bone stays one connected region; m is updated to it. */
 static size_t commit(seg_ctx *c, size_t s, uint8_t *m, const double seed[2], uint8_t label,
                      bone_state *bs)
@@ -1131,7 +1169,7 @@ static size_t commit(seg_ctx *c, size_t s, uint8_t *m, const double seed[2], uin
     uint8_t *l = c->lab + s * c->wh;
     size_t taken = 0;
     for (size_t p = 0; p < c->wh; p++)
-        if (m[p] && l[p]) {
+        if (m[p] && l[p] && l[p] != label) {
             m[p] = 0;
             taken++;
         }
@@ -1253,10 +1291,11 @@ static float local_mean(const seg_ctx *c, size_t s, const double uv[2])
     return n ? (float)(sum / n) : 0.0f;
 }
 
-/* Finds bone b (label b + 1) in its seed slice, chooses its method, and
- * tracks it both ways. */
-static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_t b, bone_state *bs,
-                        solver_error *err)
+/* Finds one seed of the bone with label value `label` in its seed slice,
+ * chooses its method, and tracks it both ways; *seed_px is the plane stack
+ * index of a pixel the seed slice's region holds (nearest the seed). */
+static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, uint8_t label,
+                        bone_state *bs, size_t *seed_px, solver_error *err)
 {
     int a_u = axis == 0 ? 1 : 0, a_v = axis == 2 ? 1 : 2;
     long sl = lround(bone->seed[axis]);
@@ -1267,6 +1306,7 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
     bs->last = 0;
     bs->overlap = 0;
     bs->rollbacks = 0;
+    bs->label = label;
     bs->dark = ic < m;
     bs->ref = ic;
     bs->method = bone->method;
@@ -1288,7 +1328,7 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
     }
     if (bs->method == SOLVER_SEG_THRESHOLD) {
         double d = INFINITY;
-        area = threshold_region(c, s0, seed, bs->dark, ic, reg, &d);
+        area = threshold_region(c, s0, seed, bs->dark, ic, label, reg, &d);
         if (area < MIN_AREA_PX || d > SEED_NEAR_MM) {
             err_msg(err,
                     "bone %s: the seed (%g, %g, %g) is not on a bone candidate (the %s third "
@@ -1298,7 +1338,6 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
             return SOLVER_EMISSING;
         }
     }
-    uint8_t label = (uint8_t)(b + 1);
     if (bs->method == SOLVER_SEG_THRESHOLD) {
         double r_eq = sqrt((double)area * c->du * c->dv / M_PI);
         area = refine_slice(c, s0, label, reg, NULL, seed, 0, fmin(OPEN_MM, OPEN_FRAC * r_eq));
@@ -1308,6 +1347,16 @@ static int segment_bone(seg_ctx *c, int axis, const solver_seg_bone *bone, size_
                 bone->seed[0], bone->seed[1], bone->seed[2]);
         return SOLVER_EMISSING;
     }
+    double best = INFINITY;
+    for (size_t p = 0; p < c->wh; p++)
+        if (reg[p]) {
+            double eu = ((double)(p % c->W) - seed[0]) * c->du;
+            double ev = ((double)(p / c->W) - seed[1]) * c->dv;
+            if (eu * eu + ev * ev < best) {
+                best = eu * eu + ev * ev;
+                *seed_px = s0 * c->wh + p;
+            }
+        }
     track(c, s0, +1, label, bs, reg, area);
     track(c, s0, -1, label, bs, reg, area);
     return SOLVER_OK;
@@ -1374,9 +1423,10 @@ static size_t flood3(uint8_t *m, const box3 *b, size_t start, uint8_t from, uint
 /* The 3-D clean-up of bone `label` in c->lab: closed by a ball of CLOSE_MM
  * (notches and tunnels between slices, which the slice-by-slice tracking
  * leaves, closed) within the voxels no other bone holds, enclosed cavities
- * filled, and only the largest 6-connected part kept. Returns SOLVER_OK or
- * SOLVER_ENOMEM (labels unchanged). */
-static int clean_3d(seg_ctx *c, uint8_t label)
+ * filled, and only the largest 6-connected part kept; with several seeds
+ * (seed_px[0..nseed), plane stack indexes, borrowed) also every part that
+ * holds one. Returns SOLVER_OK or SOLVER_ENOMEM (labels unchanged). */
+static int clean_3d(seg_ctx *c, uint8_t label, const size_t *seed_px, size_t nseed)
 {
     size_t dim[3] = {c->W, c->H, c->ns};
     double sp[3] = {c->du, c->dv, c->ds};
@@ -1453,6 +1503,15 @@ static int clean_3d(seg_ctx *c, uint8_t label)
             }
         }
     flood3(m, &b, bp, 3, 4, q);
+    for (size_t i = 0; nseed > 1 && i < nseed; i++) {
+        size_t s = seed_px[i] / c->wh, p = seed_px[i] % c->wh, x = p % c->W, y = p / c->W;
+        if (s < b.lo[2] || s >= b.hi[2] || y < b.lo[1] || y >= b.hi[1] || x < b.lo[0] ||
+            x >= b.hi[0])
+            continue;
+        v = ((s - b.lo[2]) * b.n[1] + (y - b.lo[1])) * b.n[0] + (x - b.lo[0]);
+        if (m[v] == 3)
+            flood3(m, &b, v, 3, 4, q);
+    }
     v = 0;
     for (size_t z = 0; z < b.n[2]; z++)
         for (size_t y = 0; y < b.n[1]; y++)
@@ -1521,6 +1580,8 @@ int solver_segment(const solver_volume *img, const solver_seg_bone *bones, size_
     size_t *hist = NULL;
     solver_volume *out = NULL;
     bone_state bs[SOLVER_SEG_MAX_BONES];
+    size_t label_of[SOLVER_SEG_MAX_BONES], seed_px[SOLVER_SEG_MAX_BONES];
+    size_t nlab = solver_seg_labels(bones, nbones, label_of);
     if (ctx_init(&c, img, axis) != SOLVER_OK) {
         err_msg(err, "out of memory for a %zux%zux%zu volume", dims[0], dims[1], dims[2]);
         return SOLVER_ENOMEM;
@@ -1537,21 +1598,28 @@ int solver_segment(const solver_volume *img, const solver_seg_bone *bones, size_
         o->progress_cb(1.0 / (double)(nbones + 1), o->arg);
 
     for (size_t b = 0; b < nbones; b++) {
-        rc = segment_bone(&c, axis, &bones[b], b, &bs[b], err);
+        rc = segment_bone(&c, axis, &bones[b], (uint8_t)label_of[b], &bs[b], &seed_px[b], err);
         if (rc != SOLVER_OK)
             goto fail;
         if (o->progress_cb)
             o->progress_cb((double)(b + 2) / (double)(nbones + 1), o->arg);
     }
-    for (size_t b = 0; b < nbones; b++)
-        if (clean_3d(&c, (uint8_t)(b + 1)) != SOLVER_OK) {
+    for (size_t l = 1; l <= nlab; l++) {
+        size_t px[SOLVER_SEG_MAX_BONES], np = 0, first = nbones;
+        for (size_t b = 0; b < nbones; b++)
+            if (label_of[b] == l) {
+                px[np++] = seed_px[b];
+                first = first < b ? first : b;
+            }
+        if (clean_3d(&c, (uint8_t)l, px, np) != SOLVER_OK) {
             rc = SOLVER_ENOMEM;
-            err_msg(err, "out of memory for the 3-D pass of bone %s", bones[b].name);
+            err_msg(err, "out of memory for the 3-D pass of bone %s", bones[first].name);
             goto fail;
         }
+    }
     solver_seg_report rp;
     memset(&rp, 0, sizeof rp);
-    uint8_t skin = o->skin ? (uint8_t)(nbones + 1) : 0;
+    uint8_t skin = o->skin ? (uint8_t)(nlab + 1) : 0;
     for (size_t s = 0; s < c.ns; s++)
         for (size_t v = 0; v < c.H; v++)
             for (size_t u = 0; u < c.W; u++) {
@@ -1565,14 +1633,17 @@ int solver_segment(const solver_volume *img, const solver_seg_bone *bones, size_
     const double *A = img->vox2world;
     double det = A[0] * (A[5] * A[10] - A[6] * A[9]) - A[1] * (A[4] * A[10] - A[6] * A[8]) +
                  A[2] * (A[4] * A[9] - A[5] * A[8]);
-    for (size_t l = 0; l <= nbones + 1; l++)
+    for (size_t l = 0; l <= nlab + 1; l++)
         rp.volume_mm3[l] = (double)rp.voxels[l] * fabs(det);
-    for (size_t b = 0; b < nbones; b++) {
-        rp.first_slice[b + 1] = bs[b].first;
-        rp.last_slice[b + 1] = bs[b].last;
-        rp.used[b + 1] = bs[b].method;
-        rp.dark[b + 1] = bs[b].method == SOLVER_SEG_THRESHOLD && bs[b].dark;
-        rp.overlap[b + 1] = bs[b].overlap;
+    for (size_t l = 1; l <= nlab; l++)
+        rp.first_slice[l] = SIZE_MAX;
+    for (size_t b = nbones; b-- > 0;) { /* the first seed of a bone names its method */
+        size_t l = label_of[b];
+        rp.first_slice[l] = bs[b].first < rp.first_slice[l] ? bs[b].first : rp.first_slice[l];
+        rp.last_slice[l] = bs[b].last > rp.last_slice[l] ? bs[b].last : rp.last_slice[l];
+        rp.used[l] = bs[b].method;
+        rp.dark[l] = bs[b].method == SOLVER_SEG_THRESHOLD && bs[b].dark;
+        rp.overlap[l] += bs[b].overlap;
     }
     if (rep)
         *rep = rp;
@@ -1584,6 +1655,19 @@ fail:
     solver_volume_free(out);
     ctx_fini(&c);
     return rc;
+}
+
+size_t solver_seg_labels(const solver_seg_bone *bones, size_t nbones, size_t *label_of)
+{
+    size_t n = 0;
+    for (size_t b = 0; b < nbones; b++) {
+        size_t l = 0;
+        for (size_t k = 0; k < b && !l; k++)
+            if (!strcmp(bones[k].name, bones[b].name))
+                l = label_of[k];
+        label_of[b] = l ? l : ++n;
+    }
+    return n;
 }
 
 double solver_dice(const solver_volume *x, float a, const solver_volume *y, float b)

@@ -2,7 +2,11 @@
  * (the study's section 5; the algorithm and its constants are described for
  * users in docs/mri.md).
  *
- * Each bone has one seed voxel. In the seed's slice the bone is found by one
+ * Each bone has one seed voxel or several: entries of the bones array with
+ * the same name are seeds of one bone (one label). Each seed is found and
+ * tracked on its own as below; the same bone's pixels are no barrier to it,
+ * so the regions of its seeds merge, and the 3-D pass runs on their union.
+ * In the seed's slice the bone is found by one
  * of two methods, then the seed follows it from slice to slice in both
  * directions (the next slice's seed is this slice's region centroid) until
  * the region vanishes or jumps implausibly:
@@ -22,7 +26,8 @@
  *              2 mm disc by reconstruction, closed by a 2 mm disc and its
  *              holes filled; a sudden growth is redone with a one-pixel
  *              bound; after tracking the bone is closed by a 2 mm ball in
- *              3-D, cavities filled, its largest 6-connected part kept.
+ *              3-D, cavities filled, its largest 6-connected part kept
+ *              (with several seeds also every part holding a seed).
  *   AUTO       SHELL when a dark ring surrounds a bright core at the seed,
  *              else THRESHOLD.
  * Every slice is first smoothed by a 3x3 median. The skin is the body
@@ -65,8 +70,11 @@ void solver_seg_opts_init(solver_seg_opts *o);
 
 #define SOLVER_SEG_MAX_BONES 32
 
-/* What solver_segment found. Indexes are label values: [1..nbones] the bones
- * in the order given, [nbones + 1] the skin, [0] the background. */
+/* What solver_segment found. Indexes are label values: [1..n] the bones in
+ * the order their names first appear (n = solver_seg_labels), [n + 1] the
+ * skin, [0] the background. A bone with several seeds reports its first
+ * seed's method and dark flag, the union of its seeds' slice ranges and the
+ * sum of their overlaps. */
 typedef struct solver_seg_report {
     size_t voxels[SOLVER_SEG_MAX_BONES + 2]; /* per label value (index = label) */
     double volume_mm3[SOLVER_SEG_MAX_BONES + 2];
@@ -77,15 +85,21 @@ typedef struct solver_seg_report {
                                                  bone had already taken (kept by it) */
 } solver_seg_report;
 
-/* Segments img (borrowed) with one seed per bone (bones[0..nbones), borrowed;
- * o borrowed, NULL for the defaults). On success *labels is a new volume
- * (free with solver_volume_free) with img's geometry and values 0
- * (background), 1..nbones in the order given, nbones + 1 the skin when
- * o->skin; *rep (optional) is filled. A voxel two bones claim keeps the
- * earlier bone's label.
+/* Label values of seeds: writes label_of[b] in 1..n for each of
+ * bones[0..nbones) (borrowed), the same value for entries with the same
+ * name, numbered in the order names first appear. Returns n. */
+size_t solver_seg_labels(const solver_seg_bone *bones, size_t nbones, size_t *label_of);
+
+/* Segments img (borrowed) with the seeds bones[0..nbones) (borrowed; a name
+ * repeated is another seed of the same bone; o borrowed, NULL for the
+ * defaults). On success *labels is a new volume (free with
+ * solver_volume_free) with img's geometry and values 0 (background), 1..n
+ * the bones (solver_seg_labels), n + 1 the skin when o->skin; *rep
+ * (optional) is filled. A voxel two bones claim keeps the earlier bone's
+ * label.
  * Returns SOLVER_OK, or with err (optional) naming the bone and the seed:
- * SOLVER_EINVAL   a seed outside the volume or not finite, nbones 0 or above
- *                 SOLVER_SEG_MAX_BONES, a bad slice axis or method, a volume
+ * SOLVER_EINVAL   a seed outside the volume or not finite, nbones (seeds) 0
+ *                 or above SOLVER_SEG_MAX_BONES, a bad slice axis or method, a volume
  *                 thinner than 3 voxels across a slice;
  * SOLVER_EMISSING a seed not on any bone candidate (no region at the seed, or
  *                 SHELL asked where no dark ring surrounds a bright core);
