@@ -142,6 +142,7 @@ struct solver {
     double *bq;       /* [nb][4] predicted rotation this frame (valid when bpred) */
     double *bdt;      /* [nb] time since the last tracked pose, s */
     bool *bpred;      /* [nb] the gate predicted the bone */
+    bool *trust;      /* [nb] its history is of well-determined fits (turn check) */
     size_t rej_total; /* since solver_new or solver_reset */
 
     /* Snapshot of the per-bone state before a frame (second skid pass). */
@@ -150,6 +151,7 @@ struct solver {
     int *used_s;
     solver_hist *hist_s;
     int *stand_run_s;
+    bool *trust_s;
 
     /* Per-bone scratch, maxpts points. */
     size_t maxpts;
@@ -214,6 +216,7 @@ void solver_reset(solver *s)
         s->brej[i] = 0;
         s->stand_run[i] = 0;
         s->bpred[i] = false;
+        s->trust[i] = false;
     }
     s->rej_total = 0;
     s->have_t = false;
@@ -259,6 +262,7 @@ void solver_free(solver *s)
     free(s->used_s);
     free(s->hist_s);
     free(s->stand_run_s);
+    free(s->trust_s);
     free(s->flag);
     free(s->rej);
     free(s->rej_run);
@@ -269,6 +273,7 @@ void solver_free(solver *s)
     free(s->bq);
     free(s->bdt);
     free(s->bpred);
+    free(s->trust);
     solver_skid_free(s->skid);
     solver_global_free(s->glob);
     free(s);
@@ -346,8 +351,9 @@ static int new_modes(solver *s, const solver_opts *o, int global)
     s->used_s = calloc(nb, sizeof *s->used_s);
     s->hist_s = calloc(nb, sizeof *s->hist_s);
     s->stand_run_s = calloc(nb, sizeof *s->stand_run_s);
+    s->trust_s = calloc(nb, sizeof *s->trust_s);
     if (!s->mpos || !s->prev || !s->R_s || !s->p_s || !s->q_s || !s->err_s || !s->st_s ||
-        !s->used_s || !s->hist_s || !s->stand_run_s)
+        !s->used_s || !s->hist_s || !s->stand_run_s || !s->trust_s)
         return SOLVER_ENOMEM;
     for (size_t k = 0; k < nm; k++)
         vm_copy(s->mpos + 3 * k, subject->markers[k].pos);
@@ -431,12 +437,13 @@ int solver_new_opts(const solver_subject *subject, const solver_opts *opts, solv
     s->bq = calloc(4 * nb, sizeof *s->bq);
     s->bdt = calloc(nb, sizeof *s->bdt);
     s->bpred = calloc(nb, sizeof *s->bpred);
+    s->trust = calloc(nb, sizeof *s->trust);
     int rc = SOLVER_ENOMEM;
     if (!s->mstart || !s->mcount || !s->midx || !s->cstart || !s->ccount || !s->cidx ||
         !s->roll_rest || !s->roll_hinge || !s->roll_axis || !s->rest_R || !s->rel_R || !s->R ||
         !s->p || !s->q || !s->st || !s->err || !s->used || !s->hist || !s->work || !s->tw ||
         !s->has_tw || !s->flag || !s->rej || !s->rej_run || !s->mpred || !s->mdev || !s->brej ||
-        !s->stand_run || !s->bq || !s->bdt || !s->bpred)
+        !s->stand_run || !s->bq || !s->bdt || !s->bpred || !s->trust)
         goto fail;
 
     /* Twist models: parsed once, marker names mapped to indices. A model
@@ -1137,10 +1144,14 @@ static bool keeps_suspect(const solver *s, size_t n)
 
 /* Whether rotation R of bone i is farther from the gate's prediction than
  * a physiological step (SOLVE_ROT_RATE_DPS over the time since the last
- * tracked pose, at least SOLVE_ROT_MIN_DEG). */
+ * tracked pose, at least SOLVE_ROT_MIN_DEG). Only a bone whose last frame
+ * without rejections was a rigid fit of three or more own markers (or its
+ * twist model) is checked: a prediction from two-point or anchored fits
+ * carries their roll errors (10-20 deg on the femur in the range of
+ * motion), and the check then rejected good markers. */
 static bool turns_too_far(const solver *s, size_t i, const double R[9])
 {
-    if (!s->bpred[i])
+    if (!s->bpred[i] || !s->trust[i])
         return false;
     double q[4];
     vm_mat_to_quat(q, R);
@@ -1161,6 +1172,7 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
         for (int j = 0; j < s->mcount[i]; j++)
             s->rej[s->midx[s->mstart[i] + j]] = false;
         s->stand_run[i] = 0;
+        s->trust[i] = true;
         return;
     }
     if (s->mcount[i] == 0) {
@@ -1224,6 +1236,9 @@ static void solve_bone(solver *s, size_t i, const double *xyz, double t_s)
         predict(s, i, t_s, par_ok);
         return;
     }
+    /* A frame with rejections keeps the verdict of the frames before it. */
+    if (s->brej[i] == 0)
+        s->trust[i] = own_fit && nown >= 3;
     int c;
     s->err[i] = own_rms(s, n, R, t, &c);
     s->used[i] = c;
@@ -1279,6 +1294,7 @@ static void snapshot(solver *s, bool save)
     SNAP(used_s, used, nb);
     SNAP(hist_s, hist, nb);
     SNAP(stand_run_s, stand_run, nb);
+    SNAP(trust_s, trust, nb);
 #undef SNAP
 }
 
