@@ -19,6 +19,8 @@
 #include "tests/testdata.h"
 #include "tests/testutil.h"
 
+static size_t components(const solver_volume *v, float l, double c[3]);
+
 /* ---- synthetic volumes ---- */
 
 static uint64_t rng_state;
@@ -316,6 +318,118 @@ static void test_blob_with_noise_dice_above_090(void **state)
     run_blob(12, 0.90);
 }
 
+/* A forked bone (a femur's shaft and two condyles, cut along the slices):
+ * a bright shaft 28 x 16 mm in slices 4..14, then two arms 10 x 16 mm, 18 mm
+ * apart centre to centre, in slices 15..27. A seed in the shaft loses both
+ * arms at the fork (the shaft's centroid falls in the gap between them, as
+ * the knee's femur loses its lateral condyle); a seed in each arm, under
+ * the same name, brings them. 96 x 96 x 32 voxels
+ * of 1 x 1 x 1.5 mm; truth label 1 the bone, 2 the body. */
+static void fork_point(double x, double y, size_t k, double *val, int *label)
+{
+    double rb = hypot(x, y);
+    *val = T_BG;
+    *label = 0;
+    if (rb > 42)
+        return;
+    *label = 2;
+    *val = rb > 38 ? T_FAT : T_MUSCLE;
+    int shaft = k >= 4 && k <= 14 && pow(x / 14, 2) + pow(y / 8, 2) <= 1;
+    int arms =
+        k >= 15 && k <= 27 &&
+        (pow((x + 9) / 5, 2) + pow(y / 8, 2) <= 1 || pow((x - 9) / 5, 2) + pow(y / 8, 2) <= 1);
+    if (shaft || arms) {
+        *label = 1;
+        *val = T_BLOB;
+    }
+}
+
+static void make_fork(solver_volume **img, solver_volume **truth)
+{
+    solver_volume *v = solver_volume_new(96, 96, 32), *t = solver_volume_new(96, 96, 32);
+    assert_non_null(v);
+    assert_non_null(t);
+    double sp[3] = {1, 1, 1.5}, org[3] = {0, 0, 0};
+    solver_volume_set_grid(v, sp, org);
+    solver_volume_set_grid(t, sp, org);
+    rng_state = 777;
+    for (size_t k = 0; k < 32; k++)
+        for (size_t j = 0; j < 96; j++)
+            for (size_t i = 0; i < 96; i++) {
+                double x = (double)i - 48, y = (double)j - 48, sum = 0, val;
+                int lab;
+                for (int a = -1; a <= 1; a++)
+                    for (int b = -1; b <= 1; b++) {
+                        fork_point(x + a / 3.0, y + b / 3.0, k, &val, &lab);
+                        sum += val;
+                    }
+                fork_point(x, y, k, &val, &lab);
+                size_t p = solver_volume_index(v, i, j, k);
+                v->data[p] = (float)(sum / 9 + 8 * rng_gauss());
+                t->data[p] = (float)lab;
+            }
+    *img = v;
+    *truth = t;
+}
+
+static void test_several_seeds_make_one_bone(void **state)
+{
+    (void)state;
+    solver_volume *img, *truth, *lab = NULL;
+    make_fork(&img, &truth);
+    /* seeds: the shaft (slice 9), the arm at x = +9, the arm at x = -9
+     * (slice 24), and the first arm's seed under another name */
+    solver_seg_bone b[4] = {{.name = "femur", .seed = {48, 48, 9}},
+                            {.name = "femur", .seed = {57, 48, 24}},
+                            {.name = "femur", .seed = {39, 48, 20}},
+                            {.name = "other", .seed = {57, 48, 24}}};
+    size_t lof[4];
+    assert_int_equal(solver_seg_labels(b, 4, lof), 2);
+    assert_int_equal(lof[0], 1);
+    assert_int_equal(lof[1], 1);
+    assert_int_equal(lof[2], 1);
+    assert_int_equal(lof[3], 2);
+    solver_seg_report rep;
+    /* one seed: the shaft only */
+    assert_int_equal(solver_segment(img, b, 1, NULL, &lab, &rep, NULL), SOLVER_OK);
+    double d1 = solver_dice(lab, 1, truth, 1);
+    size_t arm_b = solver_volume_index(lab, 57, 48, 24),
+           arm_a = solver_volume_index(lab, 39, 48, 24);
+    int one_has_b = lab->data[arm_b] == 1, one_has_a = lab->data[arm_a] == 1;
+    solver_volume_free(lab);
+    lab = NULL;
+    /* three seeds of one name: one label holding both arms, skin after it */
+    solver_seg_opts o;
+    solver_seg_opts_init(&o);
+    o.skin = 1;
+    assert_int_equal(solver_segment(img, b, 3, &o, &lab, &rep, NULL), SOLVER_OK);
+    double d2 = solver_dice(lab, 1, truth, 1), ds = solver_dice(lab, 2, truth, 2);
+    fprintf(
+        stderr,
+        "fork: one seed dice %.4f (arms %d %d), three seeds dice %.4f slices %zu..%zu, skin %.4f\n",
+        d1, one_has_a, one_has_b, d2, rep.first_slice[1], rep.last_slice[1], ds);
+    assert_true(!one_has_a && !one_has_b);
+    assert_true(d1 < 0.8);
+    assert_true(d2 >= 0.95);
+    assert_true(lab->data[arm_a] == 1 && lab->data[arm_b] == 1);
+    assert_true(rep.first_slice[1] <= 5 && rep.last_slice[1] >= 26 && rep.last_slice[1] <= 28);
+    assert_true(ds > 0.95); /* label 2 is the skin: three seeds, one bone */
+    assert_int_equal(rep.voxels[3], 0);
+    double c[3];
+    assert_int_equal(components(lab, 1, c), 1);
+    solver_volume_free(lab);
+    lab = NULL;
+    /* the second seed under another name is a bone of its own: the arm it
+     * holds is not taken by the first */
+    assert_int_equal(
+        solver_segment(img, (solver_seg_bone[]){b[0], b[3]}, 2, NULL, &lab, &rep, NULL), SOLVER_OK);
+    assert_true(lab->data[arm_b] == 2);
+    assert_true(lab->data[solver_volume_index(lab, 48, 48, 9)] == 1);
+    solver_volume_free(lab);
+    solver_volume_free(img);
+    solver_volume_free(truth);
+}
+
 static void test_errors_name_the_bone_and_leave_the_output(void **state)
 {
     (void)state;
@@ -477,7 +591,11 @@ static void test_phantom_twist_90_dice_above_090(void **state)
  * pictures: slice k = 25 cuts the medial femoral condyle (a dark disc
  * about 45 x 55 mm bounded by bright cartilage, centre near i 118, j 120) and
  * below the joint line the medial tibial plateau (centre near i 120,
- * j 200). */
+ * j 200). One seed per bone loses the lateral compartment (the femur's
+ * tracking stops at the intercondylar notch, slice 49); the second seeds
+ * are in slice 55's lateral condyle (centre near i 120, j 110) and slice
+ * 50's lateral plateau (i 105, j 180, the anterior half the first tibia
+ * seed's tracking had dropped). */
 
 static const char *bonecap_bin;
 
@@ -545,6 +663,7 @@ static void test_knee_femur_and_tibia(void **state)
     assert_int_equal(system("mkdir -p " KNEE_DIR), 0);
     snprintf(cmd, sizeof cmd,
              "%s mri segment %s --bone femur_r=vox:118,120,25 --bone tibia_r=vox:120,200,25 "
+             "--bone femur_r=vox:120,110,55 --bone tibia_r=vox:105,180,50 "
              "--skin -o " KNEE_DIR "/labels.nii.gz --png " KNEE_DIR "/png --png-every 10",
              bonecap_bin, knee);
     int rc = tu_run(cmd, KNEE_DIR);
@@ -559,7 +678,8 @@ static void test_knee_femur_and_tibia(void **state)
     assert_int_equal(lab->nx, 256);
     assert_int_equal(lab->nz, 80);
     double vox_ml = 0.625 * 0.625 * 1.5 / 1000;
-    const double seeds[2][3] = {{118, 120, 25}, {120, 200, 25}};
+    const double seeds[2][2][3] = {{{118, 120, 25}, {120, 110, 55}},
+                                   {{120, 200, 25}, {105, 180, 50}}};
     /* The field of view is 160 mm (i, anterior-posterior) x 160 mm (j,
      * superior-inferior) x 120 mm (k, medial-lateral); the joint line is
      * near j = 160, so about 95 mm of femur and 60 mm of tibia are imaged.
@@ -567,32 +687,43 @@ static void test_knee_femur_and_tibia(void **state)
      * about 250 ml as a box) plus a 30 mm shaft over the remaining 50 mm
      * (35 ml); the tibial plateau block (at most 85 x 60 x 40 mm, about
      * 200 ml as a box). Anything more has leaked into the soft tissue, as
-     * the old tracking did. Lower bounds: the medial condyle and the shaft
-     * that are segmented today (about 70 ml, and 38 ml of tibia; the
-     * lateral compartment is lost, see docs/mri.md, Limits); a
-     * bone half of that has lost its seed slice's section or its shaft. */
-    const double ml_lo[2] = {55, 30}, ml_hi[2] = {285, 200};
+     * the old tracking did. Lower bounds: with one seed per bone the medial
+     * condyle and the shaft gave 95 ml of femur and 100 ml of tibia; the
+     * lateral condyle adds some 40 ml (about 45 x 50 x 20 mm), so a femur
+     * under 120 ml has lost it again; a tibia under 80 ml has lost its
+     * anterior half or its shaft. */
+    const double ml_lo[2] = {120, 80}, ml_hi[2] = {285, 200};
     double cw[2][3];
     for (int b = 0; b < 2; b++) {
         float l = (float)(b + 1);
-        size_t n = 0, in_seed_slice = 0;
+        size_t n = 0, in_seed_slice = 0, in_second = 0;
         for (size_t p = 0; p < lab->nx * lab->ny * lab->nz; p++) {
             n += lab->data[p] == l;
             in_seed_slice += lab->data[p] == l && p / (256 * 256) == 25;
+            in_second += lab->data[p] == l && p / (256 * 256) == (size_t)seeds[b][1][2];
         }
         double c[3];
         size_t nc = components(lab, l, c);
         double ml = (double)n * vox_ml, area = (double)in_seed_slice * 0.625 * 0.625;
-        fprintf(stderr, "knee %s: %.1f ml, %zu component(s), seed-slice area %.0f mm2\n",
-                b ? "tibia" : "femur", ml, nc, area);
+        double area2 = (double)in_second * 0.625 * 0.625;
+        fprintf(stderr,
+                "knee %s: %.1f ml, %zu component(s), seed-slice areas %.0f mm2 (slice 25), "
+                "%.0f mm2 (slice %.0f)\n",
+                b ? "tibia" : "femur", ml, nc, area, area2, seeds[b][1][2]);
         assert_int_equal(nc, 1);
         assert_true(ml >= ml_lo[b] && ml <= ml_hi[b]);
-        size_t sp =
-            solver_volume_index(lab, (size_t)seeds[b][0], (size_t)seeds[b][1], (size_t)seeds[b][2]);
-        assert_true(lab->data[sp] == l);
-        /* the femoral condyle's section at the seed: about 45 x 55 mm */
+        for (int k = 0; k < 2; k++) {
+            const double *sd = seeds[b][k];
+            size_t sp = solver_volume_index(lab, (size_t)sd[0], (size_t)sd[1], (size_t)sd[2]);
+            assert_true(lab->data[sp] == l);
+        }
+        /* the condyles' sections at the seeds: about 45 x 55 mm (medial)
+         * and 40 x 45 mm (lateral); the lateral plateau with the tibial
+         * shaft to the field's edge: about 45 x 60 mm */
         if (b == 0)
-            assert_true(area > 1200 && area < 3500);
+            assert_true(area > 1200 && area < 3500 && area2 > 1000 && area2 < 3000);
+        else
+            assert_true(area2 > 1500 && area2 < 4000);
         solver_volume_to_world(lab, c, cw[b]);
         /* one closed surface, genus 0 or nearly (the old tracking left the
          * femur at Euler -132 and the tibia at -226: tunnels of leaks) */
@@ -624,12 +755,24 @@ static void test_knee_femur_and_tibia(void **state)
                 in += lab->data[p] == l;
             assert_true(in > 0);
         }
-        /* medial-lateral extent in mm: at least the medial condyle (or
-         * plateau) and at most the knee's width */
+        /* medial-lateral extent in mm: both condyles (plateau halves), the
+         * lateral one to slice 58 or beyond (the lateral condyle spans
+         * slices 46..63), and at most the knee's width */
         double ext = (double)(k1 - k0 + 1) * 1.5;
         fprintf(stderr, "knee %s: slices %zu..%zu, %.0f mm medial-lateral\n", b ? "tibia" : "femur",
                 k0, k1, ext);
-        assert_true(ext >= 30 && ext <= 100);
+        assert_true(k0 <= 20 && k1 >= 58);
+        assert_true(ext >= 60 && ext <= 100);
+        /* no leak into the infrapatellar fat pad: the box in front of the
+         * joint (i 70..88, j 148..166) in slices 34..46, between the
+         * patellar tendon and the bones, holds no bone */
+        size_t fat = 0;
+        for (size_t k = 34; k <= 46; k++)
+            for (size_t j = 148; j <= 166; j++)
+                for (size_t i = 70; i <= 88; i++)
+                    fat += lab->data[solver_volume_index(lab, i, j, k)] == l;
+        fprintf(stderr, "knee %s: %zu voxels in the fat pad box\n", b ? "tibia" : "femur", fat);
+        assert_true(fat < 100);
     }
     /* world z is superior (RAS): the femur's centroid is above the tibia's */
     fprintf(stderr, "knee centroids z: femur %.1f mm, tibia %.1f mm\n", cw[0][2], cw[1][2]);
@@ -637,6 +780,15 @@ static void test_knee_femur_and_tibia(void **state)
     solver_volume_free(lab);
     tu_assert_file_has(KNEE_DIR, "labels.json", "\"name\": \"femur_r\"");
     tu_assert_file_has(KNEE_DIR, "labels.json", "\"name\": \"skin\"");
+    /* each bone once, with both its seeds */
+    char *js = tu_slurp(KNEE_DIR, "labels.json", NULL);
+    const char *f1 = strstr(js, "\"name\": \"femur_r\"");
+    assert_non_null(f1);
+    assert_null(strstr(f1 + 1, "\"name\": \"femur_r\""));
+    assert_non_null(strstr(js, "\"seeds_voxel\""));
+    assert_non_null(strstr(js, "\"value\": 3")); /* the skin after two bones */
+    assert_null(strstr(js, "\"value\": 4"));
+    free(js);
     tu_assert_file_has(KNEE_DIR, "labels.json", "\"method\": \"threshold\"");
     size_t len;
     char *png = tu_slurp(KNEE_DIR "/png", "slice_k0025.png", &len);
@@ -700,6 +852,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_slice_axis_i),
         cmocka_unit_test(test_blob_noiseless_dice_above_095),
         cmocka_unit_test(test_blob_with_noise_dice_above_090),
+        cmocka_unit_test(test_several_seeds_make_one_bone),
         cmocka_unit_test(test_errors_name_the_bone_and_leave_the_output),
         cmocka_unit_test(test_dice_counts_overlap),
         cmocka_unit_test(test_progress_reaches_one),
