@@ -14,10 +14,12 @@
  *   - bones with no markers at all in the subject follow their parent rigidly.
  *   - outliers (mislabelled or swapped markers): a marker far from where the
  *     bone's predicted pose puts it is suspect, and rejected for the frame
- *     when it is inconsistent with a rigid fit of the bone's other points
- *     (a bone with only two points keeps its suspects: nothing can check
- *     them). A rejected marker that leaves fewer than three points stands in
- *     at its predicted position (docs/solver.md, Outliers).
+ *     when it is inconsistent with a rigid fit of the bone's other markers
+ *     (of those alone when three or more remain), or when the fit keeping
+ *     it turns the bone beyond a physiological step from its prediction. A
+ *     rejected marker that leaves fewer than three points stands in at its
+ *     predicted position for at most three frames in a row, then is missing
+ *     (docs/solver.md, Outliers).
  *   - a bone with a forearm twist model ("models":{"twist":...}, solver/twist.h)
  *     is posed by the model from its four markers whenever all four are
  *     seen (tracked; err_mm/markers report its own markers against that

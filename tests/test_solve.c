@@ -1541,6 +1541,51 @@ static void test_outliers_absorbable_corruptions_are_rejected(void **state)
         assert_below(r.dev_deg[f], 1e-6);
 }
 
+/* Single-frame swaps of nearest neighbours (1 %) with 5 % occlusion in a
+ * range-of-motion session: the turn check must not lock a bone onto a poor
+ * prediction. Measured 11.3 deg RMS over all bones (the rule without the
+ * leave-out judgement, turn check and stand-in limit: 10.9); without the
+ * turn check's trusted-history condition 23.2 deg: the femurs' two-point
+ * fits (roll 10-20 deg off) fed the prediction, good markers were rejected
+ * and stand-ins drifted. */
+static void test_outliers_rom_with_mislabels_stays_bounded(void **state)
+{
+    solver_subject *s = fullbody_subject();
+    solver_synth_config cfg;
+    solver_synth_config_init(&cfg);
+    cfg.motion = SOLVER_SYNTH_ROM;
+    cfg.noise_mm = 0.5;
+    cfg.occlude = 0.05;
+    cfg.mislabel = 0.01;
+    cfg.seed = 3;
+    solver_synth *sy;
+    solver *sv;
+    assert_int_equal(solver_synth_new(s, &cfg, &sy), SOLVER_OK);
+    assert_int_equal(solver_new(s, &sv), SOLVER_OK);
+    double xyz[3 * NM_MAX], sum = 0;
+    solver_pose truth[NB_MAX], o[NB_MAX];
+    size_t n = 0;
+    for (int f = 0; f < 600; f++) {
+        assert_int_equal(solver_synth_next(sy, xyz, truth), SOLVER_OK);
+        assert_int_equal(solver_solve(sv, xyz, f / cfg.rate, o, NULL), SOLVER_OK);
+        for (size_t i = 0; i < s->nbones; i++) {
+            if (truth[i].markers == 0)
+                continue;
+            double e = qerr_deg(o[i].q, truth[i].q);
+            sum += e * e;
+            n++;
+        }
+    }
+    double rms = sqrt(sum / (double)n);
+    print_message("  rom, 1 %% mislabelled: %.2f deg RMS over %zu bone-frames, %zu rejected\n", rms,
+                  n, solver_rejected_total(sv));
+    assert_true(solver_rejected_total(sv) > 0);
+    assert_below(rms, 13);
+    solver_free(sv);
+    solver_synth_free(sy);
+    solver_subject_free(s);
+}
+
 static void test_solve_never_allocates(void **state)
 {
 #ifndef COUNT_ALLOCS
@@ -1609,6 +1654,7 @@ int main(void)
         cmocka_unit_test(test_outliers_wild_marker_is_rejected),
         cmocka_unit_test(test_outliers_moved_marker_is_readmitted),
         cmocka_unit_test(test_outliers_absorbable_corruptions_are_rejected),
+        cmocka_unit_test(test_outliers_rom_with_mislabels_stays_bounded),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
