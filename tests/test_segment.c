@@ -836,6 +836,25 @@ static void test_cli_rejects_bad_seeds(void **state)
     assert_int_equal(tu_run(cmd, KNEE_DIR), 0);
     tu_assert_file_has(KNEE_DIR, "l.json", "\"name\": \"femur_r\"");
     tu_assert_file_has(KNEE_DIR, "out", "femur_r");
+    /* the same name twice in the file: two seeds of one bone, listed once */
+    f = fopen(KNEE_DIR "/seeds2.json", "w");
+    assert_non_null(f);
+    fprintf(f,
+            "{\"units\":\"mm\",\"seeds\":[{\"name\":\"femur_r\",\"p\":[%.4f,%.4f,%.4f]},"
+            "{\"name\":\"femur_r\",\"voxel\":[120,110,55]}]}\n",
+            xyz[0], xyz[1], xyz[2]);
+    fclose(f);
+    snprintf(cmd, sizeof cmd,
+             "%s mri segment %s --seeds " KNEE_DIR "/seeds2.json --quiet -o " KNEE_DIR "/l2.nii",
+             bonecap_bin, knee);
+    assert_int_equal(tu_run(cmd, KNEE_DIR), 0);
+    char *js = tu_slurp(KNEE_DIR, "l2.json", NULL);
+    const char *f1 = strstr(js, "\"name\": \"femur_r\"");
+    assert_non_null(f1);
+    assert_null(strstr(f1 + 1, "\"name\": \"femur_r\""));
+    assert_non_null(strstr(js, "55.0"));
+    free(js);
+    tu_assert_file_has(KNEE_DIR, "out", "..63  2"); /* the lateral condyle, two seeds */
     tu_remove_tree(KNEE_DIR);
 }
 
