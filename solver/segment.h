@@ -21,7 +21,9 @@
  *              suppressed or water-excitation sequences, where marrow is
  *              dark) the candidates are the bottom third instead.
  *              In dark mode the bright lines around marrow (unsmoothed,
- *              grown by one pixel) are never candidates. Each THRESHOLD
+ *              grown by one pixel) are never candidates, and candidates
+ *              lie within the body's row OR column spans (marrow a field
+ *              of view cut leaves open at the border). Each THRESHOLD
  *              section is cut to 2 mm past the previous one, opened by a
  *              2 mm disc by reconstruction, closed by a 2 mm disc and its
  *              holes filled; a sudden growth is redone with a one-pixel
