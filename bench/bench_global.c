@@ -276,6 +276,7 @@ typedef struct bench_result {
     double rms_deg, rms_mm; /* worst per-bone RMS vs truth (NaN without truth) */
     double iter_mean;       /* LM iterations per frame */
     double resid_mm;        /* mean RMS marker residual per frame */
+    double cost;            /* mean final robust cost per frame (stats.cost) */
 } bench_result;
 
 static int load_real(bench_input *in, const solver_subject *s, const char *path)
@@ -405,6 +406,7 @@ static int run(const bench_input *in, bench_result *r)
             double t1 = now_ns();
             iter_sum += gst.iterations;
             r->resid_mm += gst.rms_mm;
+            r->cost += gst.cost;
             atomic_store_explicit(&counting, false, memory_order_relaxed);
             dt[k++] = (t1 - t0) * 1e-3;
             for (size_t b = 0; b < nb; b++)
@@ -461,6 +463,7 @@ done:
     free(dt);
     r->iter_mean = iter_sum / (double)total;
     r->resid_mm /= (double)total;
+    r->cost /= (double)total;
     solver_global_free(sv);
     return rc;
 }
@@ -566,15 +569,16 @@ int main(void)
         printf("  %-11s %s; %.1f%% samples visible\n", in[i].name, in[i].note,
                100.0 * (double)in[i].visible / (double)in[i].samples);
     }
-    printf("\n%-11s %8s %10s %10s %10s %10s %13s %9s %9s %9s %7s %9s\n", "input", "frames",
+    printf("\n%-11s %8s %10s %10s %10s %10s %13s %9s %9s %9s %7s %9s %9s\n", "input", "frames",
            "median_us", "p99_us", "max_us", "mean_us", "allocs/frame", "tracked%", "rms_deg",
-           "rms_mm", "iters", "resid_mm");
+           "rms_mm", "iters", "resid_mm", "cost");
     for (size_t i = 0; i < nin; i++) {
         const bench_result *r = &res[i];
-        printf("%-11s %8zu %10.2f %10.2f %10.2f %10.2f %13.3f %9.1f %9.3f %9.3f %7.2f %9.3f\n",
+        printf("%-11s %8zu %10.2f %10.2f %10.2f %10.2f %13.3f %9.1f %9.3f %9.3f %7.2f %9.3f "
+               "%9.1f\n",
                in[i].name, r->frames, r->median_us, r->p99_us, r->max_us, r->mean_us,
                r->allocs_per_frame, 100 * r->tracked_frac, r->rms_deg, r->rms_mm, r->iter_mean,
-               r->resid_mm);
+               r->resid_mm, r->cost);
     }
     printf("(rms: worst per-bone RMS error against the synthetic ground truth, bones with "
            "markers)\n\n");

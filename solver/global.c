@@ -90,6 +90,8 @@
 /* Damping bounds (relative to the diagonal). */
 #define GLOBAL_LAMBDA_MIN 1e-9
 #define GLOBAL_LAMBDA_MAX 1e8
+/* A hinge within this of its bound (rad) is on it (active_set). */
+#define GLOBAL_BOUND_EPS 1e-9
 
 typedef struct gbone {
     solver_joint_type type;
@@ -135,6 +137,7 @@ struct solver_global {
     double *sl, *sl_s, *sl_w; /* [nb][3] joint slide (parent frame, mm) */
     int *anch;                /* [nm] bone whose slide marker m rides, -1 */
     bool *trans;              /* [nc] translational coordinate */
+    bool *hold;               /* [nc] held this iteration (active_set) */
 
     /* Forward kinematics of the current state. */
     double *R, *p; /* [nb][9], [nb][3] */
@@ -247,6 +250,7 @@ void solver_global_free(solver_global *g)
     free(g->sl_w);
     free(g->anch);
     free(g->trans);
+    free(g->hold);
     free(g->jq_p);
     free(g->ang_p);
     free(g->rwork);
@@ -756,6 +760,29 @@ static void normal_equations(solver_global *g, const double *xyz)
  * right-looking over rows of M (contiguous in memory). Held coordinates (a
  * cold start stage) get identity rows. Returns false when the matrix is not
  * positive definite. */
+/* Active set of the bounded LM step (gv current): a hinge angle sitting on
+ * a bound of its range with its gradient pushing it further out is held
+ * (step 0) this iteration and released as soon as the gradient points back
+ * inside, so the other coordinates are solved knowing it does not move.
+ * Projecting it afterwards instead breaks the step the others were solved
+ * for: on the real trial the forearm hinges (ulna, radius) sit on their
+ * bounds and their projected steps were rejected again and again (8 of 20
+ * factorisations a frame). Hinges only: ball joints never bind on the
+ * trials measured, and holding universal angles moved the real solutions
+ * the wrong way (docs/global.md, fourth round). */
+static void active_set(solver_global *g)
+{
+    memset(g->hold, 0, g->nc * sizeof *g->hold);
+    for (size_t b = 0; b < g->nb; b++) {
+        const gbone *j = &g->gb[b];
+        if (j->type != SOLVER_JOINT_HINGE || !j->nr)
+            continue;
+        double x = g->ang[2 * b], gk = g->gv[j->c0];
+        g->hold[j->c0] = (x <= j->lo[0] + GLOBAL_BOUND_EPS && gk > 0) ||
+                         (x >= j->hi[0] - GLOBAL_BOUND_EPS && gk < 0);
+    }
+}
+
 static bool solve_step(solver_global *g, double lambda)
 {
     size_t n = g->nc;
@@ -766,7 +793,7 @@ static bool solve_step(solver_global *g, double lambda)
     double eps = 1e-9 * dmax + 1e-12;
     double *M = g->A;
     for (size_t i = 0; i < n; i++) {
-        bool held = g->depth[g->cbone[i]] > g->stage;
+        bool held = g->hold[i] || g->depth[g->cbone[i]] > g->stage;
         const int *an = g->anc + g->ancstart[i];
         int na = g->anccount[i];
         double *Mi = M + i * n;
@@ -774,7 +801,7 @@ static bool solve_step(solver_global *g, double lambda)
         Mi[i] = held ? 1.0 : Hi[i] * (1 + lambda) + eps;
         for (int a = 0; a < na; a++) {
             size_t j = (size_t)an[a];
-            Mi[j] = held || g->depth[g->cbone[j]] > g->stage ? 0.0 : Hi[j];
+            Mi[j] = held || g->hold[j] || g->depth[g->cbone[j]] > g->stage ? 0.0 : Hi[j];
         }
     }
     for (size_t i = n; i-- > 0;) {
@@ -799,7 +826,7 @@ static bool solve_step(solver_global *g, double lambda)
     }
     /* M^T y = -g (from the last), then M d = y (from the first). */
     for (size_t i = 0; i < n; i++)
-        g->d[i] = g->depth[g->cbone[i]] > g->stage ? 0.0 : -g->gv[i];
+        g->d[i] = g->hold[i] || g->depth[g->cbone[i]] > g->stage ? 0.0 : -g->gv[i];
     for (size_t i = n; i-- > 0;) {
         const int *an = g->anc + g->ancstart[i];
         const double *Mi = M + i * n;
@@ -907,6 +934,7 @@ static int lm(solver_global *g, const double *xyz, int iters, int plain, int cut
         bool cut = it >= cut_from;
         cost = residuals(g, xyz, cw, true, cut);
         normal_equations(g, xyz);
+        active_set(g);
         save_state(g);
         bool accepted = false;
         double step = 0, gain = 0;
@@ -1182,8 +1210,9 @@ int solver_global_new(const solver_subject *s, const solver_global_opts *o, solv
     g->sw = calloc(3 * (nc ? nc : 1), sizeof *g->sw);
     g->sv = calloc(3 * (nc ? nc : 1), sizeof *g->sv);
     g->trans = calloc(nc ? nc : 1, sizeof *g->trans);
-    if (!g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d || !g->mom ||
-        !g->sw || !g->sv || !g->trans)
+    g->hold = calloc(nc ? nc : 1, sizeof *g->hold);
+    if (!g->hold || !g->chidx || !g->cbone || !g->ax || !g->H || !g->A || !g->gv || !g->d ||
+        !g->mom || !g->sw || !g->sv || !g->trans)
         goto fail;
     for (size_t i = 0; i < nb; i++) {
         const gbone *j = &g->gb[i];

@@ -169,6 +169,70 @@ static double quat_angle_deg(const double a[4], const double b[4])
     return vm_quat_angle_between(a, b) * DEG;
 }
 
+/* ------------------------------------------------------ bounded hinges --- */
+
+/* First coordinate of the bone called name (-1 if none). */
+static int coord_of(const solver_subject *s, const char *name)
+{
+    size_t c = 0;
+    for (size_t b = 0; b < s->nbones; b++) {
+        if (strcmp(s->bones[b].name, name) == 0)
+            return (int)c;
+        c += (size_t)solver_joint_ncoords(s->bones[b].joint.type) + nslide(s, b);
+    }
+    return -1;
+}
+
+/* Markers that ask for both elbows bent 0.1 rad past their range: the
+ * solution holds them exactly on the bound (the active set), and a warm
+ * frame on the same markers converges in a few iterations instead of
+ * spending its iterations on projected steps that get rejected. */
+static void test_hinges_pushed_past_their_range_stop_on_the_bound(void **state)
+{
+    (void)state;
+    solver_subject *s = load_model();
+    solver_global *g = NULL;
+    assert_int_equal(solver_global_new(s, NULL, &g), SOLVER_OK);
+    int cu[2] = {coord_of(s, "ulna_l"), coord_of(s, "ulna_r")};
+    assert_true(cu[0] >= 0 && cu[1] >= 0);
+    rng r = {777};
+    double q[NC_MAX], got[NC_MAX], xyz[3 * NM_MAX];
+    solver_pose P[NB_MAX], o[NB_MAX];
+    random_coords(s, &r, q);
+    double hi = 0; /* both elbows share their range */
+    for (int k = 0; k < 2; k++) {
+        const solver_bone *ub = NULL;
+        for (size_t b = 0; b < s->nbones; b++)
+            if (strcmp(s->bones[b].name, k ? "ulna_r" : "ulna_l") == 0)
+                ub = &s->bones[b];
+        assert_non_null(ub);
+        hi = ub->joint.range_deg[0][1] / DEG;
+        q[cu[k]] = hi + 0.1;
+    }
+    fk_coords(s, q, P);
+    marker_xyz(s, P, xyz);
+    solver_global_stats st;
+    int iters = 0;
+    for (int f = 0; f < 6; f++) {
+        assert_int_equal(solver_global_solve(g, xyz, 0.01 * f, o, NULL, &st), SOLVER_OK);
+        if (f > 0)
+            iters += st.iterations;
+    }
+    solver_global_coords(g, got);
+    print_message("  elbows asked 0.1 rad past the bound: %.9f %.9f rad (bound %.9f), %d "
+                  "iterations in 5 warm frames\n",
+                  got[cu[0]], got[cu[1]], hi, iters);
+    for (int k = 0; k < 2; k++)
+        if (!(fabs(got[cu[k]] - hi) < 1e-9))
+            fail_msg("elbow %d: %.9g rad, bound %.9g", k, got[cu[k]], hi);
+    /* measured: 7 iterations in the 5 warm frames (40, the maximum, when
+     * the elbows were projected after each step) */
+    if (!(iters <= 5 * 2))
+        fail_msg("warm frames took %d iterations", iters);
+    solver_global_free(g);
+    solver_subject_free(s);
+}
+
 /* ------------------------------------------------------ known solution --- */
 
 static void test_known_coordinates_are_recovered_exactly(void **state)
@@ -625,10 +689,11 @@ static void test_real_recordings_joint_centres_against_vicon(void **state)
         const char *cal, *dyn;
         double diameter, lim_lower, lim_resid;
     } cases[] = {
-        /* measured: lower body 12-53 mm, residual 25.1 mm (34 before the
-         * sliding shoulder and the weight cap) */
+        /* measured: lower body 9-53 mm, residual 28.8 mm (25.1 with the
+         * forearm hinges projected instead of held on their bounds, 34
+         * before the sliding shoulder and the weight cap) */
         {"c3d/pyCGM/Static_trial.c3d", "c3d/pyCGM/Movement_trial.c3d", 0, 60, 30},
-        /* measured: lower body 3.7-9.6 mm, residual 8.0 mm (17.5 before) */
+        /* measured: lower body 3.7-9.7 mm, residual 7.9 mm (17.5 before) */
         {"c3d/BTKData/PiG_Calibration-FlatFoot-Full.c3d",
          "c3d/BTKData/PiG_Motion-FlatFoot-Full.c3d", 16, 12, 12},
     };
@@ -657,6 +722,7 @@ int main(void)
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_known_coordinates_are_recovered_exactly),
         cmocka_unit_test(test_bad_arguments_are_rejected),
+        cmocka_unit_test(test_hinges_pushed_past_their_range_stop_on_the_bound),
         cmocka_unit_test(test_synthetic_sessions_with_noise_match_truth),
         cmocka_unit_test(test_occlusion_and_mislabelled_markers_do_not_drag_limbs),
         cmocka_unit_test(test_skid_global_is_no_worse_than_local),
