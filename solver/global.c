@@ -61,8 +61,11 @@
  * would pull the skeleton back too slowly. */
 #define GLOBAL_READMIT 3
 /* An accepted step that lowers the cost by less than this fraction ends the
- * frame's iterations. */
-#define GLOBAL_REL_GAIN 1e-6
+ * frame's iterations. 1e-3: with the hinges bounded (active_set) the real
+ * trial then stops at 6.8 iterations a frame instead of 9.5 for +0.75 mm
+ * marker residual and the same accuracy (docs/global.md, fourth round);
+ * without the bounded hinges the same stop cost +3.3 mm. */
+#define GLOBAL_REL_GAIN 1e-3
 /* Largest rotation (rad) of any coordinate in one step. */
 #define GLOBAL_MAX_ROT_STEP 0.2
 /* Rejected steps in a row before an iteration gives up. */
