@@ -215,8 +215,37 @@ static void truth_read(const char *dir, const char *rel, wf_truth *t)
     json_decref(root);
 }
 
-/* The trial: frames 0..4 the truth capsules at the five poses, frames 5..9
- * the same moved by the known rigid motion. Labels are pose 0's. */
+/* The trials: trial.c3d holds the truth capsules at the five poses (frames
+ * 1..5), trial_moved.c3d the same moved by the known rigid motion. They are
+ * two recordings: a jump of the whole arm by 25 deg and 76 mm between two
+ * frames is no motion a subject makes, and the solver's outlier gate rightly
+ * distrusts markers that teleport (docs/solver.md, Outliers). Labels are
+ * pose 0's. */
+static int trial_file(const struct wf *w, const char *name, const float *xyz, size_t nm,
+                      const char **labels)
+{
+    proto_c3d_spec spec;
+    memset(&spec, 0, sizeof spec);
+    spec.rate = 10;
+    spec.first_frame = 1;
+    spec.nframes = NPOSES;
+    spec.npoints = nm;
+    spec.labels = labels;
+    spec.xyz = xyz;
+    uint8_t *buf = NULL;
+    size_t len = 0;
+    int rc = proto_c3d_write(&spec, &buf, &len, NULL);
+    if (rc != 0)
+        return rc;
+    char path[600];
+    snprintf(path, sizeof path, "%.200s/%s", w->dir, name);
+    FILE *f = fopen(path, "wb");
+    bool ok = f && fwrite(buf, 1, len, f) == len;
+    ok = f && fclose(f) == 0 && ok;
+    free(buf);
+    return ok ? 0 : -1;
+}
+
 static int trial_write(const struct wf *w)
 {
     const wf_truth *t0 = &w->truth[0];
@@ -245,27 +274,11 @@ static int trial_write(const struct wf *w)
             }
         }
     }
-    proto_c3d_spec spec;
-    memset(&spec, 0, sizeof spec);
-    spec.rate = 10;
-    spec.first_frame = 1;
-    spec.nframes = nf;
-    spec.npoints = nm;
-    spec.labels = labels;
-    spec.xyz = xyz;
-    uint8_t *buf = NULL;
-    size_t len = 0;
-    int rc = proto_c3d_write(&spec, &buf, &len, NULL);
+    int rc = trial_file(w, "trial.c3d", xyz, nm, labels);
+    if (rc == 0)
+        rc = trial_file(w, "trial_moved.c3d", xyz + (size_t)NPOSES * nm * 3, nm, labels);
     free(xyz);
-    if (rc != 0)
-        return rc;
-    char path[600];
-    snprintf(path, sizeof path, "%.200s/trial.c3d", w->dir);
-    FILE *f = fopen(path, "wb");
-    bool ok = f && fwrite(buf, 1, len, f) == len;
-    ok = f && fclose(f) == 0 && ok;
-    free(buf);
-    return ok ? 0 : -1;
+    return rc;
 }
 
 /* Runs every step once, in order; a step runs only when those it reads ran. */
@@ -335,9 +348,16 @@ static struct wf *wf_get(char *argv0)
         return w;
     run_step(S_SOLVE, "solve",
              "solve %s/trial.c3d --subject %s/subj/subject_twist.json -o %s/bones.ndjson", d, d, d);
+    if (w->rc[S_SOLVE] == 0)
+        run_step(S_SOLVE, "solve_moved",
+                 "solve %s/trial_moved.c3d --subject %s/subj/subject_twist.json"
+                 " -o %s/bones_moved.ndjson",
+                 d, d, d);
     /* The subject before the twist model, for comparison: the rigid rules. */
-    run_step(S_SOLVE, "solve_rigid",
-             "solve %s/trial.c3d --subject %s/subj/subject.json -o %s/bones_rigid.ndjson", d, d, d);
+    if (w->rc[S_SOLVE] == 0)
+        run_step(S_SOLVE, "solve_rigid",
+                 "solve %s/trial.c3d --subject %s/subj/subject.json -o %s/bones_rigid.ndjson", d, d,
+                 d);
     return w;
 }
 
@@ -613,8 +633,9 @@ typedef struct wf_pose {
     bool tracked;
 } wf_pose;
 
-/* Reads DIR/NAME (a solve's ndjson): frame f (0-based), bone b of k_bones. */
-static void solve_read(const struct wf *w, const char *name, wf_pose out[2 * NPOSES][NBONES])
+/* Reads DIR/NAME (a solve's ndjson of NPOSES frames): frame f (0-based) into
+ * out[f], bone b of k_bones. */
+static void solve_read(const struct wf *w, const char *name, wf_pose out[NPOSES][NBONES])
 {
     size_t len;
     char *txt = tu_slurp(w->dir, name, &len);
@@ -624,7 +645,7 @@ static void solve_read(const struct wf *w, const char *name, wf_pose out[2 * NPO
         json_t *fr = json_loads(line, 0, &je);
         if (!fr)
             fail_msg("%s line %d: %s", name, nf + 1, je.text);
-        assert_true(nf < 2 * NPOSES);
+        assert_true(nf < NPOSES);
         assert_int_equal(json_integer_value(json_object_get(fr, "frame")), nf + 1);
         const json_t *bones =
             json_object_get(json_array_get(json_object_get(fr, "subjects"), 0), "bones");
@@ -647,7 +668,7 @@ static void solve_read(const struct wf *w, const char *name, wf_pose out[2 * NPO
         json_decref(fr);
         nf++;
     }
-    assert_int_equal(nf, 2 * NPOSES);
+    assert_int_equal(nf, NPOSES);
     free(txt);
 }
 
@@ -693,6 +714,7 @@ static void test_solve_follows_the_twist_and_a_known_rigid_motion(void **state)
     memset(got, 0, sizeof got);
     memset(rigid, 0, sizeof rigid);
     solve_read(w, "bones.ndjson", got);
+    solve_read(w, "bones_moved.ndjson", got + NPOSES);
     solve_read(w, "bones_rigid.ndjson", rigid);
     const solver_bone *rest[NBONES];
     for (int b = 0; b < NBONES; b++) {
