@@ -125,6 +125,15 @@ static void chaos_run(const char *what, chaos_fn fn, chaos_done done, void *arg)
 #endif
 }
 
+/* Skips the calling test where allocations cannot be failed (sanitizers),
+ * before it allocates anything of its own: skip() leaves the test at once. */
+static void chaos_require(void)
+{
+#ifndef CHAOS
+    skip();
+#endif
+}
+
 /* ---- subjects ---- */
 
 typedef struct text {
@@ -148,6 +157,7 @@ static void free_subject(void *obj) { solver_subject_free(obj); }
 
 static void test_subject_parse_survives_every_allocation_failure(void **state)
 {
+    chaos_require();
     text t;
     t.buf = tu_slurp(NULL, "tests/data/subjects/good.json", &t.len);
     chaos_run("solver_subject_parse", parse_subject, free_subject, &t);
@@ -164,6 +174,7 @@ static void free_text(void *obj) { free(obj); }
 
 static void test_subject_dump_survives_every_allocation_failure(void **state)
 {
+    chaos_require();
     text t;
     t.buf = tu_slurp(NULL, "tests/data/subjects/good.json", &t.len);
     solver_subject *s = NULL;
@@ -185,6 +196,7 @@ static void free_solver(void *obj) { solver_free(obj); }
 
 static void test_solver_new_survives_every_allocation_failure(void **state)
 {
+    chaos_require();
     text t;
     t.buf = tu_slurp(NULL, "configs/models/pig_fullbody.json", &t.len);
     solver_subject *s = NULL;
@@ -215,6 +227,7 @@ static void free_trial(void *obj) { proto_trial_free(obj); }
 
 static void test_c3d_read_survives_every_allocation_failure(void **state)
 {
+    chaos_require();
     /* a small file of our own writer: 3 labelled points, 20 frames, a gap */
     enum { NF = 20, NP = 3 };
     const char *labels[NP] = {"LASI", "RASI", "SACR"};
@@ -237,6 +250,7 @@ static void test_c3d_read_survives_every_allocation_failure(void **state)
 
 static void test_trc_read_survives_every_allocation_failure(void **state)
 {
+    chaos_require();
     static const char trc[] =
         "PathFileType\t4\t(X/Y/Z)\tx.trc\n"
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\t"
@@ -275,6 +289,7 @@ static void free_layout(void *obj) { proto_ingest_layout_free(obj); }
 
 static void test_ingest_startup_survives_every_allocation_failure(void **state)
 {
+    chaos_require();
     chaos_run("proto_reasm_new", new_reasm, free_reasm, NULL);
     chaos_run("proto_ingest_layout_new", new_layout, free_layout, NULL);
 }
