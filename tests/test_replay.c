@@ -121,7 +121,6 @@ typedef struct rx {
     bool seq_consecutive;
     proto_ingest_layout *layout;
     uint32_t frame_numbers[MAXF];
-    int64_t rx_ns[MAXF];
     proto_ingest_frame *frames[16]; /* the first 16 frames, decoded */
     proto_ingest_frame *scratch;
     bool all_match_layout;
@@ -185,7 +184,6 @@ static void rx_message(rx *r, const proto_ingest_msg *m)
         r->cap_max = f->capture_ns;
     assert_true(r->nframes < MAXF);
     r->frame_numbers[r->nframes] = f->frame_number;
-    r->rx_ns[r->nframes] = tu_mono_ns();
     if (r->nframes < 16)
         r->frames[r->nframes] = f;
     r->nframes++;
@@ -315,9 +313,12 @@ static void test_replay_sends_description_then_every_frame_exactly(void **state)
     assert_int_equal(f7->tc.frames, 1);
     assert_int_equal(f7->tc.subframe, 3);
 
-    /* Paced: 59 intervals of 1 ms at 100 Hz x 10. Loose upper bound (shared
-     * CI machines stall), but a replay that ignores pacing takes ~1 ms. */
-    double span = (double)(r.rx_ns[NF - 1] - r.rx_ns[0]) / 1e9;
+    /* Paced: 59 intervals of 1 ms at 100 Hz x 10, measured on the sender's
+     * capture stamps (taken as each frame is sent), so a receiver that is
+     * descheduled and drains its socket late cannot shrink the span. Loose
+     * upper bound (shared CI machines stall), but a replay that ignores
+     * pacing takes ~1 ms. */
+    double span = (double)(r.cap_max - r.cap_min) / 1e9;
     assert_true(span > 0.059 * 0.8);
     assert_true(span < 0.059 + 1.0);
 
