@@ -5,12 +5,13 @@
  *       [--max-triangles N] [--smooth N] [--name NAME] [--quiet] -o subject.json
  *
  * DESIGN. The whole workflow of the study in one pass, each step a module of
- * its own: segment the volume (solver/segment.h: one label per seed, the skin
- * too) -> per bone, the isosurface of its label, largest piece, Taubin
- * smoothing, decimation (solver/isosurf.h, meshops.h), written as
- * OUTDIR/meshes/<bone>_mri.stl, the subject's own surface -> the generic
- * bone of the OpenSim model (clients/osim.h; metres -> mm) fitted to it by
- * the 3-D RBF transform (solver/rbft.h), the warped generic written as
+ * its own: segment the volume (solver/segment.h: one label per bone, the skin
+ * too; seeds with the same name are several seeds of one bone) -> per bone,
+ * the isosurface of its label, largest piece, Taubin smoothing, decimation
+ * (solver/isosurf.h, meshops.h), written as OUTDIR/meshes/<bone>_mri.stl,
+ * the subject's own surface -> the generic bone of the OpenSim model
+ * (clients/osim.h; metres -> mm) fitted to it by the 3-D RBF transform
+ * (solver/rbft.h), the warped generic written as
  * OUTDIR/meshes/<bone>.stl -> the bone's pose in MRI world from the warp W:
  * origin = W(generic origin), distal joint = W(generic distal joint), y
  * axis along the joint line (distal -> proximal, bonecap's convention), x
@@ -110,7 +111,8 @@ typedef struct mri_run {
     char geomdir[512];
     cli_seed *seeds;
     size_t nseeds;
-    mri_bone *bones;
+    mri_bone *bones; /* one per distinct seed name, in order of first appearance */
+    size_t nbones;   /* bones[b] is label b + 1 */
     cli_marker *markers;
     size_t nmarkers;
     mri_mark *marks;
@@ -311,9 +313,14 @@ static solver_seg_method seg_method(const char *m)
 }
 
 /* Seeds -> segmenter bones (voxel coordinates); checks every seed has a
- * generic body. */
+ * generic body; one mri_bone per distinct name, at its label - 1. */
 static int seg_bones(mri_run *r, solver_seg_bone *sb)
 {
+    size_t *label_of = calloc(r->nseeds, sizeof *label_of);
+    if (!label_of) {
+        fprintf(stderr, PROG ": out of memory\n");
+        return -1;
+    }
     for (size_t i = 0; i < r->nseeds; i++) {
         const cli_seed *s = &r->seeds[i];
         memset(&sb[i], 0, sizeof sb[i]);
@@ -324,6 +331,7 @@ static int seg_bones(mri_run *r, solver_seg_bone *sb)
         else if (solver_volume_to_voxel(r->img, s->p, sb[i].seed) != 0) {
             fprintf(stderr, PROG ": %s: the volume's voxel-to-world matrix is singular\n",
                     r->o->volume);
+            free(label_of);
             return -1;
         }
         int body = osim_body_find(r->osim, s->name);
@@ -332,12 +340,20 @@ static int seg_bones(mri_run *r, solver_seg_bone *sb)
                     PROG ": %s: $.seeds[%zu].name: '%s' is not a body of the generic model "
                          "(femur_r, tibia_r, humerus_r, ulna_r, radius_r, ...)\n",
                     r->o->seeds, i, s->name);
+            free(label_of);
             return -1;
         }
-        snprintf(r->bones[i].name, sizeof r->bones[i].name, "%s", s->name);
-        r->bones[i].body = body;
-        r->bones[i].sub = -1;
     }
+    r->nbones = solver_seg_labels(sb, r->nseeds, label_of);
+    for (size_t i = 0; i < r->nseeds; i++) {
+        mri_bone *b = &r->bones[label_of[i] - 1];
+        if (b->name[0])
+            continue; /* another seed of a bone already set up */
+        snprintf(b->name, sizeof b->name, "%s", r->seeds[i].name);
+        b->body = osim_body_find(r->osim, r->seeds[i].name);
+        b->sub = -1;
+    }
+    free(label_of);
     return 0;
 }
 
@@ -357,10 +373,10 @@ static int given_labels(mri_run *r)
     size_t n = a->nx * a->ny * a->nz;
     for (size_t i = 0; i < n; i++) {
         float v = l->data[i];
-        if (v >= 1 && v <= (float)r->nseeds && v == floorf(v))
+        if (v >= 1 && v <= (float)r->nbones && v == floorf(v))
             r->bones[(size_t)v - 1].voxels++;
     }
-    for (size_t b = 0; b < r->nseeds; b++) {
+    for (size_t b = 0; b < r->nbones; b++) {
         r->bones[b].volume_ml = (double)r->bones[b].voxels * vox / 1000;
         r->bones[b].used = SOLVER_SEG_AUTO; /* not segmented here */
         if (r->bones[b].voxels == 0) {
@@ -406,7 +422,7 @@ static int segment(mri_run *r)
         print_solver_err(r->o->volume, &e, src);
         goto done;
     }
-    for (size_t i = 0; i < r->nseeds; i++) {
+    for (size_t i = 0; i < r->nbones; i++) {
         r->bones[i].voxels = rep->voxels[i + 1];
         r->bones[i].volume_ml = rep->volume_mm3[i + 1] / 1000;
         r->bones[i].used = rep->used[i + 1];
@@ -683,7 +699,7 @@ done:
 
 static int bone_by_name(const mri_run *r, const char *name)
 {
-    for (size_t i = 0; i < r->nseeds; i++)
+    for (size_t i = 0; i < r->nbones; i++)
         if (!strcmp(r->bones[i].name, name))
             return (int)i;
     return -1;
@@ -729,7 +745,7 @@ static int place_markers(mri_run *r)
         k->bone = mb ? bone_by_name(r, mb) : -1;
         k->by_model = k->bone >= 0;
         double best = INFINITY;
-        for (size_t b = 0; b < r->nseeds; b++) {
+        for (size_t b = 0; b < r->nbones; b++) {
             double d = solver_mesh_closest(r->bones[b].ix, k->m.p, NULL, NULL);
             if (k->by_model && (int)b == k->bone)
                 k->surface_mm = d;
@@ -750,7 +766,7 @@ static int place_markers(mri_run *r)
 static size_t bone_order(const mri_run *r, int *order)
 {
     size_t n = 0;
-    bool *taken = calloc(r->nseeds, sizeof *taken);
+    bool *taken = calloc(r->nbones ? r->nbones : 1, sizeof *taken);
     if (!taken)
         return 0;
     for (size_t i = 0; r->model && i < r->model->nbones; i++) {
@@ -760,7 +776,7 @@ static size_t bone_order(const mri_run *r, int *order)
             taken[b] = true;
         }
     }
-    for (size_t b = 0; b < r->nseeds; b++)
+    for (size_t b = 0; b < r->nbones; b++)
         if (!taken[b])
             order[n++] = (int)b;
     free(taken);
@@ -840,7 +856,7 @@ static json_t *calibration_json(const mri_run *r, const solver_subject *s)
                              "marker_fit", marks);
     if (!root)
         return NULL;
-    for (size_t i = 0; i < r->nseeds; i++) {
+    for (size_t i = 0; i < r->nbones; i++) {
         const mri_bone *b = &r->bones[i];
         json_t *rb = json_pack("{s:f,s:f,s:o,s:o,s:o,s:o,s:f,s:f,s:f,s:f,s:i}", "feature_rms_mm",
                                b->rep.feature_rms, "sigma_mm", b->rep.sigma, "before",
@@ -901,8 +917,8 @@ static double marker_diameter(const mri_run *r)
 
 static int build_subject(mri_run *r)
 {
-    int *order = calloc(r->nseeds, sizeof *order);
-    solver_subject *s = solver_subject_new(r->nseeds, r->nmarkers);
+    int *order = calloc(r->nbones ? r->nbones : 1, sizeof *order);
+    solver_subject *s = solver_subject_new(r->nbones, r->nmarkers);
     json_t *cal = NULL;
     if (!order || !s)
         goto nomem;
@@ -986,7 +1002,7 @@ static void print_table(const mri_run *r)
 
 static void run_fini(mri_run *r)
 {
-    for (size_t i = 0; r->bones && i < r->nseeds; i++) {
+    for (size_t i = 0; r->bones && i < r->nbones; i++) {
         solver_mesh_index_free(r->bones[i].ix);
         solver_mesh_free(r->bones[i].fitted);
         solver_mesh_free(r->bones[i].mri);
@@ -1026,7 +1042,7 @@ static int run(const mri_opts *o)
         r.img->ny, r.img->nz, r.nseeds, r.nmarkers);
     if (segment(&r) != 0)
         goto done;
-    for (size_t i = 0; i < r.nseeds; i++) {
+    for (size_t i = 0; i < r.nbones; i++) {
         mri_bone *b = &r.bones[i];
         say(&r, PROG ": %s: surface and fit of the generic bone (%.1f s)\n", b->name,
             cli_now_s() - t0);

@@ -330,10 +330,10 @@ typedef int (*entry_fn)(pctx *c, json_t *e, void *dst);
 static int entry_marker(pctx *c, json_t *e, void *dst) { return parse_marker(c, e, dst); }
 static int entry_seed(pctx *c, json_t *e, void *dst) { return parse_seed(c, e, dst); }
 
-/* The shared walk: root, units, the list, one entry at a time, names unique.
- * Each entry starts with its name[SOLVER_NAME_MAX]. */
+/* The shared walk: root, units, the list, one entry at a time, names unique
+ * when unique is set. Each entry starts with its name[SOLVER_NAME_MAX]. */
 static int parse_list(const char *buf, size_t len, const char *source, const char *key, size_t size,
-                      entry_fn fn, void **out, size_t *n, solver_error *err)
+                      entry_fn fn, bool unique, void **out, size_t *n, solver_error *err)
 {
     solver_error dummy;
     if (!err)
@@ -372,7 +372,7 @@ static int parse_list(const char *buf, size_t len, const char *source, const cha
     for (size_t i = 0; i < count; i++) {
         push_index(&c, i);
         rc = fn(&c, json_array_get(list, i), arr + i * size);
-        if (!rc && dup_name(arr, size, i)) {
+        if (!rc && unique && dup_name(arr, size, i)) {
             push_key(&c, "name");
             rc = fail_at(&c, "duplicate name \"%s\"", arr + i * size);
             pop(&c);
@@ -396,8 +396,8 @@ int cli_markers_parse(const char *buf, size_t len, const char *source, cli_marke
 {
     void *p;
     size_t cnt;
-    int rc =
-        parse_list(buf, len, source, "markers", sizeof(cli_marker), entry_marker, &p, &cnt, err);
+    int rc = parse_list(buf, len, source, "markers", sizeof(cli_marker), entry_marker, true, &p,
+                        &cnt, err);
     if (rc == 0) {
         *out = p;
         *n = cnt;
@@ -410,7 +410,9 @@ int cli_seeds_parse(const char *buf, size_t len, const char *source, cli_seed **
 {
     void *p;
     size_t cnt;
-    int rc = parse_list(buf, len, source, "seeds", sizeof(cli_seed), entry_seed, &p, &cnt, err);
+    /* A repeated name is another seed of the same bone (solver/segment.h). */
+    int rc =
+        parse_list(buf, len, source, "seeds", sizeof(cli_seed), entry_seed, false, &p, &cnt, err);
     if (rc == 0) {
         *out = p;
         *n = cnt;

@@ -11,8 +11,10 @@
  * when absent) or "m", and metres are converted to millimetres on reading.
  * Voxel coordinates are indices (fractions allowed) and never converted.
  * "diameter_mm" and "fit_rms_mm" are optional; "method" is optional and one
- * of "auto" (the default), "shell" or "threshold". Names are non-empty,
- * shorter than SOLVER_NAME_MAX and unique within the file. Keys the format
+ * of "auto" (the default), "shell" or "threshold". Names are non-empty and
+ * shorter than SOLVER_NAME_MAX; marker names are unique within the file,
+ * seed names may repeat: entries with the same name are several seeds of one
+ * bone (solver/segment.h), kept in file order. Keys the format
  * does not know are ignored, so producers may add their own (a "bone" from a
  * phantom's truth, a "source"), but every known key must have its type.
  *

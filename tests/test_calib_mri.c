@@ -9,7 +9,9 @@
 #include <stdint.h>
 #include <cmocka.h>
 
+#include <jansson.h>
 #include <math.h>
+#include <stdbool.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -221,6 +223,40 @@ static void test_seeds_json_reads_world_and_voxel_seeds(void **state)
     free(s);
 }
 
+/* A name repeated in seeds.json is another seed of the same bone: read in
+ * file order, not refused; markers.json still refuses it (bad cases below). */
+static void test_seeds_json_reads_several_seeds_of_one_bone(void **state)
+{
+    const char *txt = "{\"seeds\": [\n"
+                      "  {\"name\": \"humerus_r\", \"p\": [1, 2, 3]},\n"
+                      "  {\"name\": \"ulna_r\", \"p\": [4, 5, 6]},\n"
+                      "  {\"name\": \"humerus_r\", \"voxel\": [7, 8, 9]}]}";
+    cli_seed *s = NULL;
+    size_t n = 0;
+    solver_error e;
+    memset(&e, 0, sizeof e);
+    int rc = cli_seeds_parse(txt, strlen(txt), "s", &s, &n, &e);
+    if (rc != 0)
+        fail_msg("rc %d %d:%d %s: %s", rc, e.line, e.column, e.path, e.msg);
+    assert_int_equal(n, 3);
+    assert_string_equal(s[0].name, "humerus_r");
+    assert_string_equal(s[2].name, "humerus_r");
+    assert_false(s[0].has_voxel);
+    assert_true(s[2].has_voxel);
+    assert_near(s[2].voxel[2], 9, 0);
+    /* Dumped and read back, both seeds are kept. */
+    char *dump = cli_seeds_dump(s, n);
+    cli_seed *s2 = NULL;
+    size_t n2 = 0;
+    assert_int_equal(cli_seeds_parse(dump, strlen(dump), "dump", &s2, &n2, &e), 0);
+    assert_int_equal(n2, 3);
+    assert_string_equal(s2[2].name, "humerus_r");
+    assert_near(s2[2].voxel[0], 7, 0);
+    free(s2);
+    free(dump);
+    free(s);
+}
+
 typedef struct bad_case {
     const char *text;
     int rc, line, col;
@@ -285,6 +321,9 @@ static void test_seeds_json_errors_name_line_column_and_path(void **state)
          SOLVER_ESCHEMA, 2, 43, "$.seeds[0].method", "expected \"auto\", \"shell\""},
         {"{\"seeds\": [{\"name\": 5, \"voxel\": [1,2,3]}]}", SOLVER_ESCHEMA, 1, 21,
          "$.seeds[0].name", "expected a string"},
+        /* An error after a repeated name is still located. */
+        {"{\"seeds\": [{\"name\": \"f\", \"p\": [1,2,3]},\n{\"name\": \"f\", \"p\": [1,\"x\",3]}]}",
+         SOLVER_ESCHEMA, 2, 23, "$.seeds[1].p[1]", "expected a finite number"},
     };
     for (size_t i = 0; i < sizeof cases / sizeof *cases; i++)
         check_bad(&cases[i], true);
@@ -331,13 +370,15 @@ static void e2e_write_inputs(e2e *t)
     assert_int_equal(cli_markers_write(path, marks, t->truth.nmarkers), 0);
 }
 
-/* Runs `bonecap calibrate mri` (its very function) on the files, optionally
- * with a label volume, and loads the subject it wrote. */
-static solver_subject *e2e_calibrate(e2e *t, const char *labels, const char *name)
+/* Runs `bonecap calibrate mri` (its very function) on the files (the seeds
+ * file seeds_name in t->dir), optionally with a label volume, and loads the
+ * subject it wrote. */
+static solver_subject *e2e_calibrate(e2e *t, const char *labels, const char *seeds_name,
+                                     const char *name)
 {
     char vol[600], seeds[600], markers[600], out[600];
     snprintf(vol, sizeof vol, "%.400s/volume.nii.gz", t->dir);
-    snprintf(seeds, sizeof seeds, "%.400s/seeds.json", t->dir);
+    snprintf(seeds, sizeof seeds, "%.400s/%s", t->dir, seeds_name);
     snprintf(markers, sizeof markers, "%.400s/markers.json", t->dir);
     snprintf(out, sizeof out, "%.400s/%s", t->dir, name);
     char *argv[16] = {"mri",     "--volume", vol,
@@ -377,10 +418,10 @@ static e2e *e2e_get(void)
     memset(&err, 0, sizeof err);
     assert_int_equal(solver_phantom_forearm(NULL, &t->img, &t->truth, &err), 0);
     e2e_write_inputs(t);
-    t->s = e2e_calibrate(t, NULL, "subject.json");
+    t->s = e2e_calibrate(t, NULL, "seeds.json", "subject.json");
     char labels[600];
     snprintf(labels, sizeof labels, "%.400s/labels.nii.gz", t->dir);
-    t->s2 = e2e_calibrate(t, labels, "subject2.json");
+    t->s2 = e2e_calibrate(t, labels, "seeds.json", "subject2.json");
     return t;
 }
 
@@ -557,6 +598,112 @@ static void test_e2e_phantom_solve_follows_a_known_motion(void **state)
     solver_free(sv);
 }
 
+/* Truth label at world point p (-1 outside the volume). */
+static int truth_label_at(const e2e *t, const double p[3])
+{
+    const solver_volume *l = t->truth.labels;
+    double v[3];
+    if (solver_volume_to_voxel(l, p, v) != 0)
+        return -1;
+    long i = lround(v[0]), j = lround(v[1]), k = lround(v[2]);
+    if (i < 0 || j < 0 || k < 0 || i >= (long)l->nx || j >= (long)l->ny || k >= (long)l->nz)
+        return -1;
+    return (int)l->data[solver_volume_index(l, (size_t)i, (size_t)j, (size_t)k)];
+}
+
+/* A second humerus seed on the bone's long axis, off the first seed's slice,
+ * with the truth's humerus all around it (2 mm each way). */
+static void second_humerus_seed(const e2e *t, double out[3])
+{
+    const solver_phantom_bone *h = &t->truth.bones[0];
+    assert_string_equal(h->name, "humerus_r");
+    double R[9], y[3];
+    vm_quat_to_mat(R, h->q);
+    vm_mat_col(y, R, 1);
+    static const double along[] = {40, -40, 30, -30, 20, -20};
+    for (size_t a = 0; a < sizeof along / sizeof *along; a++) {
+        double p[3];
+        for (int c = 0; c < 3; c++)
+            p[c] = h->seed[c] + along[a] * y[c];
+        bool inside = true;
+        for (int d = 0; d < 27 && inside; d++) {
+            double q[3] = {p[0] + 2 * (d % 3 - 1), p[1] + 2 * (d / 3 % 3 - 1),
+                           p[2] + 2 * (d / 9 - 1)};
+            inside = truth_label_at(t, q) == h->label;
+        }
+        if (inside) {
+            fprintf(stderr, "  second humerus seed %+.0f mm along the long axis\n", along[a]);
+            vm_copy(out, p);
+            return;
+        }
+    }
+    fail_msg("no point of the humerus 20-40 mm from its seed along its axis");
+}
+
+/* The humerus's "voxels" in a subject's calibration record. */
+static double calib_voxels(const solver_subject *s, const char *bone)
+{
+    json_error_t je;
+    json_t *root = json_loads(s->calibration_json, 0, &je);
+    assert_non_null(root);
+    json_t *v = json_object_get(json_object_get(json_object_get(root, "bones"), bone), "voxels");
+    assert_true(json_is_integer(v));
+    double n = (double)json_integer_value(v);
+    json_decref(root);
+    return n;
+}
+
+/* Two seeds for the humerus (the second last in the file, after the other
+ * bones): still three bones, one label and one mesh each, and the same
+ * figures as with one seed within the noise of the segmentation. */
+static void test_e2e_phantom_two_humerus_seeds_give_the_same_bones(void **state)
+{
+    TD_REQUIRE();
+    e2e *t = e2e_get();
+    cli_seed seeds[4];
+    memset(seeds, 0, sizeof seeds);
+    for (size_t i = 0; i < 3; i++) {
+        snprintf(seeds[i].name, sizeof seeds[i].name, "%s", t->truth.bones[i].name);
+        vm_copy(seeds[i].p, t->truth.bones[i].seed);
+        snprintf(seeds[i].method, sizeof seeds[i].method, "auto");
+    }
+    seeds[3] = seeds[0];
+    second_humerus_seed(t, seeds[3].p);
+    char path[256];
+    snprintf(path, sizeof path, "%.200s/seeds2.json", t->dir);
+    assert_int_equal(cli_seeds_write(path, seeds, 4), 0);
+    solver_subject *s = e2e_calibrate(t, NULL, "seeds2.json", "subject3.json");
+    assert_int_equal(s->nbones, 3);
+    assert_int_equal(s->nmarkers, t->s->nmarkers);
+    for (size_t b = 0; b < 3; b++) {
+        const solver_bone *x = &s->bones[b], *y1 = &t->s->bones[b];
+        assert_string_equal(x->name, y1->name);
+        assert_int_equal(x->parent, y1->parent);
+        double dq = vm_quat_angle_between(x->rest_q, y1->rest_q) * 180 / M_PI;
+        double dp = vm_dist(x->rest_p, y1->rest_p), dl = fabs(x->length - y1->length);
+        double v1 = calib_voxels(t->s, x->name), v2 = calib_voxels(s, x->name);
+        fprintf(stderr,
+                "  %-9s two seeds vs one: origin %.2f mm, axes %.2f deg, length %.2f mm, "
+                "voxels %.0f vs %.0f\n",
+                x->name, dp, dq, dl, v2, v1);
+        assert_true(dp < 2.0);
+        assert_true(dq < 2.0);
+        assert_true(dl < 2.0);
+        assert_true(fabs(v2 - v1) <= 0.02 * v1);
+    }
+    for (size_t i = 0; i < s->nmarkers; i++) {
+        int k = solver_subject_marker_find(t->s, s->markers[i].name);
+        assert_true(k >= 0);
+        assert_string_equal(s->bones[s->markers[i].bone].name,
+                            t->s->bones[t->s->markers[k].bone].name);
+    }
+    /* One label, one mesh: no second humerus entry in the record. */
+    const char *c = strstr(s->calibration_json, "\"humerus_r\":{");
+    assert_non_null(c);
+    assert_null(strstr(c + 1, "\"humerus_r\":{"));
+    solver_subject_free(s);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -565,12 +712,14 @@ int main(void)
         cmocka_unit_test(test_osim_rejects_broken_and_foreign_xml),
         cmocka_unit_test(test_markers_json_reads_mm_and_m),
         cmocka_unit_test(test_seeds_json_reads_world_and_voxel_seeds),
+        cmocka_unit_test(test_seeds_json_reads_several_seeds_of_one_bone),
         cmocka_unit_test(test_markers_json_errors_name_line_column_and_path),
         cmocka_unit_test(test_seeds_json_errors_name_line_column_and_path),
         cmocka_unit_test(test_e2e_phantom_gives_a_subject_with_meshes),
         cmocka_unit_test(test_e2e_phantom_markers_ride_their_true_bones),
         cmocka_unit_test(test_e2e_phantom_bone_origins_near_the_truth),
         cmocka_unit_test(test_e2e_phantom_solve_follows_a_known_motion),
+        cmocka_unit_test(test_e2e_phantom_two_humerus_seeds_give_the_same_bones),
     };
     return cmocka_run_group_tests(tests, NULL, e2e_teardown);
 }
