@@ -20,58 +20,9 @@
 #include "solver/subject.h"
 #include "tests/testutil.h"
 
-#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
-#define CHAOS 1
-extern void *__libc_malloc(size_t);
-extern void *__libc_calloc(size_t, size_t);
-extern void *__libc_realloc(void *, size_t);
-extern void __libc_free(void *);
+#include "tests/alloc_fail.h"
 
-static volatile int armed;    /* count and fail only while set */
-static volatile long fail_at; /* the allocation (1-based) that fails */
-static volatile long nalloc;  /* allocations attempted while armed */
-static volatile long live;    /* allocations made minus frees, while armed */
-
-static int chaos_fail(void)
-{
-    if (!armed)
-        return 0;
-    return ++nalloc == fail_at;
-}
-void *malloc(size_t n)
-{
-    if (chaos_fail())
-        return NULL;
-    void *p = __libc_malloc(n);
-    if (armed && p)
-        live++;
-    return p;
-}
-void *calloc(size_t a, size_t b)
-{
-    if (chaos_fail())
-        return NULL;
-    void *p = __libc_calloc(a, b);
-    if (armed && p)
-        live++;
-    return p;
-}
-void *realloc(void *q, size_t n)
-{
-    if (chaos_fail())
-        return NULL;
-    void *p = __libc_realloc(q, n);
-    if (armed && p && !q)
-        live++;
-    return p;
-}
-void free(void *p)
-{
-    if (armed && p)
-        live--;
-    __libc_free(p);
-}
-
+#ifdef CHAOS
 static void arm(long n)
 {
     nalloc = 0;

@@ -671,53 +671,8 @@ static void test_dense_torus_decimates_to_a_quarter_keeping_every_guarantee(void
 
 /* ---- allocation failures ---- */
 
-/* The binary replaces malloc, calloc, realloc and free with counting versions over glibc's own
- * (as tests/test_chaos.c does), failing allocation N while armed. */
-#if defined(__GLIBC__) && !defined(__SANITIZE_ADDRESS__)
-#define CHAOS 1
-extern void *__libc_malloc(size_t);
-extern void *__libc_calloc(size_t, size_t);
-extern void *__libc_realloc(void *, size_t);
-extern void __libc_free(void *);
-
-static volatile int armed;
-static volatile long fail_at, nalloc, live;
-
-static int chaos_fail(void) { return armed && ++nalloc == fail_at; }
-void *malloc(size_t n)
-{
-    if (chaos_fail())
-        return NULL;
-    void *p = __libc_malloc(n);
-    if (armed && p)
-        live++;
-    return p;
-}
-void *calloc(size_t a, size_t b)
-{
-    if (chaos_fail())
-        return NULL;
-    void *p = __libc_calloc(a, b);
-    if (armed && p)
-        live++;
-    return p;
-}
-void *realloc(void *q, size_t n)
-{
-    if (chaos_fail())
-        return NULL;
-    void *p = __libc_realloc(q, n);
-    if (armed && p && !q)
-        live++;
-    return p;
-}
-void free(void *p)
-{
-    if (armed && p)
-        live--;
-    __libc_free(p);
-}
-#endif
+/* Allocation 1, 2, ... fails in turn while armed (tests/alloc_fail.h). */
+#include "tests/alloc_fail.h"
 
 enum { OP_ISO, OP_OUTLINE, OP_TOPO, OP_SMOOTH, OP_DECIMATE, OP_LARGEST, OP_COMPACT };
 
