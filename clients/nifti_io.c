@@ -40,6 +40,8 @@
 
 #include <nifti2_io.h>
 
+#include "solver/select.h"
+
 #define HDR1_SIZE 348
 #define HDR2_SIZE 540
 /* The largest first volume we accept, in voxels (the float copy is 8 GiB). */
@@ -1167,45 +1169,13 @@ fail:
 
 /* ---- statistics and orientation ---- */
 
-/* The k-th smallest of a[0..n) (partially reorders a). */
-static float select_kth(float *a, size_t n, size_t k)
-{
-    size_t lo = 0, hi = n - 1;
-    while (lo < hi) {
-        float p = a[lo + (hi - lo) / 2];
-        size_t i = lo, j = hi;
-        while (i <= j) {
-            while (a[i] < p)
-                i++;
-            while (a[j] > p)
-                j--;
-            if (i <= j) {
-                float t = a[i];
-                a[i] = a[j];
-                a[j] = t;
-                i++;
-                if (j == 0)
-                    break;
-                j--;
-            }
-        }
-        if (k <= j)
-            hi = j;
-        else if (k >= i)
-            lo = i;
-        else
-            break;
-    }
-    return a[k];
-}
-
 /* Linear-interpolated percentile p (0..100) of a[0..n), n > 0. */
 static double percentile(float *a, size_t n, double p)
 {
     double pos = p / 100.0 * (double)(n - 1);
     size_t k = (size_t)floor(pos);
     double fr = pos - (double)k;
-    double lo = select_kth(a, n, k);
+    double lo = solver_select_kthf(a, n, k);
     if (fr == 0 || k + 1 >= n)
         return lo;
     /* After the selection everything right of k is >= a[k]: the next order statistic is their

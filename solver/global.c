@@ -31,6 +31,7 @@
  * damping leaves them where prediction put them.
  */
 #include "solver/global.h"
+#include "solver/select.h"
 #include "solver/vecmath.h"
 
 #include <stdbool.h>
@@ -417,38 +418,6 @@ static void fk(solver_global *g)
         fk_bone(g, b);
 }
 
-/* k-th smallest of x[0..n) (reorders x; quickselect, no allocation). */
-static double select_kth(double *x, size_t n, size_t k)
-{
-    size_t lo = 0, hi = n - 1;
-    while (lo < hi) {
-        double piv = x[lo + (hi - lo) / 2];
-        size_t i = lo, j = hi;
-        while (i <= j) {
-            while (x[i] < piv)
-                i++;
-            while (x[j] > piv)
-                j--;
-            if (i <= j) {
-                double t = x[i];
-                x[i] = x[j];
-                x[j] = t;
-                i++;
-                if (j == 0)
-                    break;
-                j--;
-            }
-        }
-        if (k <= j)
-            hi = j;
-        else if (k >= i)
-            lo = i;
-        else
-            break;
-    }
-    return x[k];
-}
-
 /* World position of marker m under the current kinematics; a sliding
  * joint's anchor marker moves with the slide. */
 static void marker_world(const solver_global *g, size_t m, double x[3])
@@ -557,7 +526,7 @@ static double residuals(solver_global *g, const double *xyz, double c, bool rewe
                 const double *r = g->res + 3 * (size_t)g->vis[v];
                 g->e2s[v] = vm_dot(r, r);
             }
-            double med = select_kth(g->e2s, g->nvis, g->nvis / 2);
+            double med = solver_select_kth(g->e2s, g->nvis, g->nvis / 2);
             t2 = fmax(t2, GLOBAL_REJECT_MED * GLOBAL_REJECT_MED * med);
         }
         memset(g->keep, 0, g->nb * sizeof *g->keep);
