@@ -212,10 +212,10 @@ static void fill_holes(uint8_t *mask, size_t W, size_t H, uint8_t *tmp, size_t *
             mask[p] = 1;
 }
 
-/* Keeps the 4-connected regions of mask at least 1/256 the size of the
- * largest (and at least MIN_BODY_PX): a limb cut by dark bone into two parts
- * keeps both, noise specks go. Returns the pixels kept. */
-static size_t keep_large(seg_ctx *c, uint8_t *mask)
+/* Labels the 4-connected regions of mask in c->cc (1..n, 0 outside) and
+ * stores in c->ccsize[i] each region's size, or, with ref, how many of its
+ * pixels are set in ref. Returns n. */
+static size_t label_regions(seg_ctx *c, const uint8_t *mask, const uint8_t *ref)
 {
     size_t W = c->W, H = c->H, wh = c->wh, n = 0;
     memset(c->cc, 0, wh * sizeof *c->cc);
@@ -223,12 +223,12 @@ static size_t keep_large(seg_ctx *c, uint8_t *mask)
         if (!mask[p] || c->cc[p])
             continue;
         n++;
-        size_t head = 0, tail = 0, size = 0;
+        size_t head = 0, tail = 0, count = 0;
         c->queue[tail++] = p;
         c->cc[p] = (int32_t)n;
         while (head < tail) {
             size_t q = c->queue[head++], x = q % W, y = q / W;
-            size++;
+            count += ref ? ref[q] != 0 : 1;
             size_t nb[4];
             int k = 0;
             if (x > 0)
@@ -245,8 +245,17 @@ static size_t keep_large(seg_ctx *c, uint8_t *mask)
                     c->queue[tail++] = nb[i];
                 }
         }
-        c->ccsize[n] = size;
+        c->ccsize[n] = count;
     }
+    return n;
+}
+
+/* Keeps the 4-connected regions of mask at least 1/256 the size of the
+ * largest (and at least MIN_BODY_PX): a limb cut by dark bone into two parts
+ * keeps both, noise specks go. Returns the pixels kept. */
+static size_t keep_large(seg_ctx *c, uint8_t *mask)
+{
+    size_t wh = c->wh, n = label_regions(c, mask, NULL);
     size_t big = 0, kept = 0;
     for (size_t i = 1; i <= n; i++)
         if (c->ccsize[i] > big)
@@ -1060,38 +1069,9 @@ static size_t keep_nearest(seg_ctx *c, uint8_t *m, const double seed[2])
  * part overlapping it: the part nearest seed). Returns its size. */
 static size_t keep_best(seg_ctx *c, uint8_t *m, const uint8_t *ref, const double seed[2])
 {
-    size_t W = c->W, H = c->H, wh = c->wh, n = 0;
     if (!ref)
         return keep_nearest(c, m, seed);
-    memset(c->cc, 0, wh * sizeof *c->cc);
-    for (size_t p = 0; p < wh; p++) {
-        if (!m[p] || c->cc[p])
-            continue;
-        n++;
-        size_t head = 0, tail = 0, over = 0;
-        c->queue[tail++] = p;
-        c->cc[p] = (int32_t)n;
-        while (head < tail) {
-            size_t q = c->queue[head++], x = q % W, y = q / W;
-            over += ref[q] != 0;
-            size_t nb[4];
-            int k = 0;
-            if (x > 0)
-                nb[k++] = q - 1;
-            if (x + 1 < W)
-                nb[k++] = q + 1;
-            if (y > 0)
-                nb[k++] = q - W;
-            if (y + 1 < H)
-                nb[k++] = q + W;
-            for (int i = 0; i < k; i++)
-                if (m[nb[i]] && !c->cc[nb[i]]) {
-                    c->cc[nb[i]] = (int32_t)n;
-                    c->queue[tail++] = nb[i];
-                }
-        }
-        c->ccsize[n] = over;
-    }
+    size_t wh = c->wh, n = label_regions(c, m, ref);
     size_t best = 0, bo = 0;
     for (size_t i = 1; i <= n; i++)
         if (c->ccsize[i] > bo) {
