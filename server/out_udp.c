@@ -1,9 +1,12 @@
 /* out_udp.c - the UDP output: static targets and leased dynamic
  * subscribers on the subscription port (http.h has the contract). */
+#define _GNU_SOURCE /* sendmmsg */
+#include <errno.h>
 #include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/socket.h>
 
 #include "protocol/ingest.h"
 #include "server/daemon.h"
@@ -16,6 +19,9 @@
  * sized for the skeleton's largest frame (udp_skeleton). */
 #define UDP_BUF_MAX ((size_t)PROTO_INGEST_FRAGS_MAX * SRV_BUF_DGRAM_STRIDE)
 #define UDP_BUF_START ((size_t)4 * SRV_BUF_DGRAM_STRIDE)
+/* Datagrams handed to the kernel by one sendmmsg() when a frame fans out to
+ * every subscriber (udp_flush). */
+#define UDP_BATCH 256
 
 typedef struct udp_sub {
     bool used, is_static, removing;
@@ -58,6 +64,10 @@ typedef struct out_udp {
     int port;
     srv_udp_out_stats stats;
     void (*done)(srv_output *o);
+    /* one frame's fan-out: datagram i goes to batch_sub[i] */
+    struct mmsghdr batch[UDP_BATCH];
+    struct iovec batch_iov[UDP_BATCH];
+    udp_sub *batch_sub[UDP_BATCH];
 } out_udp;
 
 void srv_udp_out_config_init(srv_udp_out_config *uc, const srv_config *cfg)
@@ -158,7 +168,7 @@ static void sub_pump(udp_sub *s)
 
 /* Queues a datagram set (taking a reference), dropping the oldest one not
  * started when the queue is full. */
-static void sub_push(udp_sub *s, srv_buf *b)
+static void sub_enqueue(udp_sub *s, srv_buf *b)
 {
     if (s->count == s->cap) {
         size_t first = (s->sending || s->next_dgram) ? 1 : 0;
@@ -180,7 +190,89 @@ static void sub_push(udp_sub *s, srv_buf *b)
     srv_buf_hold(b);
     s->q[(s->head + s->count) % s->cap] = b;
     s->count++;
+}
+
+/* Queues b (sub_enqueue) and sends what the subscriber can take now. */
+static void sub_push(udp_sub *s, srv_buf *b)
+{
+    sub_enqueue(s, b);
     sub_pump(s);
+}
+
+/* Sends the queued datagrams of every idle subscriber with as few
+ * sendmmsg() calls as fit them (one per UDP_BATCH datagrams), instead of one
+ * syscall per datagram per subscriber. A subscriber whose datagram the
+ * socket refuses for now (EAGAIN), and all it has left, goes through
+ * sub_pump, which queues the send with libuv; other errors count against
+ * that datagram, as in sub_pump. */
+static void udp_flush(out_udp *o)
+{
+    int fd = -1;
+    uv_os_fd_t ufd;
+    if (uv_fileno((const uv_handle_t *)&o->sock, &ufd) == 0)
+        fd = (int)ufd;
+    size_t i = 0;
+    while (i < o->nsubs) {
+        size_t n = 0;
+        /* gather whole subscribers until the batch is full */
+        for (; i < o->nsubs; i++) {
+            udp_sub *s = &o->subs[i];
+            if (!s->used || s->removing || s->sending || !s->count)
+                continue;
+            size_t need = 0;
+            for (size_t j = 0; j < s->count; j++) {
+                const srv_buf *b = s->q[(s->head + j) % s->cap];
+                need += b->ndgrams - (j == 0 ? s->next_dgram : 0);
+            }
+            if (fd < 0 || need > UDP_BATCH) {
+                sub_pump(s); /* no descriptor, or more than a batch: one by one */
+                continue;
+            }
+            if (n + need > UDP_BATCH)
+                break;
+            for (size_t j = 0; j < s->count; j++) {
+                srv_buf *b = s->q[(s->head + j) % s->cap];
+                for (size_t d = j == 0 ? s->next_dgram : 0; d < b->ndgrams; d++, n++) {
+                    o->batch_iov[n].iov_base = b->data + d * SRV_BUF_DGRAM_STRIDE;
+                    o->batch_iov[n].iov_len = b->dgram_len[d];
+                    struct msghdr *m = &o->batch[n].msg_hdr;
+                    memset(m, 0, sizeof *m);
+                    m->msg_name = &s->addr;
+                    m->msg_namelen = s->addr.ss_family == AF_INET6
+                                         ? (socklen_t)sizeof(struct sockaddr_in6)
+                                         : (socklen_t)sizeof(struct sockaddr_in);
+                    m->msg_iov = &o->batch_iov[n];
+                    m->msg_iovlen = 1;
+                    o->batch_sub[n] = s;
+                }
+            }
+        }
+        size_t k = 0;
+        while (k < n) {
+            int r = sendmmsg(fd, o->batch + k, (unsigned)(n - k), MSG_DONTWAIT);
+            if (r > 0) {
+                for (size_t e = k; e < k + (size_t)r; e++) {
+                    udp_sub *s = o->batch_sub[e];
+                    if (++s->next_dgram >= s->q[s->head]->ndgrams)
+                        pop(s);
+                }
+                k += (size_t)r;
+                continue;
+            }
+            if (r == 0 || errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR) {
+                /* the socket is full: the rest waits in libuv's send queue */
+                for (size_t at = k; k < n; k++)
+                    if (k == at || o->batch_sub[k] != o->batch_sub[k - 1])
+                        sub_pump(o->batch_sub[k]);
+                break;
+            }
+            udp_sub *s = o->batch_sub[k++]; /* this datagram failed: count it, go on */
+            s->errors++;
+            o->stats.send_errors++;
+            if (++s->next_dgram >= s->q[s->head]->ndgrams)
+                pop(s);
+        }
+    }
 }
 
 /* ---- encoding ---- */
@@ -478,9 +570,10 @@ static void udp_frame(srv_output *base, const srv_pub *pub)
             o->stats.encode_failed++;
             continue;
         }
-        sub_push(s, b);
+        sub_enqueue(s, b);
         srv_buf_release(b);
     }
+    udp_flush(o);
     srv_enc_cache_clear(o->enc);
 }
 

@@ -3,6 +3,7 @@
  * bad client frames (unmasked, oversized, reserved bits, bad opcodes),
  * ping/pong and the close handshake, all on a uv loop in the test with a
  * fake frame source calling ops->frame. */
+#define _GNU_SOURCE /* sendmmsg, struct mmsghdr */
 #include <setjmp.h>
 #include <stdarg.h>
 #include <stddef.h>
@@ -46,6 +47,28 @@ ssize_t sendmsg(int fd, const struct msghdr *m, int flags)
         return -1;
     }
     return syscall(SYS_sendmsg, fd, m, flags);
+}
+/* The UDP output's fan-out hands a frame's datagrams for all subscribers to
+ * one sendmmsg(): the same socket-full rule, message by message, stopping at
+ * the first refused one as the kernel does. */
+int sendmmsg(int fd, struct mmsghdr *v, unsigned int n, int flags)
+{
+    unsigned int i = 0;
+    for (; i < n; i++) {
+        const struct sockaddr_in *to = v[i].msg_hdr.msg_name;
+        if (blocked_port && to && to->sin_family == AF_INET && to->sin_port == blocked_port)
+            break;
+        long r = syscall(SYS_sendmsg, fd, &v[i].msg_hdr, flags);
+        if (r < 0)
+            break;
+        v[i].msg_len = (unsigned int)r;
+    }
+    if (i == 0 && n > 0) {
+        if (blocked_port)
+            errno = EAGAIN;
+        return -1;
+    }
+    return (int)i;
 }
 
 /* ---- fixture: a subject, a skeleton, a server ---- */
